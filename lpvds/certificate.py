@@ -1,0 +1,98 @@
+"""The independent stability check, in plain numpy: no solver's word is taken.
+
+A model is certified only when all of these hold:
+  * every Theorem-2 LMI: λ_max(L_ki) < 0 for every subsystem i and component k;
+  * the μ-LMI: λ_max(Σ μ_i T_iᵀ D_i T_i) ≤ 0, with every μ_i > 0;
+  * every P_i ≻ 0;
+  * V̇ + ξV ≤ 0 on the training data and on sampled states in the data's bounding box,
+    evaluated through the model's own f and ∇V (so it also checks the assembly).
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+from lpvds.composition import composition_matrix
+from lpvds.subsystem import dissipativity_lmi
+
+#: Relative round-off allowance for V̇ + ξV ≤ 0 (ratio to V) and for λ_max of the μ-LMI.
+TOLERANCE = 1e-9
+
+
+@dataclass(frozen=True)
+class Certificate:
+    """lmi_max: per subsystem, max_k λ_max(L_ki); composition_max: λ_max of the μ-LMI;
+    p_min: per subsystem λ_min(P_i); mu_min: min μ_i; vdot_data_max, vdot_sample_max:
+    max of (V̇ + ξV)/V over data / samples; margin: the smallest slack of all (> 0 holds)."""
+
+    certified: bool
+    margin: float
+    lmi_max: tuple
+    composition_max: float
+    p_min: tuple
+    mu_min: float
+    vdot_data_max: float
+    vdot_sample_max: float
+    n_samples: int
+    failures: tuple
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def vdot_ratio(model, q: np.ndarray) -> np.ndarray:
+    """(V̇ + ξV)/V at states q (M, n); ≤ 0 where the decrease condition holds (nan at q*)."""
+    v = model.V(q)
+    vdot = np.einsum("mi,mi->m", model.dV(q), model.f(q))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(v > 1e-12, (vdot + model.xi * v) / v, np.nan)
+
+
+def check(model, data_q: np.ndarray | None = None, *, n_samples: int = 100_000, seed: int = 0,
+          box: tuple[np.ndarray, np.ndarray] | None = None) -> Certificate:
+    """Check ``model`` (a :class:`lpvds.model.Model`). data_q: (M, n) states in data units;
+    samples are drawn uniformly in ``box`` (lo, hi), by default the bounding box of data_q."""
+    failures = []
+    lmi_max = []
+    for i, (sub, part) in enumerate(zip(model.layout.subsystems, model.parts)):
+        worst = max(float(np.linalg.eigvalsh(dissipativity_lmi(part.A[k], part.B[k], part.P, part.D, model.xi, sub.p)).max())
+                    for k in range(len(part.A)))
+        lmi_max.append(worst)
+        if not worst < 0:
+            failures.append(f"subsystem {i}: Theorem-2 LMI has eigenvalue {worst:.3g} ≥ 0")
+    p_min = [float(np.linalg.eigvalsh(part.P).min()) for part in model.parts]
+    failures += [f"subsystem {i}: P has eigenvalue {p:.3g} ≤ 0" for i, p in enumerate(p_min) if not p > 0]
+    mu = np.asarray(model.mu, dtype=float)
+    if not (mu > 0).all():
+        failures.append(f"μ has a non-positive entry ({mu.min():.3g})")
+    comp = composition_matrix(model.layout, [p.D for p in model.parts], mu)
+    comp_max = float(np.linalg.eigvalsh((comp + comp.T) / 2).max())
+    scale = max(1.0, float(np.abs(comp).max()))
+    if not comp_max <= TOLERANCE * scale:
+        failures.append(f"composition μ-LMI has eigenvalue {comp_max:.3g} > 0")
+
+    def worst_ratio(q):
+        r = vdot_ratio(model, q)
+        return float(np.nanmax(r)) if np.isfinite(r).any() else -np.inf
+
+    vd_data = worst_ratio(np.asarray(data_q, float)) if data_q is not None and len(data_q) else -np.inf
+    if vd_data > TOLERANCE:
+        failures.append(f"V̇ + ξV > 0 on the data (worst ratio {vd_data:.3g})")
+    if box is None and data_q is not None and len(data_q):
+        box = (np.min(data_q, axis=0), np.max(data_q, axis=0))
+    vd_samp, m = -np.inf, 0
+    if box is not None and n_samples:
+        rng = np.random.default_rng(seed)
+        lo, hi = (np.asarray(b, float) for b in box)
+        for start in range(0, n_samples, 20_000):
+            m_chunk = min(20_000, n_samples - start)
+            vd_samp = max(vd_samp, worst_ratio(lo + (hi - lo) * rng.random((m_chunk, model.n))))
+        m = n_samples
+        if vd_samp > TOLERANCE:
+            failures.append(f"V̇ + ξV > 0 at sampled states (worst ratio {vd_samp:.3g})")
+    margin = min(-max(lmi_max), -comp_max, min(p_min), float(mu.min()),
+                 -vd_data if np.isfinite(vd_data) else np.inf, -vd_samp if np.isfinite(vd_samp) else np.inf)
+    return Certificate(not failures, float(margin), tuple(lmi_max), comp_max, tuple(p_min), float(mu.min()),
+                       vd_data, vd_samp, m, tuple(failures))

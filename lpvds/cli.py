@@ -1,0 +1,192 @@
+"""The ``lpvds`` command: learn, check, plot. Argument parsing and printing only."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from lpvds.errors import LPVDSError
+
+EXIT_OK, EXIT_ERROR, EXIT_NOT_CERTIFIED = 0, 2, 3
+
+
+def _json(obj) -> str:
+    def default(o):
+        if isinstance(o, np.generic):
+            return o.item()
+        if isinstance(o, np.ndarray):
+            return o.tolist()
+        raise TypeError(type(o).__name__)
+    return json.dumps(obj, default=default, allow_nan=False)
+
+
+def _finite(x):
+    return None if x is None or not np.isfinite(x) else float(x)
+
+
+def _say(args, *lines):
+    if not getattr(args, "quiet", False):
+        print(*lines, sep="\n", file=sys.stderr if args.json else sys.stdout)
+
+
+# -- learn ----------------------------------------------------------------------------------------
+def cmd_learn(args) -> int:
+    from lpvds.data import load_demos
+    from lpvds.learner import LPVDS
+
+    t0 = time.perf_counter()
+    demos = load_demos(args.data)
+    for note in demos.notes:
+        _say(args, f"data: {note}")
+
+    def on_round(r):
+        cert = f"  certified {r.certified_fit:.4f}" if r.certified_fit is not None else ""
+        _say(args, f"round {r.round:2d}  rel. error {r.fit:.4f}{cert}  primal {r.primal:.2g}  dual {r.dual:.2g}  {r.wall_s * 1e3:.0f} ms")
+
+    n_comp = args.components if args.components == "auto" else int(args.components)
+    learner = LPVDS(args.layout, args.method, n_components=n_comp, xi=args.xi, max_points=args.max_points,
+                    max_rounds=args.rounds, seed=args.seed, on_round=on_round)
+    learner.fit_demos(demos)
+    model, cert, tm = learner.model_, learner.certificate_, learner.timings_
+    model.provenance["box"] = [np.min(np.concatenate(demos.x), 0).tolist(), np.max(np.concatenate(demos.x), 0).tolist()]
+    model.save(args.out)
+    wall = time.perf_counter() - t0
+
+    rows = []
+    for i, (sub, sol) in enumerate(zip(learner.layout_.subsystems, learner.solutions_)):
+        rows.append({"subsystem": i, "owns": list(sub.owns), "reads": list(sub.reads), "K": sol.mixture.n_components,
+                     "fit": sol.fit, "lmi_max": cert.lmi_max[i], "mu": float(model.mu[i]), "solve_s": sol.solve_s})
+    _say(args, "", f"{'sub':>3} {'owns':<12} {'reads':>5} {'K':>2} {'fit':>9} {'λmax LMI':>10} {'μ':>7}",
+         *[f"{r['subsystem']:>3} {str(r['owns']):<12} {len(r['reads']):>5} {r['K']:>2} {r['fit']:>9.4g} "
+           f"{r['lmi_max']:>10.3g} {r['mu']:>7.3g}" for r in rows],
+         "", f"{'certified' if cert.certified else 'NOT CERTIFIED'}: margin {cert.margin:.3g}, "
+             f"μ-LMI λmax {cert.composition_max:.3g}, worst (V̇+ξV)/V {max(cert.vdot_data_max, cert.vdot_sample_max):.3g} "
+             f"on data + {cert.n_samples} samples",
+         *[f"  - {f}" for f in cert.failures],
+         f"fit relative error {learner.fit_rel_error_:.4f}  MSE {learner.mse_:.4g}  ({args.method}, {learner.layout_.name}, "
+         f"{len(learner.rounds_)} rounds)",
+         f"time: data {tm.data_s:.3f} s, mixtures {tm.mixtures_s:.3f} s, subsystem solves {tm.solves_s:.3f} s, "
+         f"composition {tm.composition_s:.3f} s, check {tm.check_s:.3f} s  (learn {tm.total_s:.3f} s)",
+         f"model written to {args.out}")
+    if args.json:
+        print(_json({"certified": cert.certified, "fit_rel_error": learner.fit_rel_error_, "mse": learner.mse_,
+                     "margin": cert.margin, "wall_s": wall, "learn_s": tm.total_s, "rounds": len(learner.rounds_),
+                     "n": model.n, "method": args.method, "layout": learner.layout_.name, "subsystems": rows,
+                     "timings": {"data_s": tm.data_s, "mixtures_s": tm.mixtures_s, "solves_s": tm.solves_s,
+                                 "composition_s": tm.composition_s, "check_s": tm.check_s},
+                     "round_history": [{"round": r.round, "fit": r.fit, "certified_fit": r.certified_fit,
+                                        "primal": r.primal, "dual": r.dual, "wall_s": r.wall_s} for r in learner.rounds_],
+                     "certificate": {k: v for k, v in cert.to_dict().items() if k != "failures"},
+                     "failures": list(cert.failures), "out": str(args.out)}))
+    return EXIT_OK if cert.certified else EXIT_NOT_CERTIFIED
+
+
+# -- check ----------------------------------------------------------------------------------------
+def cmd_check(args) -> int:
+    from lpvds.certificate import check
+    from lpvds.model import Model
+
+    model = Model.load(args.model)
+    demos = q = None
+    box = model.provenance.get("box")
+    if args.data:
+        from lpvds.data import load_demos
+        demos = load_demos(args.data)
+        if demos.n != model.n:
+            raise LPVDSError(f"{args.data} has {demos.n} coordinates, the model {model.n}")
+        q = np.concatenate(demos.x)
+        box = None
+    cert = check(model, q, n_samples=args.samples, box=(np.array(box[0]), np.array(box[1])) if box else None)
+    out = {"certified": cert.certified, "margin": cert.margin, **{k: v for k, v in cert.to_dict().items() if k not in ("certified", "margin")}}
+    out["failures"] = list(cert.failures)
+    lines = [f"{'certified' if cert.certified else 'NOT CERTIFIED'}: margin {cert.margin:.3g}",
+             f"  Theorem-2 LMIs λmax per subsystem: {', '.join(f'{v:.3g}' for v in cert.lmi_max)}",
+             f"  μ-LMI λmax {cert.composition_max:.3g}; min λ(P_i) {min(cert.p_min):.3g}; min μ {cert.mu_min:.3g}",
+             f"  worst (V̇+ξV)/V: data {_finite(cert.vdot_data_max)}, {cert.n_samples} samples {_finite(cert.vdot_sample_max)}",
+             *[f"  - {f}" for f in cert.failures]]
+    if demos is not None:
+        from lpvds.evaluation import score_rollouts
+        scores = score_rollouts(model, demos)
+        out.update(scores.to_dict())
+        ttc = [t for t in scores.time_to_converge if np.isfinite(t)]
+        lines.append(f"rollouts from {demos.n_demos} demo starts: converged {scores.converged:.0%} (≤ 1e-3), "
+                     f"RMSE {scores.rmse:.4g}, DTW {scores.dtw:.4g}, time to converge "
+                     f"{(f'{min(ttc):.1f}-{max(ttc):.1f} s' if ttc else 'never')}")
+    out["vdot_data_max"] = _finite(out["vdot_data_max"])
+    out["vdot_sample_max"] = _finite(out["vdot_sample_max"])
+    _say(args, *lines)
+    if args.json:
+        print(_json(out))
+    return EXIT_OK if cert.certified else EXIT_NOT_CERTIFIED
+
+
+# -- plot -----------------------------------------------------------------------------------------
+def cmd_plot(args) -> int:
+    from lpvds.data import load_demos
+    from lpvds.evaluation import score_rollouts
+    from lpvds.model import Model
+    from lpvds.plotting import plot_rollouts
+
+    model = Model.load(args.model)
+    demos = load_demos(args.data)
+    if demos.n != model.n:
+        raise LPVDSError(f"{args.data} has {demos.n} coordinates, the model {model.n}")
+    path = plot_rollouts(model, demos, score_rollouts(model, demos), args.png)
+    print(f"plot written to {path}")
+    return EXIT_OK
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="lpvds", description="Certified compositional LPV-DS learning.")
+    sub = p.add_subparsers(dest="command", required=True)
+
+    lp = sub.add_parser("learn", help="learn a certified DS from demonstrations")
+    lp.add_argument("data", type=Path, help="demonstrations: .npz, LASA .mat, libfranka .csv or a folder of .csv")
+    lp.add_argument("--layout", default="per-joint",
+                    help='per-joint | monolithic | "groups=[[0,1,2],[3,4],[5,6]]" | a .json/.toml layout file')
+    lp.add_argument("--method", default="compositional", choices=["compositional", "monolithic", "coupled", "lstsq"])
+    lp.add_argument("--out", type=Path, required=True, help="model file to write (.npz)")
+    lp.add_argument("--json", action="store_true", help="print one JSON object on stdout (tables go to stderr)")
+    lp.add_argument("--components", default="auto", help="mixture components K per subsystem, or auto (BIC)")
+    lp.add_argument("--xi", type=float, default=0.05, help="decay rate ξ in V̇ ≤ −ξV [1/s]")
+    lp.add_argument("--rounds", type=int, default=8, help="most negotiation rounds")
+    lp.add_argument("--max-points", type=int, default=4000, help="most training samples (evenly thinned)")
+    lp.add_argument("--seed", type=int, default=0)
+    lp.add_argument("--quiet", action="store_true")
+    lp.set_defaults(run=cmd_learn)
+
+    cp = sub.add_parser("check", help="independent certificate check; exit 0 only when certified")
+    cp.add_argument("model", type=Path)
+    cp.add_argument("data", type=Path, nargs="?", help="demonstrations: also roll out from every demo start")
+    cp.add_argument("--samples", type=int, default=100_000, help="states sampled in the data's bounding box")
+    cp.add_argument("--json", action="store_true")
+    cp.add_argument("--quiet", action="store_true")
+    cp.set_defaults(run=cmd_check)
+
+    pp = sub.add_parser("plot", help="per-joint plot of demonstrations vs DS rollouts")
+    pp.add_argument("model", type=Path)
+    pp.add_argument("data", type=Path)
+    pp.add_argument("--png", type=Path, required=True)
+    pp.set_defaults(run=cmd_plot, json=False)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return args.run(args)
+    except (LPVDSError, OSError) as e:
+        print(f"lpvds {args.command}: error: {e}", file=sys.stderr)
+        return EXIT_ERROR
+    except KeyboardInterrupt:
+        print(f"lpvds {args.command}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

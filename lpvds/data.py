@@ -1,0 +1,430 @@
+"""Demonstrations: one container, loaders for the formats the product reads, and validation.
+
+Every loader returns a validated `Demos`; every problem with the data is a `DataError` naming the
+source file, the demo (0-based) and the field. What a loader did on its own initiative (estimated
+velocities, assumed a sampling rate, chose an attractor) is recorded in `Demos.notes`.
+"""
+
+from __future__ import annotations
+
+import csv
+import re
+import zipfile
+import zlib
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import numpy as np
+import scipy.io
+import scipy.signal
+
+from lpvds.errors import DataError
+
+DEFAULT_DT = 0.01  # [s], when neither t nor dt is given
+CSV_RATE = 1000.0  # [Hz], libfranka's control rate, when a CSV has no time column
+SAVGOL_WINDOW_S = 0.051  # [s], Savitzky-Golay window for CSV velocities
+SAVGOL_ORDER = 3
+TIME_COLUMNS = ("time", "t", "timestamp")
+
+
+@dataclass(frozen=True, eq=False)
+class Demos:
+    """Demonstrations, one entry per demo. Positions in the data's unit (rad for joints).
+
+    Attributes
+    ----------
+    x : tuple of arrays of shape (T_d, n)
+        Positions.
+    x_dot : tuple of arrays of shape (T_d, n)
+        Velocities [unit/s].
+    t : tuple of arrays of shape (T_d,)
+        Time [s], strictly increasing.
+    target : array of shape (n,)
+        Attractor.
+    source : str
+        File path (named in every error message).
+    names : tuple of str, length n
+        Coordinate names.
+    notes : tuple of str
+        What the loader did (estimated velocities, filter used, attractor chosen, ...).
+    """
+
+    x: tuple[np.ndarray, ...]
+    x_dot: tuple[np.ndarray, ...]
+    t: tuple[np.ndarray, ...]
+    target: np.ndarray
+    source: str = "<arrays>"
+    names: tuple[str, ...] = ()
+    notes: tuple[str, ...] = ()
+
+    @property
+    def n(self) -> int:
+        """Dimension of the state."""
+        return int(self.target.size)
+
+    @property
+    def n_demos(self) -> int:
+        """Number of demonstrations."""
+        return len(self.x)
+
+    @property
+    def n_samples(self) -> int:
+        """Total number of samples over all demos."""
+        return sum(len(xd) for xd in self.x)
+
+
+# ---------------------------------------------------------------------------------------------
+# Construction and validation
+
+
+def _per_demo(a, what: str, source: str) -> list[np.ndarray]:
+    """Split an array (D, T, ...) or a list of arrays into a list of float arrays, one per demo."""
+    if isinstance(a, (list, tuple)) or (isinstance(a, np.ndarray) and a.ndim == 3):
+        return [_float(ai, what, source) for ai in a]
+    a = _float(a, what, source)
+    if a.ndim == 2:
+        return [a]
+    raise DataError(f"{source}: field '{what}': expected (D, T, n), (T, n) or a list of (T_d, n) "
+                    f"arrays, got shape {a.shape}")
+
+
+def _float(a, what: str, source: str) -> np.ndarray:
+    try:
+        return np.array(a, dtype=float)
+    except (TypeError, ValueError) as e:
+        raise DataError(f"{source}: field '{what}': not numeric ({e})") from None
+
+
+def _readonly(a: np.ndarray) -> np.ndarray:
+    a = np.array(a, dtype=float)
+    a.flags.writeable = False
+    return a
+
+
+def _gradient(x: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """np.gradient of x (T, n) on t (T,), or a placeholder of x's shape when t cannot serve.
+
+    The placeholder never escapes: `validate` then rejects t (or x) before looking at x_dot.
+    """
+    ok = (x.ndim == 2 and t.shape == (len(x),) and len(x) >= 2
+          and np.all(np.isfinite(t)) and np.all(np.diff(t) > 0))
+    return np.gradient(x, t, axis=0) if ok else x.copy()
+
+
+def from_arrays(x, x_dot=None, t=None, *, dt=None, target=None, source: str = "<arrays>",
+                names=None, end_tolerance: float = 0.05) -> Demos:
+    """Build and validate `Demos` from arrays.
+
+    Parameters
+    ----------
+    x : array of shape (D, T, n), (T, n) (one demo) or list of arrays of shape (T_d, n)
+        Positions.
+    x_dot : same layout as x, optional
+        Velocities [unit/s]; None: estimated with np.gradient on t (noted).
+    t : array of shape (T,) (shared), (D, T) or list of (T_d,) arrays, optional
+        Time [s]; None: uniform with step `dt`.
+    dt : float, optional
+        Sampling step [s] when t is None; default 0.01 s (noted).
+    target : array of shape (n,), optional
+        Attractor; None: mean of the final samples (noted).
+    source : str
+        Where the data came from, named in every error message.
+    names : sequence of str, optional
+        Coordinate names; default ``x0 .. x{n-1}``.
+    end_tolerance : float
+        Passed to `validate`.
+
+    Raises
+    ------
+    DataError
+        If the arrays are not usable demonstrations (see `validate`).
+    """
+    xs = _per_demo(x, "x", source)
+    notes = []
+    if t is None:
+        if dt is None:
+            dt = DEFAULT_DT
+            notes.append(f"no time given: uniform dt = {DEFAULT_DT} s assumed")
+        ts = [np.arange(len(xd)) * float(dt) for xd in xs]
+    elif isinstance(t, (list, tuple)) or np.ndim(t) == 2:
+        ts = [_float(td, "t", source) for td in t]
+    else:
+        ts = [_float(t, "t", source)] * len(xs)
+    if x_dot is None:
+        xds = [_gradient(xd, td) for xd, td in zip(xs, ts)]
+        notes.append("velocities estimated by finite differences on t (np.gradient, 2nd order "
+                     "centred inside, 1st order at the ends)")
+    else:
+        xds = _per_demo(x_dot, "x_dot", source)
+    if target is None:
+        finals = [xd[-1] for xd in xs if xd.ndim == 2 and len(xd)]
+        target = np.mean(finals, axis=0) if finals else np.zeros(0)
+        notes.append(f"target not given: mean final sample of {len(finals)} demo(s)")
+    target = _float(target, "target", source)
+    n = xs[0].shape[-1] if xs and xs[0].ndim == 2 else 0
+    names = tuple(f"x{i}" for i in range(n)) if names is None else tuple(str(s) for s in names)
+    demos = Demos(x=tuple(map(_readonly, xs)), x_dot=tuple(map(_readonly, xds)),
+                  t=tuple(map(_readonly, ts)), target=_readonly(target), source=str(source),
+                  names=names, notes=tuple(notes))
+    validate(demos, end_tolerance=end_tolerance)
+    return demos
+
+
+def _nonfinite(a: np.ndarray) -> str | None:
+    """'k non-finite values (first at sample i)' or None when all finite."""
+    bad = ~np.isfinite(a)
+    if not bad.any():
+        return None
+    first = int(np.argmax(bad.reshape(len(a), -1).any(axis=1))) if a.ndim else 0
+    return f"{int(bad.sum())} non-finite values (first at sample {first})"
+
+
+def validate(demos: Demos, *, end_tolerance: float = 0.05) -> None:
+    """Check that demonstrations can be learned from.
+
+    Parameters
+    ----------
+    demos : Demos
+    end_tolerance : float
+        A demo must end within ``end_tolerance * extent`` of the target, extent being the norm of
+        the per-coordinate range (max - min) over all samples [data unit].
+
+    Raises
+    ------
+    DataError
+        Naming ``demos.source``, the demo (0-based) and the field, for: zero demos; shapes that
+        disagree between x, x_dot, t, target or across demos; fewer than two samples; non-finite
+        values; t not strictly increasing; a demo ending too far from the target; a coordinate
+        constant over all demos.
+    """
+    src = demos.source
+
+    def fail(d, field, msg):
+        where = f"demo {d}: " if d is not None else ""
+        raise DataError(f"{src}: {where}field '{field}': {msg}")
+
+    if len(demos.x) == 0:
+        fail(None, "x", "zero demos")
+    for field in ("x_dot", "t"):
+        if len(getattr(demos, field)) != len(demos.x):
+            d = min(len(getattr(demos, field)), len(demos.x))
+            fail(d, field, f"{len(getattr(demos, field))} arrays for {len(demos.x)} demos of x")
+    x0 = np.asarray(demos.x[0])
+    if x0.ndim != 2:
+        fail(0, "x", f"expected shape (T, n), got {x0.shape}")
+    n = x0.shape[1]
+    target = np.asarray(demos.target)
+    if target.shape != (n,):
+        fail(None, "target", f"shape {target.shape}, expected ({n},) like x")
+    if demos.names and len(demos.names) != n:
+        fail(None, "names", f"{len(demos.names)} names for n = {n} coordinates")
+    for d, (x, xd, t) in enumerate(zip(demos.x, demos.x_dot, demos.t)):
+        x, xd, t = np.asarray(x), np.asarray(xd), np.asarray(t)
+        if x.ndim != 2 or x.shape[1] != n:
+            fail(d, "x", f"shape {x.shape}, expected (T, {n}) like demo 0")
+        if len(x) < 2:
+            fail(d, "x", f"{len(x)} sample(s), need at least 2")
+        if xd.shape != x.shape:
+            fail(d, "x_dot", f"shape {xd.shape}, expected {x.shape} like x")
+        if t.shape != (len(x),):
+            fail(d, "t", f"shape {t.shape}, expected ({len(x)},) like x")
+        for field, a in (("t", t), ("x", x), ("x_dot", xd)):
+            if (msg := _nonfinite(a)) is not None:
+                fail(d, field, msg)
+        if (steps := np.diff(t) <= 0).any():
+            i = int(np.argmax(steps))
+            fail(d, "t", f"not strictly increasing ({int(steps.sum())} steps <= 0, first at "
+                         f"sample {i + 1}: {t[i]:.6g} -> {t[i + 1]:.6g} s)")
+    if (msg := _nonfinite(target)) is not None:
+        fail(None, "target", msg.replace("sample", "coordinate"))
+    allx = np.concatenate(demos.x)
+    extent = float(np.linalg.norm(allx.max(axis=0) - allx.min(axis=0)))
+    tol = end_tolerance * extent
+    for d, x in enumerate(demos.x):
+        dist = float(np.linalg.norm(x[-1] - target))
+        if dist > tol:
+            fail(d, "x", f"last sample is {dist:.4g} from the target, more than the tolerance "
+                         f"{tol:.4g} (= {end_tolerance} x extent {extent:.4g})")
+    mean, std = allx.mean(axis=0), allx.std(axis=0)
+    const = np.flatnonzero(std <= 1e-12 * (1 + np.abs(mean)))
+    if const.size:
+        names = demos.names or tuple(f"x{i}" for i in range(n))
+        i = int(const[0])
+        raise DataError(f"{src}: all demos: field 'x': coordinate '{names[i]}' (index {i}) is "
+                        f"constant ({mean[i]:.6g}) over all demos; scaling would divide by zero")
+
+
+# ---------------------------------------------------------------------------------------------
+# Loaders
+
+
+def _exists(path) -> Path:
+    path = Path(path)
+    if not path.exists():
+        raise DataError(f"{path}: no such file or directory")
+    return path
+
+
+def load_npz(path, *, end_tolerance: float = 0.05) -> Demos:
+    """Load demos from an .npz: keys q, dq, t, q_target (or x, x_dot, t, target).
+
+    q/x of shape (D, T, n) [rad for q]; dq/x_dot the same [unit/s], optional (estimated when
+    missing); t of shape (T,) or (D, T) [s], optional (then ``dt`` if stored); q_target/target of
+    shape (n,), optional (mean final sample). With q and n = 7, names are panda_joint1..7.
+    """
+    path = _exists(path)
+    try:
+        with open(path, "rb") as fh:  # ours to close, also when numpy fails
+            if fh.read(4) not in (b"PK\x03\x04", b"PK\x05\x06"):  # an npz is a zip archive
+                raise ValueError("no zip archive header")
+            fh.seek(0)
+            with np.load(fh, allow_pickle=False) as f:
+                arrays = {k: f[k] for k in f.files}
+    except (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile, zlib.error) as e:
+        raise DataError(f"{path}: not a readable .npz file ({e})") from None
+    key = "q" if "q" in arrays else "x" if "x" in arrays else None
+    if key is None:
+        raise DataError(f"{path}: field 'x': no 'q' or 'x' array (keys: {sorted(arrays)})")
+    x = arrays[key]
+    x_dot = arrays.get("dq" if key == "q" else "x_dot")
+    target = next((arrays[k] for k in ("q_target", "x_target", "target") if k in arrays), None)
+    dt = arrays.get("dt")
+    dt = float(dt) if dt is not None and dt.size == 1 and dt.dtype.kind in "iuf" else None
+    if "names" in arrays:
+        names = [str(s) for s in arrays["names"]]
+    elif key == "q" and np.ndim(x) >= 2 and np.shape(x)[-1] == 7:
+        names = [f"panda_joint{i + 1}" for i in range(7)]
+    else:
+        names = None
+    return from_arrays(x, x_dot, arrays.get("t"), dt=dt, target=target, source=str(path),
+                       names=names, end_tolerance=end_tolerance)
+
+
+def load_lasa_mat(path, *, end_tolerance: float = 0.05) -> Demos:
+    """Load a LASA handwriting .mat: ``demos``, a list of structs with pos (2, T), vel, t (1, T).
+
+    The format's attractor is the origin; when the final points are not there, the mean final
+    point is used instead (noted).
+    """
+    path = _exists(path)
+    try:
+        mat = scipy.io.loadmat(path, simplify_cells=True)
+        structs = mat["demos"]
+        structs = [structs] if isinstance(structs, dict) else list(structs)
+        x = [np.asarray(s["pos"], dtype=float).T for s in structs]
+        x_dot = [np.asarray(s["vel"], dtype=float).T for s in structs] \
+            if all("vel" in s for s in structs) else None
+        t = [np.asarray(s["t"], dtype=float).reshape(-1) for s in structs]
+    except (OSError, ValueError, TypeError, KeyError, IndexError, NotImplementedError,
+            scipy.io.matlab.MatReadError) as e:
+        raise DataError(f"{path}: not a LASA .mat file ({type(e).__name__}: {e})") from None
+    finals = np.array([xd[-1] for xd in x if xd.ndim == 2 and len(xd)])
+    allx = np.concatenate(x) if x else np.zeros((0, 2))
+    extent = np.linalg.norm(np.ptp(allx, axis=0)) if len(allx) else 0.0
+    origin = np.zeros(allx.shape[1] if allx.ndim == 2 else 2)
+    target, notes = origin, ()
+    if len(finals) and not np.allclose(finals, 0.0, atol=1e-6 * (1 + extent)):
+        target = finals.mean(axis=0)
+        notes = (f"final points are not at the origin (up to "
+                 f"{np.abs(finals).max():.4g} away): target = mean final point",)
+    demos = from_arrays(x, x_dot, t, target=target, source=str(path),
+                        names=["x", "y"] if len(origin) == 2 else None,
+                        end_tolerance=end_tolerance)
+    return replace(demos, notes=demos.notes + notes)
+
+
+def _read_csv(path: Path) -> tuple[list[str], np.ndarray, np.ndarray | None, list[str]]:
+    """One libfranka CSV: (q column names, q (T, k), time [s] (T,) or None, notes)."""
+    try:
+        with open(path, newline="") as f:
+            header = [h.strip() for h in next(csv.reader(f))]
+    except (OSError, UnicodeDecodeError, StopIteration, csv.Error) as e:
+        raise DataError(f"{path}: not a readable CSV file ({type(e).__name__}: {e})") from None
+    qcols = sorted(((int(m.group(1)), i) for i, h in enumerate(header)
+                    if (m := re.fullmatch(r"q_(\d+)_", h))))
+    if not qcols:
+        raise DataError(f"{path}: field 'x': no joint columns q_<i>_ (header: {header})")
+    low = [h.lower() for h in header]
+    tcol = next((low.index(c) for c in TIME_COLUMNS if c in low), None)
+    cols = [i for _, i in qcols] + ([tcol] if tcol is not None else [])
+    try:
+        a = np.loadtxt(path, delimiter=",", skiprows=1, usecols=cols, ndmin=2)
+    except ValueError as e:
+        raise DataError(f"{path}: field 'x': non-numeric values ({e})") from None
+    names = [header[i] for _, i in qcols]
+    if tcol is None:
+        return names, a, None, []
+    t, notes = a[:, -1], []
+    step = float(np.median(np.diff(t))) if len(t) > 1 else 0.0
+    for limit, scale, unit in ((1e5, 1e-9, "ns"), (0.5, 1e-3, "ms")):
+        if step > limit:
+            t = t * scale
+            notes.append(f"time column '{header[tcol]}' read as {unit} (median step "
+                         f"{step:.4g}), converted to s")
+            break
+    return names, a[:, :-1], t - t[0], notes
+
+
+def load_franka_csv(path, *, end_tolerance: float = 0.05) -> Demos:
+    """Load libfranka joint recordings: one CSV (one demo) or a directory of *.csv (sorted).
+
+    Columns ``q_0_`` ... ``q_<k>_`` [rad] and optionally a time column (time, t or timestamp;
+    s, or ms / ns detected from the median step); without one, 1 kHz is assumed. Each demo is
+    resampled onto a uniform grid (step = its median step, np.interp) and its velocities are
+    estimated with a Savitzky-Golay derivative (window about 51 ms, polyorder 3). The target is
+    the mean final configuration. All of this is recorded in the notes.
+    """
+    path = _exists(path)
+    files = sorted(path.glob("*.csv")) if path.is_dir() else [path]
+    if not files:
+        raise DataError(f"{path}: no *.csv files in this directory")
+    xs, xds, ts, notes, names = [], [], [], [], None
+    for d, file in enumerate(files):
+        cols, q, t, file_notes = _read_csv(file)
+        if names is not None and cols != names:
+            raise DataError(f"{file}: demo {d}: field 'x': columns {cols} differ from the first "
+                            f"file's {names}")
+        names = cols
+        notes += [f"{file.name}: {s}" for s in file_notes]
+        if t is None:
+            t = np.arange(len(q)) / CSV_RATE
+            notes.append(f"{file.name}: no time column: {CSV_RATE:.0f} Hz assumed")
+        if len(t) < SAVGOL_ORDER + 2:
+            raise DataError(f"{file}: demo {d}: field 'x': {len(t)} samples, too few to "
+                            f"estimate velocities")
+        if not (np.all(np.isfinite(t)) and np.all(np.diff(t) > 0)):
+            raise DataError(f"{file}: demo {d}: field 't': not finite and strictly increasing")
+        step = float(np.median(np.diff(t)))
+        grid = np.arange(int(np.floor(t[-1] / step + 1e-9)) + 1) * step
+        q = np.column_stack([np.interp(grid, t, qj) for qj in q.T])
+        window = max(int(round(SAVGOL_WINDOW_S / step)) | 1, SAVGOL_ORDER + 2)
+        window = min(window, len(grid) - (1 - len(grid) % 2))  # odd and at most T
+        if window <= SAVGOL_ORDER:
+            raise DataError(f"{file}: demo {d}: field 'x': {len(grid)} samples after "
+                            f"resampling, too few to estimate velocities")
+        xs.append(q)
+        xds.append(scipy.signal.savgol_filter(q, window, SAVGOL_ORDER, deriv=1, delta=step,
+                                              axis=0))
+        ts.append(grid)
+        notes.append(f"resampled onto a uniform {step * 1e3:.3g} ms grid (np.interp); velocities "
+                     f"by scipy.signal.savgol_filter(window={window} samples = "
+                     f"{window * step * 1e3:.3g} ms, polyorder={SAVGOL_ORDER}, deriv=1)")
+    demos = from_arrays(xs, xds, ts, source=str(path), names=names,
+                        end_tolerance=end_tolerance)
+    notes = list(dict.fromkeys(notes + list(demos.notes)))  # drop repeats, keep order
+    return replace(demos, notes=tuple(notes))
+
+
+def load_demos(path, **kw) -> Demos:
+    """Load demos by suffix: .npz, .mat (LASA), .csv or a directory of CSVs (libfranka).
+
+    Keyword arguments (``end_tolerance``) go to the loader.
+    """
+    path = _exists(path)
+    if path.is_dir():
+        return load_franka_csv(path, **kw)
+    loaders = {".npz": load_npz, ".mat": load_lasa_mat, ".csv": load_franka_csv}
+    if path.suffix.lower() not in loaders:
+        raise DataError(f"{path}: unknown data format '{path.suffix}' (expected .npz, .mat, "
+                        f".csv or a directory of .csv files)")
+    return loaders[path.suffix.lower()](path, **kw)

@@ -1,0 +1,40 @@
+"""One exception root for the product; each error subclasses the built-in it refines."""
+
+from __future__ import annotations
+
+
+class LPVDSError(Exception):
+    """Root of every error raised on purpose by lpvds."""
+
+
+class DataError(LPVDSError, ValueError):
+    """Demonstration data that cannot be learned from (names the source, demo and field)."""
+
+
+class LayoutError(LPVDSError, ValueError):
+    """A decomposition into subsystems that is malformed for the data's dimension."""
+
+
+class ModelFileError(LPVDSError, ValueError):
+    """A model file that is missing, truncated, of an unknown version, or inconsistent."""
+
+
+class WireError(LPVDSError, ValueError):
+    """A message that does not decode to the wire schema (version, shape, dtype, size)."""
+
+
+class SolverError(LPVDSError, RuntimeError):
+    """A convex solve that did not return an optimal answer.
+
+    Carries what is needed to investigate: the solver ``status`` string and the
+    ``problem`` (a cvxpy Problem, or None when the failure came over the wire).
+    """
+
+    def __init__(self, message: str, status: str = "", problem=None):
+        super().__init__(message)
+        self.status = status
+        self.problem = problem
+
+
+class NotFittedError(LPVDSError, AttributeError):
+    """A learner used before ``fit``."""

@@ -1,0 +1,148 @@
+"""Decomposition of the state into subsystems: who owns which coordinates, who reads whom.
+
+Subsystem i owns coordinates ``owns`` (its state x_i, size n_i) and reads coordinates
+``reads`` of others (its internal input w_i = x[reads], size p_i). Stacking the reads of all
+subsystems gives w = M x (the paper's eq. for M). ``T_i`` selects (w_i, x_i) from x, in that
+order, which is the order of the supply-rate matrix D_i = [[D11, D12], [D21, D22]].
+"""
+
+from __future__ import annotations
+
+import json
+import re
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from lpvds.errors import LayoutError
+
+
+@dataclass(frozen=True)
+class Subsystem:
+    owns: tuple[int, ...]
+    reads: tuple[int, ...] = ()
+
+    @property
+    def n(self) -> int:
+        return len(self.owns)
+
+    @property
+    def p(self) -> int:
+        return len(self.reads)
+
+    @property
+    def coords(self) -> tuple[int, ...]:
+        """Coordinates of (w_i, x_i), the rows of T_i."""
+        return self.reads + self.owns
+
+
+@dataclass(frozen=True)
+class Layout:
+    n: int
+    subsystems: tuple[Subsystem, ...]
+    name: str = "custom"
+
+    def __post_init__(self):
+        owners = [c for s in self.subsystems for c in s.owns]
+        if not self.subsystems:
+            raise LayoutError("a layout needs at least one subsystem")
+        for i, s in enumerate(self.subsystems):
+            if not s.owns:
+                raise LayoutError(f"subsystem {i} owns no coordinate")
+            bad = [c for c in s.coords if not 0 <= c < self.n]
+            if bad:
+                raise LayoutError(f"subsystem {i} names coordinates {bad} outside 0..{self.n - 1}")
+            if len(set(s.owns)) != len(s.owns) or len(set(s.reads)) != len(s.reads):
+                raise LayoutError(f"subsystem {i} lists a coordinate twice")
+            if set(s.owns) & set(s.reads):
+                raise LayoutError(f"subsystem {i} reads coordinates it owns: {sorted(set(s.owns) & set(s.reads))}")
+        counts = np.bincount(owners, minlength=self.n)
+        if (counts != 1).any():
+            twice = np.flatnonzero(counts > 1).tolist()
+            never = np.flatnonzero(counts == 0).tolist()
+            raise LayoutError(
+                "every coordinate must be owned by exactly one subsystem"
+                + (f"; owned twice: {twice}" if twice else "")
+                + (f"; owned by none: {never}" if never else "")
+            )
+
+    def selection(self, i: int) -> np.ndarray:
+        """T_i, shape (p_i + n_i, n): x ↦ (w_i, x_i)."""
+        return np.eye(self.n)[list(self.subsystems[i].coords)]
+
+    def interconnection(self) -> np.ndarray:
+        """M, shape (Σ p_i, n): x ↦ (w_1, ..., w_N)."""
+        rows = [c for s in self.subsystems for c in s.reads]
+        return np.eye(self.n)[rows].reshape(len(rows), self.n)
+
+    def to_dict(self) -> dict:
+        return {"name": self.name, "n": self.n,
+                "subsystems": [{"owns": list(s.owns), "reads": list(s.reads)} for s in self.subsystems]}
+
+    @classmethod
+    def from_dict(cls, d: dict, n: int | None = None) -> "Layout":
+        try:
+            subs = tuple(Subsystem(tuple(int(c) for c in s["owns"]), tuple(int(c) for c in s.get("reads", ())))
+                         for s in d["subsystems"])
+        except (KeyError, TypeError, ValueError) as e:
+            raise LayoutError(f"layout needs 'subsystems': a list of {{owns: [...], reads: [...]}} ({e})") from None
+        n_file = d.get("n")
+        if n is not None and n_file is not None and int(n_file) != n:
+            raise LayoutError(f"layout is for n = {n_file} coordinates, the data has {n}")
+        n = int(n_file) if n is None and n_file is not None else n
+        if n is None:
+            n = 1 + max(c for s in subs for c in s.coords)
+        return cls(n, subs, str(d.get("name", "custom")))
+
+
+def per_joint(n: int) -> Layout:
+    """The paper's Example 1: every coordinate a subsystem, reading all others."""
+    return Layout(n, tuple(Subsystem((j,), tuple(c for c in range(n) if c != j)) for j in range(n)), "per-joint")
+
+
+def groups(n: int, owns: list[list[int]], reads: list[list[int]] | None = None) -> Layout:
+    """Grouped subsystems (the paper's Example 2); each reads all other coordinates unless given."""
+    if reads is None:
+        reads = [[c for c in range(n) if c not in g] for g in owns]
+    if len(reads) != len(owns):
+        raise LayoutError(f"{len(owns)} groups but {len(reads)} reads lists")
+    return Layout(n, tuple(Subsystem(tuple(g), tuple(r)) for g, r in zip(owns, reads)),
+                  "groups=" + json.dumps(owns, separators=(",", ":")))
+
+
+def monolithic(n: int) -> Layout:
+    """One subsystem that owns everything and reads nothing (the classic LPV-DS)."""
+    return Layout(n, (Subsystem(tuple(range(n))),), "monolithic")
+
+
+def parse_layout(spec: str, n: int) -> Layout:
+    """Layout from the CLI's ``--layout``: 'per-joint', 'monolithic', 'groups=[[..],..][;reads=[[..],..]]',
+    or the path of a JSON/TOML file with ``subsystems = [{owns = [...], reads = [...]}, ...]``."""
+    spec = spec.strip()
+    if spec == "per-joint":
+        return per_joint(n)
+    if spec == "monolithic":
+        return monolithic(n)
+    if spec.startswith("groups="):
+        m = re.fullmatch(r"groups=(\[.*?\]\])(?:;reads=(\[.*\]))?", spec.replace(" ", ""))
+        try:
+            owns = json.loads(m.group(1))
+            reads = json.loads(m.group(2)) if m.group(2) else None
+        except (AttributeError, json.JSONDecodeError):
+            raise LayoutError(f"cannot read layout {spec!r}: expected groups=[[0,1,2],[3,4],[5,6]]") from None
+        return groups(n, owns, reads)
+    path = Path(spec)
+    if path.suffix.lower() in (".json", ".toml"):
+        if not path.is_file():
+            raise LayoutError(f"layout file {path} does not exist")
+        try:
+            if path.suffix.lower() == ".json":
+                d = json.loads(path.read_text())
+            else:
+                import tomllib
+                d = tomllib.loads(path.read_text())
+        except (ValueError, UnicodeDecodeError) as e:
+            raise LayoutError(f"layout file {path}: {e}") from None
+        return Layout.from_dict(d, n)
+    raise LayoutError(f"unknown layout {spec!r}: use per-joint, monolithic, groups=[[...],...] or a .json/.toml file")

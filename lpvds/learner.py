@@ -1,0 +1,211 @@
+"""The learner, in the scikit-learn manner: settings in the constructor, ``fit``, ``predict``.
+
+    model = LPVDS(layout="per-joint").fit_demos(load_demos("openbox.npz")).model_
+
+``fit`` runs: training set (shift, scale) → one data slice per subsystem → mixtures and Gram
+factors (in whoever solves the subsystems: this process by default, Zenoh workers through the
+coordinator) → the method's solves → μ-LMI → the independent certificate check.
+"""
+
+from __future__ import annotations
+
+import time
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, replace
+from typing import Callable, Sequence
+
+import numpy as np
+
+from lpvds.certificate import check
+from lpvds.composition import solve_mu
+from lpvds.coupled import solve_coupled
+from lpvds.data import Demos, from_arrays
+from lpvds.errors import DataError, NotFittedError
+from lpvds.layout import Layout, monolithic, parse_layout
+from lpvds.metrics import mse, relative_error
+from lpvds.model import Model, SubsystemModel
+from lpvds.negotiation import NegotiationSettings, RoundReport, SolveRequest, negotiate
+from lpvds.preprocessing import TrainingSet, training_set
+from lpvds.subsystem import SolverSettings, SubsystemData, SubsystemSolution, SubsystemSolver
+
+METHODS = ("compositional", "monolithic", "coupled", "lstsq")
+
+
+def subsystem_slices(layout: Layout, ts: TrainingSet) -> list[SubsystemData]:
+    """Each subsystem's data: its own coordinates, those it reads, its velocities, and error
+    weights scale² / mean(scale²) so that every fit is measured in data units."""
+    w = ts.scaling.scale ** 2 / np.mean(ts.scaling.scale ** 2)
+    return [SubsystemData(ts.x[:, s.owns], ts.x[:, s.reads], ts.x_dot[:, s.owns], w[list(s.owns)])
+            for s in layout.subsystems]
+
+
+class LocalSubsystems:
+    """Solves subsystems in this process, on a small thread pool (Clarabel releases the GIL)."""
+
+    def __init__(self, threads: int = 2):
+        self._pool = ThreadPoolExecutor(max(1, threads))
+        self.solvers: list[SubsystemSolver] = []
+
+    def start(self, slices: Sequence[SubsystemData], settings: SolverSettings) -> None:
+        self.solvers = list(self._pool.map(lambda d: SubsystemSolver(d, settings), slices))
+
+    def __call__(self, requests: Sequence[SolveRequest]) -> list[SubsystemSolution]:
+        def one(r: SolveRequest):
+            sv = self.solvers[r.subsystem]
+            if r.refine_p:
+                return sv.solve_refined(r.center, r.P, r.cap)
+            return sv.solve(r.center, r.P, r.cap)
+        return list(self._pool.map(one, requests))
+
+    def close(self) -> None:
+        self._pool.shutdown()
+
+
+@dataclass(frozen=True)
+class Timings:
+    data_s: float = 0.0
+    mixtures_s: float = 0.0
+    solves_s: float = 0.0
+    composition_s: float = 0.0
+    check_s: float = 0.0
+
+    @property
+    def total_s(self) -> float:
+        return self.data_s + self.mixtures_s + self.solves_s + self.composition_s + self.check_s
+
+
+class LPVDS:
+    """Certified LPV-DS learner.
+
+    layout: "per-joint", "monolithic", "groups=[[0,1,2],[3,4],[5,6]]", a layout file, or a Layout.
+    method: "compositional" (negotiated supply rates, the default), "coupled" (all subsystems in one
+    SDP, the reference), "monolithic" (one LPV-DS on the full state) or "lstsq" (unconstrained floor,
+    never certified). n_components: K per subsystem, or "auto" (BIC). xi: decay rate ξ [1/s].
+    max_points: training samples kept (every s-th). backend: who solves subsystems (default: this
+    process); it has ``start(slices, settings)`` and is called with a list of SolveRequest.
+    on_round: called with each negotiation RoundReport. check_samples: states sampled by the check.
+
+    After ``fit``: model_, certificate_, rounds_, timings_, fit_rel_error_, mse_, layout_.
+    """
+
+    def __init__(self, layout: str | Layout = "per-joint", method: str = "compositional", *,
+                 n_components: int | str = "auto", xi: float = 0.05, max_points: int = 4000,
+                 max_rounds: int = 8, seed: int = 0, backend=None,
+                 on_round: Callable[[RoundReport], None] | None = None, check_samples: int = 100_000):
+        self.layout = layout
+        self.method = method
+        self.n_components = n_components
+        self.xi = xi
+        self.max_points = max_points
+        self.max_rounds = max_rounds
+        self.seed = seed
+        self.backend = backend
+        self.on_round = on_round
+        self.check_samples = check_samples
+
+    # -- fitting -------------------------------------------------------------------------------
+    def fit(self, X: np.ndarray, X_dot: np.ndarray, target: np.ndarray | None = None) -> "LPVDS":
+        """X, X_dot: (n_samples, n_features) positions and velocities of one or more demos;
+        target (n_features,), default the origin."""
+        X = np.asarray(X, dtype=float)
+        if X.ndim != 2:
+            raise DataError(f"X must have shape (n_samples, n_features), got {X.shape}")
+        target = np.zeros(X.shape[1]) if target is None else np.asarray(target, dtype=float)
+        demos = Demos((X,), (np.asarray(X_dot, dtype=float),), (np.arange(len(X), dtype=float),), target)
+        _check_samples(demos)
+        return self._fit(demos, time.perf_counter())
+
+    def fit_demos(self, demos: Demos) -> "LPVDS":
+        """Learn from validated demonstrations (see :mod:`lpvds.data`)."""
+        return self._fit(demos, time.perf_counter())
+
+    def _fit(self, demos: Demos, t_start: float) -> "LPVDS":
+        if self.method not in METHODS:
+            raise ValueError(f"method must be one of {', '.join(METHODS)}, got {self.method!r}")
+        ts = training_set(demos, max_points=self.max_points)
+        n = ts.x.shape[1]
+        layout = self.layout if isinstance(self.layout, Layout) else parse_layout(self.layout, n)
+        if layout.n != n:
+            raise DataError(f"layout is for {layout.n} coordinates, the data has {n}")
+        if self.method in ("monolithic", "lstsq"):
+            layout = monolithic(n)
+        settings = SolverSettings(xi=self.xi, n_components=self.n_components, seed=self.seed,
+                                  rho=NegotiationSettings().rho)
+        slices = subsystem_slices(layout, ts)
+        t_data = time.perf_counter()
+
+        backend = self.backend if self.backend is not None else LocalSubsystems()
+        try:
+            backend.start(slices, settings)
+            t_mix = time.perf_counter()
+            rounds: list[RoundReport] = []
+            if self.method == "compositional":
+                rate = float(np.sqrt(np.mean(ts.x_dot ** 2)))
+                # report each round's fits as relative errors Σ‖ẋ−f‖²/Σ‖ẋ‖² (data units)
+                norm = float(sum(np.sum(d.x_dot ** 2 * d.weight) for d in slices) / len(ts.x))
+
+                def relative(r: RoundReport) -> RoundReport:
+                    r = replace(r, fit=r.fit / norm, subsystem_fit=tuple(f / norm for f in r.subsystem_fit),
+                                certified_fit=None if r.certified_fit is None else r.certified_fit / norm)
+                    rounds.append(r)
+                    if self.on_round:
+                        self.on_round(r)
+                    return r
+
+                result = negotiate(layout, backend, rate=rate,
+                                   settings=NegotiationSettings(max_rounds=self.max_rounds, rho=settings.rho),
+                                   on_round=relative)
+                sols = result.solutions
+            elif self.method == "coupled":
+                sols = solve_coupled(layout, backend.solvers)
+            elif self.method == "monolithic":
+                m = layout.n
+                cap = -NegotiationSettings().eps * np.eye(m)  # the same composition margin as the others
+                sols = list(backend([SolveRequest(0, 0, cap, cap, None, True)]))
+            else:
+                sols = [sv.least_squares() for sv in backend.solvers]
+        finally:
+            if self.backend is None:
+                backend.close()
+        t_solve = time.perf_counter()
+        Ds = [s.D for s in sols]
+        mu = solve_mu(layout, Ds)[0] if self.method != "lstsq" else np.ones(len(sols))
+        t_comp = time.perf_counter()
+
+        parts = [SubsystemModel(s.mixture, s.A, s.B, s.P, s.D) for s in sols]
+        model = Model(ts.scaling, layout, parts, mu, self.xi, tuple(demos.names),
+                      provenance={"source": demos.source, "method": self.method, "layout": layout.name,
+                                  "n_components": [p.mixture.n_components for p in parts],
+                                  "rounds": len(rounds), "samples": len(ts.x), "notes": list(demos.notes)})
+        q = ts.scaling.from_scaled(ts.x)
+        q_dot = ts.x_dot * ts.scaling.scale
+        cert = check(model, q, n_samples=self.check_samples, seed=self.seed)
+        model.certificate = cert.to_dict()
+        t_check = time.perf_counter()
+
+        f_q = model.f(q)
+        self.layout_, self.model_, self.certificate_, self.rounds_ = layout, model, cert, rounds
+        self.fit_rel_error_ = relative_error(q_dot, f_q)
+        self.mse_ = mse(q_dot, f_q)
+        self.timings_ = Timings(t_data - t_start, t_mix - t_data, t_solve - t_mix, t_comp - t_solve, t_check - t_comp)
+        self.solutions_ = sols
+        model.provenance.update(fit_rel_error=self.fit_rel_error_, mse=self.mse_)
+        return self
+
+    # -- using ------------------------------------------------------------------------------------
+    def predict(self, X: np.ndarray) -> np.ndarray:
+        """q̇ = f(q) for X of shape (n_samples, n_features) in data units."""
+        if not hasattr(self, "model_"):
+            raise NotFittedError("this LPVDS is not fitted yet: call fit or fit_demos first")
+        return self.model_.f(X)
+
+
+def _check_samples(demos: Demos) -> None:
+    x, v = demos.x[0], demos.x_dot[0]
+    if v.shape != x.shape:
+        raise DataError(f"X_dot has shape {v.shape}, X has {x.shape}")
+    for name, a in (("X", x), ("X_dot", v)):
+        if not np.isfinite(a).all():
+            raise DataError(f"{name} has {int((~np.isfinite(a)).sum())} non-finite values")
+    if len(x) < 2:
+        raise DataError("need at least two samples")

@@ -1,0 +1,145 @@
+"""Supply-rate negotiation: the coordinator's loop, the same in one process or over Zenoh.
+
+The coordinator owns the coupling Σ_i T_iᵀ D_i T_i ⪯ 0 (Theorem 1 with μ = 1); the
+subsystems own their fits. The loop is ADMM on the supply rates D_i:
+
+    propose   D_i ← argmin fit_i + ρ/2 ‖D_i − (Z_i − U_i)‖²   (each subsystem, its own data)
+    compose   Z   ← nearest budgets to D + U that compose      (coordinator, n × n LMI)
+    price     U   ← U + D − Z                                  (coordinator)
+
+and every ``certify_every`` rounds, and at the end, each subsystem fits under the cap
+D_i ⪯ Z_i: since the Z_i compose, those answers form a certifiable model whatever the round.
+The best certified round is kept. A round is a list of :class:`SolveRequest` handed to
+``solve_subsystems(requests) -> solutions``, so a coordinator can serve them from remote workers.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Callable, Sequence
+
+import numpy as np
+
+from lpvds.composition import BudgetProjection, small_gain_budgets
+from lpvds.layout import Layout
+from lpvds.subsystem import SubsystemSolution
+
+
+@dataclass(frozen=True)
+class SolveRequest:
+    """Fit subsystem ``subsystem`` for fit + ρ/2‖D − center‖², D ⪯ cap (None: free, a proposal;
+    a composing budget: a certified answer), with Lyapunov matrix P (None: its own initial P)."""
+
+    subsystem: int
+    round: int
+    center: np.ndarray
+    cap: np.ndarray | None
+    P: np.ndarray | None = None
+    refine_p: bool = False   # alternate P-steps and re-fits after the solve (for n_i > 1)
+
+    @property
+    def certify(self) -> bool:
+        return self.cap is not None
+
+
+SolveSubsystems = Callable[[Sequence[SolveRequest]], Sequence[SubsystemSolution]]
+
+
+@dataclass(frozen=True)
+class RoundReport:
+    """round: index; fit: Σ_i fit_i of the proposals [(data unit/s)²]; certified_fit: of the
+    capped answers when this round certified (else None); primal/dual: ADMM residuals ‖D − Z‖,
+    ρ‖Z − Z_prev‖; wall_s: the round's wall time; solve_s, subsystem_fit: per subsystem."""
+
+    round: int
+    fit: float
+    certified_fit: float | None
+    primal: float
+    dual: float
+    wall_s: float
+    solve_s: tuple
+    subsystem_fit: tuple
+
+
+@dataclass
+class NegotiationResult:
+    solutions: list[SubsystemSolution]      # the best certified round's capped answers
+    budgets: list[np.ndarray]               # their composing budgets Z_i
+    rounds: list[RoundReport] = field(default_factory=list)
+
+    @property
+    def fit(self) -> float:
+        return float(sum(s.fit for s in self.solutions))
+
+
+@dataclass(frozen=True)
+class NegotiationSettings:
+    """max_rounds: proposal rounds; rho: ADMM penalty (must match the subsystems' SolverSettings.rho);
+    tol: stop when a certification improves the fit by less than this (relative);
+    certify_every: rounds between certifications; budget_scale: first small-gain budgets, relative
+    to the data's rate ‖ẋ‖/‖x‖; eps: composition margin; s_min: least D11 eigenvalue handed out."""
+
+    max_rounds: int = 8
+    rho: float = 0.3
+    tol: float = 0.01
+    certify_every: int = 2
+    budget_scale: float = 0.1
+    eps: float = 1e-3
+    s_min: float = 1e-3
+
+
+def negotiate(layout: Layout, solve_subsystems: SolveSubsystems, *, rate: float = 1.0,
+              settings: NegotiationSettings = NegotiationSettings(),
+              on_round: Callable[[RoundReport], None] | None = None) -> NegotiationResult:
+    """Run the negotiation; ``rate`` is the data's typical ‖ẋ‖/‖x‖ [1/s] (scales the first budgets)."""
+    N = len(layout.subsystems)
+    project = BudgetProjection(layout, eps=settings.eps, s_min=settings.s_min)
+    Z = project(small_gain_budgets(layout, settings.budget_scale * rate))
+    U = [np.zeros_like(z) for z in Z]
+    result: NegotiationResult | None = None
+    best_fit = np.inf
+    for r in range(settings.max_rounds + 1):
+        t0 = time.perf_counter()
+        last = r == settings.max_rounds
+        certify = r % settings.certify_every == 0 or last
+        requests = [SolveRequest(i, r, Z[i], Z[i]) for i in range(N)] if certify else []
+        if not last:
+            requests += [SolveRequest(i, r, Z[i] - U[i], None) for i in range(N)]
+        sols = list(solve_subsystems(requests))
+        certified, proposals = (sols[:N], sols[N:]) if certify else (None, sols)
+        cert_fit = float(sum(s.fit for s in certified)) if certified else None
+        gain = np.inf
+        if certified is not None and np.isfinite(best_fit):
+            gain = (best_fit - cert_fit) / cert_fit
+        if certified is not None and cert_fit < best_fit:
+            result = NegotiationResult(certified, [z.copy() for z in Z], result.rounds if result else [])
+            best_fit = cert_fit
+        primal = dual = 0.0
+        if proposals:
+            Z_new = project([p.D + u for p, u in zip(proposals, U)])
+            primal = float(np.sqrt(sum(np.sum((p.D - z) ** 2) for p, z in zip(proposals, Z_new))))
+            dual = float(settings.rho * np.sqrt(sum(np.sum((a - b) ** 2) for a, b in zip(Z_new, Z))))
+            U = [u + p.D - z for u, p, z in zip(U, proposals, Z_new)]
+            Z = Z_new
+        shown = proposals or certified
+        rep = RoundReport(r, float(sum(s.fit for s in shown)), cert_fit, primal, dual, time.perf_counter() - t0,
+                          tuple(s.solve_s for s in shown), tuple(s.fit for s in shown))
+        result.rounds.append(rep)
+        if on_round:
+            on_round(rep)
+        if last or (certify and r > 0 and gain < settings.tol):
+            break
+    if any(s.n > 1 for s in layout.subsystems):  # a last certified round with P refined
+        t0 = time.perf_counter()
+        refined = list(solve_subsystems([SolveRequest(i, r + 1, result.budgets[i], result.budgets[i],
+                                                      result.solutions[i].P, True) for i in range(N)]))
+        fit = float(sum(s.fit for s in refined))
+        rep = RoundReport(r + 1, fit, fit, 0.0, 0.0, time.perf_counter() - t0,
+                          tuple(s.solve_s for s in refined), tuple(s.fit for s in refined))
+        result.rounds.append(rep)
+        if on_round:
+            on_round(rep)
+        if fit < result.fit:
+            result.solutions = refined
+    return result

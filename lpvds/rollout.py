@@ -1,0 +1,39 @@
+"""Rollouts of a learned DS from given starts (scipy's solve_ivp), all starts in one batch."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.integrate import solve_ivp
+
+
+@dataclass(frozen=True)
+class Rollout:
+    """t: (T,) s; q: (T, n) states in data units, sampled every ``dt`` until all converged or t_max."""
+
+    t: np.ndarray
+    q: np.ndarray
+
+
+def rollout(f, starts: np.ndarray, target: np.ndarray, *, t_max: float = 120.0, dt: float = 0.01,
+            tol: float = 1e-3) -> list[Rollout]:
+    """Integrate q̇ = f(q) (f vectorised over rows) from each row of ``starts`` (D, n).
+
+    Stops when every rollout is within tol/2 of ``target`` or at t_max [s]."""
+    starts = np.atleast_2d(np.asarray(starts, dtype=float))
+    D, n = starts.shape
+
+    def rhs(_, y):
+        return f(y.reshape(D, n)).ravel()
+
+    def all_in(_, y):
+        return np.linalg.norm(y.reshape(D, n) - target, axis=1).max() - tol / 2
+
+    all_in.terminal = True
+    sol = solve_ivp(rhs, (0.0, t_max), starts.ravel(), method="RK45", rtol=1e-7, atol=1e-9,
+                    dense_output=True, events=all_in)
+    t_end = float(sol.t[-1])
+    t = np.arange(0.0, t_end + dt / 2, dt)
+    y = sol.sol(t).T.reshape(len(t), D, n)
+    return [Rollout(t, y[:, d]) for d in range(D)]

@@ -1,0 +1,24 @@
+"""Every convex solve goes through here: Clarabel, named explicitly, and only "optimal" accepted."""
+
+from __future__ import annotations
+
+import warnings
+
+from lpvds.errors import SolverError
+
+#: Feasibility as tight as Clarabel's default; optimality gap 1e-7 (the default 1e-8 stalls at
+#: 2e-8 on well-posed fits). Every LMI is re-checked in numpy afterwards anyway.
+CLARABEL_OPTIONS = {"tol_gap_abs": 1e-7, "tol_gap_rel": 1e-7, "tol_feas": 1e-8, "max_iter": 300}
+
+
+def solve(problem, what: str) -> None:
+    """Solve a cvxpy problem with Clarabel; raise SolverError unless the status is "optimal"."""
+    import cvxpy as cp
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", UserWarning)  # "solution may be inaccurate": we raise below
+            problem.solve(solver=cp.CLARABEL, **CLARABEL_OPTIONS)
+    except cp.SolverError as e:
+        raise SolverError(f"{what}: Clarabel failed ({e})", "solver_error", problem) from None
+    if problem.status != cp.OPTIMAL:
+        raise SolverError(f"{what}: solver status {problem.status!r} is not a certificate", problem.status, problem)

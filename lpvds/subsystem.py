@@ -1,0 +1,247 @@
+"""One subsystem's learning problem (Theorem 2 of the paper), convex in (A, B) for fixed P.
+
+For subsystem i with state x_i (n), internal input w_i (p) and K mixture components:
+
+    f_i(x_i, w_i) = Σ_k γ_k(x_i) (A_k x_i + B_k w_i),   V_i(x_i) = x_iᵀ P x_i,
+
+    L_k = [[ -D11,  B_kᵀP - D12               ],
+           [  ⋆,    ξP + A_kᵀP + P A_k - D22   ]]  ≺ 0   for every k,
+
+with D = [[D11, D12], [D21, D22]] ordered as (w_i, x_i). L_k ≺ 0 says
+V̇_i + ξ V_i < [w; x]ᵀ D [w; x]: the subsystem is dissipative with supply rate D.
+
+The fit Σ‖ẋ_i − f_i‖² depends on the data only through a Gram factor R (d×d) and C (d×n),
+built once, so every later solve is a small SDP whatever the number of samples. Problems are
+built once with cvxpy Parameters (DPP) so that a re-solve does not recompile.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.linalg as sla
+
+from lpvds.errors import SolverError
+from lpvds.sdp import solve as solve_sdp
+from lpvds.mixture import Mixture, fit_mixture
+
+
+@dataclass(frozen=True)
+class SolverSettings:
+    """xi: decay rate ξ [1/s]; eps: strict-LMI margin (P is normalised to λ_min(P) ≥ 1);
+    kappa: largest condition number of P; ridge: Tikhonov weight on the Gram matrix;
+    n_components: K, or "auto" (BIC); seed: mixture seed."""
+
+    xi: float = 0.05
+    eps: float = 1e-3
+    kappa: float = 100.0
+    ridge: float = 1e-7
+    n_components: int | str = "auto"
+    seed: int = 0
+    d_max: float = 10.0
+    rho: float = 1.0
+
+
+@dataclass(frozen=True)
+class SubsystemData:
+    """Scaled data slice of one subsystem: x (M, n), w (M, p), x_dot (M, n); weight (n,) weighs
+    each owned coordinate's squared error (scale², so that the fit is in data units, e.g. (rad/s)²)."""
+
+    x: np.ndarray
+    w: np.ndarray
+    x_dot: np.ndarray
+    weight: np.ndarray | None = None
+
+
+@dataclass
+class SubsystemSolution:
+    """A (K, n, n), B (K, n, p), P (n, n), D (p+n, p+n) as (w, x); fit is the weighted
+    Σ‖ẋ−f‖²/M on the slice; lmi_max the largest eigenvalue of its LMIs (numpy)."""
+
+    A: np.ndarray
+    B: np.ndarray
+    P: np.ndarray
+    D: np.ndarray
+    fit: float
+    lmi_max: float
+    solve_s: float = 0.0
+    mixture: Mixture | None = None       # the subsystem's γ_k (fitted by whoever solved it)
+
+
+def features(gamma: np.ndarray, x: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """Φ of shape (M, K (n + p)): block k is γ_k · [x, w]."""
+    z = np.hstack([x, w])
+    return (gamma[:, :, None] * z[:, None, :]).reshape(len(z), -1)
+
+
+def gram_factor(phi: np.ndarray, y: np.ndarray, ridge: float) -> tuple[np.ndarray, np.ndarray, float]:
+    """(R, C, c0) with Σ‖y − Φ Θ‖²/M + ridge‖Θ‖² = ‖Rᵀ Θ − C‖² + c0 for every Θ."""
+    m = len(phi)
+    G = phi.T @ phi / m + ridge * np.eye(phi.shape[1])
+    R = np.linalg.cholesky(G)
+    C = sla.solve_triangular(R, phi.T @ y / m, lower=True)
+    return R, C, float(np.sum(y * y) / m - np.sum(C * C))
+
+
+def split_theta(theta: np.ndarray, K: int, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Θ (K (n+p), n) → A (K, n, n), B (K, n, p)."""
+    blocks = theta.reshape(K, -1, n)
+    return blocks[:, :n].transpose(0, 2, 1).copy(), blocks[:, n:].transpose(0, 2, 1).copy()
+
+
+def dissipativity_lmi(A, B, P, D, xi: float, p: int):
+    """L_k of the module docstring, for numpy arrays or cvxpy expressions (symmetrised)."""
+    PB = P @ B if p else None
+    PA = P @ A
+    L22 = xi * P + PA.T + PA - D[p:, p:]
+    if not p:
+        L = L22
+    else:
+        import cvxpy as cp
+        stack = cp.bmat if any(isinstance(v, cp.Expression) for v in (A, B, P, D)) else np.block
+        L = stack([[-D[:p, :p], PB.T - D[:p, p:]], [PB - D[p:, :p], L22]])
+    return (L + L.T) / 2
+
+
+def lmi_max_eig(A, B, P, D, xi) -> float:
+    """Largest eigenvalue over k of L_k (numpy, independent of any solver)."""
+    p = D.shape[0] - P.shape[0]
+    return max(float(np.linalg.eigvalsh(dissipativity_lmi(A[k], B[k], P, D, xi, p)).max()) for k in range(len(A)))
+
+
+def lyapunov_init(x: np.ndarray, w: np.ndarray, x_dot: np.ndarray, kappa: float) -> np.ndarray:
+    """P from AᵀP + PA = −I for the least-squares linear fit ẋ ≈ A x + B w, λ_min = 1, cond ≤ kappa.
+
+    Falls back to the identity when the fitted A is not Hurwitz."""
+    n = x.shape[1]
+    if n == 1:
+        return np.ones((1, 1))
+    z = np.hstack([x, w])
+    coef = np.linalg.lstsq(z, x_dot, rcond=None)[0]
+    A = coef[:n].T
+    if np.linalg.eigvals(A).real.max() >= 0:
+        return np.eye(n)
+    P = sla.solve_continuous_lyapunov(A.T, -np.eye(n))
+    lam, V = np.linalg.eigh((P + P.T) / 2)
+    lam = np.clip(lam / lam.min(), 1.0, kappa)
+    return (V * lam) @ V.T
+
+
+class SubsystemSolver:
+    """One subsystem's mixture, Gram factor and compiled problem, kept between rounds.
+
+    ``solve(center, P, cap)`` returns the best (A, B, D) for fit + ρ/2‖D − center‖² subject to
+    the LMIs L_k ≺ −eps I and D ⪯ cap; ``refine_p`` re-centres P for fixed (A, B, D).
+    """
+
+    def __init__(self, data: SubsystemData, settings: SolverSettings = SolverSettings(),
+                 mixture: Mixture | None = None):
+        t0 = time.perf_counter()
+        self.settings = settings
+        self.n, self.p = data.x.shape[1], data.w.shape[1]
+        self.mixture = mixture or fit_mixture(data.x, settings.n_components, seed=settings.seed)
+        t1 = time.perf_counter()
+        phi = features(self.mixture.gamma(data.x), data.x, data.w)
+        self.sqrt_w = np.sqrt(np.ones(self.n) if data.weight is None else np.asarray(data.weight, dtype=float))
+        self.R, self.C, self.c0 = gram_factor(phi, data.x_dot * self.sqrt_w, settings.ridge)
+        self.P_init = lyapunov_init(data.x, data.w, data.x_dot, settings.kappa)
+        self.timings = {"mixture_s": t1 - t0, "gram_s": time.perf_counter() - t1}
+        self._problem = self._p_problem = None
+
+    @property
+    def K(self) -> int:
+        return self.mixture.n_components
+
+    def _build_problem(self):
+        import cvxpy as cp
+        n, p, K, s = self.n, self.p, self.K, self.settings
+        m = n + p
+        theta = cp.Variable((K * m, n))
+        D = cp.Variable((m, m), symmetric=True)
+        P = cp.Parameter((n, n), symmetric=True)
+        center = cp.Parameter((m, m), symmetric=True)
+        cap = cp.Parameter((m, m), symmetric=True)
+        cons = [D << cap]
+        for k in range(K):
+            blk = theta[k * m:(k + 1) * m]
+            cons.append(dissipativity_lmi(blk[:n].T, blk[n:].T, P, D, s.xi, p) << -s.eps * np.eye(m))
+        cost = (cp.sum_squares(self.R.T @ theta @ np.diag(self.sqrt_w) - self.C)
+                + s.rho / 2 * cp.sum_squares(D - center))
+        self._problem = (cp.Problem(cp.Minimize(cost), cons), theta, D, P, center, cap)
+
+    def solve(self, center: np.ndarray, P: np.ndarray | None = None, cap: np.ndarray | None = None) -> SubsystemSolution:
+        """center, cap: (p+n, p+n) as (w, x); cap None means ‖D‖ ≤ d_max (a free proposal);
+        P: (n, n), None for the Lyapunov initialisation. With ``cap`` a budget that composes,
+        the answer composes too."""
+        t0 = time.perf_counter()
+        if self._problem is None:
+            self._build_problem()
+        prob, theta, D, P_par, center_par, cap_par = self._problem
+        m = self.n + self.p
+        P = self.P_init if P is None else np.asarray(P, dtype=float)
+        cap = self.settings.d_max * np.eye(m) if cap is None else np.asarray(cap, dtype=float)
+        center = np.asarray(center, dtype=float)
+        P_par.value, center_par.value, cap_par.value = (P + P.T) / 2, (center + center.T) / 2, (cap + cap.T) / 2
+        solve_sdp(prob, "subsystem fit")
+        A, B = split_theta(theta.value, self.K, self.n)
+        Dv = (D.value + D.value.T) / 2
+        return SubsystemSolution(A, B, P, Dv, self.fit_residual(theta.value),
+                                 lmi_max_eig(A, B, P, Dv, self.settings.xi), time.perf_counter() - t0,
+                                 mixture=self.mixture)
+
+    def solve_refined(self, center, P=None, cap=None, alternations: int = 1) -> SubsystemSolution:
+        """``solve``, then alternate P-step and re-fit, keeping the best fit (monotone)."""
+        best = self.solve(center, P, cap)
+        for _ in range(alternations if self.n > 1 else 0):
+            P2 = self.refine_p(best.A, best.B, best.D, best.P)
+            trial = self.solve(center, P2, cap)
+            trial.solve_s += best.solve_s
+            if trial.fit >= best.fit:
+                break
+            best = trial
+        return best
+
+    def _build_p_problem(self):
+        import cvxpy as cp
+        n, p, K, s = self.n, self.p, self.K, self.settings
+        P = cp.Variable((n, n), symmetric=True)
+        t = cp.Variable()
+        A = [cp.Parameter((n, n)) for _ in range(K)]
+        B = [cp.Parameter((n, p)) for _ in range(K)]
+        D = cp.Parameter((n + p, n + p), symmetric=True)
+        E = np.diag(np.r_[np.zeros(p), np.ones(n)])
+        cons = [P >> np.eye(n), P << s.kappa * np.eye(n), t <= 1e3]
+        cons += [dissipativity_lmi(A[k], B[k], P, D, s.xi, p) << -s.eps * np.eye(n + p) - t * E for k in range(K)]
+        self._p_problem = (cp.Problem(cp.Maximize(t), cons), P, A, B, D)
+
+    def refine_p(self, A: np.ndarray, B: np.ndarray, D: np.ndarray, P_fallback: np.ndarray) -> np.ndarray:
+        """P (n, n) with 1 ⪯ P ⪯ kappa that maximises the slack of the x-block of every L_k for
+        fixed (A, B, D): the room the next fit has to move A. Falls back to ``P_fallback``."""
+        if self._p_problem is None:
+            self._build_p_problem()
+        prob, P, A_par, B_par, D_par = self._p_problem
+        for k in range(self.K):
+            A_par[k].value, B_par[k].value = A[k], B[k]
+        D_par.value = (D + D.T) / 2
+        try:
+            solve_sdp(prob, "P refinement")
+        except SolverError:
+            return P_fallback
+        return (P.value + P.value.T) / 2
+
+    def _residual(self, theta: np.ndarray) -> np.ndarray:
+        return self.R.T @ theta * self.sqrt_w - self.C
+
+    def fit_residual(self, theta: np.ndarray) -> float:
+        """Weighted Σ‖ẋ−f‖²/M (+ ridge term) for stacked parameters Θ (K (n+p), n)."""
+        return float(np.sum(self._residual(theta) ** 2) + self.c0)
+
+    def least_squares(self) -> SubsystemSolution:
+        """The unconstrained fit (the floor no certificate can beat); D is zero, nothing certified."""
+        theta = sla.solve_triangular(self.R.T, self.C, lower=False) / self.sqrt_w
+        A, B = split_theta(theta, self.K, self.n)
+        m = self.n + self.p
+        return SubsystemSolution(A, B, self.P_init, np.zeros((m, m)), self.fit_residual(theta),
+                                 lmi_max_eig(A, B, self.P_init, np.zeros((m, m)), self.settings.xi), mixture=self.mixture)
