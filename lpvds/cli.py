@@ -1,4 +1,4 @@
-"""The ``lpvds`` command: learn, check, plot. Argument parsing and printing only."""
+"""The ``lpvds`` command: learn, check, plot, demo. Argument parsing and printing only."""
 
 from __future__ import annotations
 
@@ -141,6 +141,24 @@ def cmd_plot(args) -> int:
     return EXIT_OK
 
 
+# -- demo -----------------------------------------------------------------------------------------
+def cmd_demo(args) -> int:
+    """Learn on the built-in example, check the certificate, roll out and plot."""
+    from lpvds.examples import OPENBOX
+
+    out = Path(args.out)
+    model_path, png = out / "openbox-model.npz", out / "openbox-rollouts.png"
+    base = argparse.Namespace(json=False, quiet=False)
+    learn = argparse.Namespace(**vars(base), data=OPENBOX, layout=args.layout, method="compositional",
+                               out=model_path, components="auto", xi=0.05, rounds=8, max_points=4000, seed=0)
+    rc = cmd_learn(learn)
+    print()
+    rc = max(rc, cmd_check(argparse.Namespace(**vars(base), model=model_path, data=OPENBOX, samples=100_000)))
+    cmd_plot(argparse.Namespace(model=model_path, data=OPENBOX, png=png))
+    print(f"\ndemo outputs in {out}/: {model_path.name} (model), {png.name} (demos in red, DS rollouts in blue)")
+    return rc
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="lpvds", description="Certified compositional LPV-DS learning.")
     sub = p.add_subparsers(dest="command", required=True)
@@ -173,6 +191,11 @@ def build_parser() -> argparse.ArgumentParser:
     pp.add_argument("data", type=Path)
     pp.add_argument("--png", type=Path, required=True)
     pp.set_defaults(run=cmd_plot, json=False)
+
+    dp = sub.add_parser("demo", help="learn, check and plot the built-in openbox example")
+    dp.add_argument("--out", type=Path, default=Path("lpvds-demo"), help="folder for the outputs")
+    dp.add_argument("--layout", default="per-joint")
+    dp.set_defaults(run=cmd_demo, json=False)
     return p
 
 
