@@ -71,13 +71,14 @@ def cmd_learn(args) -> int:
          f"fit relative error {learner.fit_rel_error_:.4f}  MSE {learner.mse_:.4g}  ({args.method}, {learner.layout_.name}, "
          f"{len(learner.rounds_)} rounds)",
          f"time: data {tm.data_s:.3f} s, mixtures {tm.mixtures_s:.3f} s, subsystem solves {tm.solves_s:.3f} s, "
-         f"composition {tm.composition_s:.3f} s, check {tm.check_s:.3f} s  (learn {tm.total_s:.3f} s)",
+         f"composition {tm.composition_s:.3f} s, check {tm.check_s:.3f} s  (learn {tm.total_s:.3f} s; "
+         f"+ {tm.imports_s:.2f} s importing cvxpy and scikit-learn)",
          f"model written to {args.out}")
     if args.json:
         print(_json({"certified": cert.certified, "fit_rel_error": learner.fit_rel_error_, "mse": learner.mse_,
                      "margin": cert.margin, "wall_s": wall, "learn_s": tm.total_s, "rounds": len(learner.rounds_),
                      "n": model.n, "method": args.method, "layout": learner.layout_.name, "subsystems": rows,
-                     "timings": {"data_s": tm.data_s, "mixtures_s": tm.mixtures_s, "solves_s": tm.solves_s,
+                     "timings": {"imports_s": tm.imports_s, "data_s": tm.data_s, "mixtures_s": tm.mixtures_s, "solves_s": tm.solves_s,
                                  "composition_s": tm.composition_s, "check_s": tm.check_s},
                      "round_history": [{"round": r.round, "fit": r.fit, "certified_fit": r.certified_fit,
                                         "primal": r.primal, "dual": r.dual, "wall_s": r.wall_s} for r in learner.rounds_],

@@ -40,14 +40,15 @@ def subsystem_slices(layout: Layout, ts: TrainingSet) -> list[SubsystemData]:
 
 
 class LocalSubsystems:
-    """Solves subsystems in this process, on a small thread pool (Clarabel releases the GIL)."""
+    """Solves subsystems in this process; solves run on a small thread pool (Clarabel releases the GIL)."""
 
     def __init__(self, threads: int = 2):
         self._pool = ThreadPoolExecutor(max(1, threads))
         self.solvers: list[SubsystemSolver] = []
 
     def start(self, slices: Sequence[SubsystemData], settings: SolverSettings) -> None:
-        self.solvers = list(self._pool.map(lambda d: SubsystemSolver(d, settings), slices))
+        # serially: the mixture fits hold the GIL, threads would only add contention
+        self.solvers = [SubsystemSolver(d, settings) for d in slices]
 
     def __call__(self, requests: Sequence[SolveRequest]) -> list[SubsystemSolution]:
         def one(r: SolveRequest):
@@ -61,8 +62,19 @@ class LocalSubsystems:
         self._pool.shutdown()
 
 
+def import_solvers() -> float:
+    """Import cvxpy and scikit-learn's mixtures (a fixed start-up cost); returns the seconds spent."""
+    t0 = time.perf_counter()
+    import cvxpy  # noqa: F401
+    import sklearn.mixture  # noqa: F401
+    return time.perf_counter() - t0
+
+
 @dataclass(frozen=True)
 class Timings:
+    """Seconds per stage of one fit; ``total_s`` excludes ``imports_s`` (start-up, once per process)."""
+
+    imports_s: float = 0.0
     data_s: float = 0.0
     mixtures_s: float = 0.0
     solves_s: float = 0.0
@@ -122,6 +134,8 @@ class LPVDS:
     def _fit(self, demos: Demos, t_start: float) -> "LPVDS":
         if self.method not in METHODS:
             raise ValueError(f"method must be one of {', '.join(METHODS)}, got {self.method!r}")
+        t_imports = import_solvers()
+        t_start += t_imports
         ts = training_set(demos, max_points=self.max_points)
         n = ts.x.shape[1]
         layout = self.layout if isinstance(self.layout, Layout) else parse_layout(self.layout, n)
@@ -187,7 +201,7 @@ class LPVDS:
         self.layout_, self.model_, self.certificate_, self.rounds_ = layout, model, cert, rounds
         self.fit_rel_error_ = relative_error(q_dot, f_q)
         self.mse_ = mse(q_dot, f_q)
-        self.timings_ = Timings(t_data - t_start, t_mix - t_data, t_solve - t_mix, t_comp - t_solve, t_check - t_comp)
+        self.timings_ = Timings(t_imports, t_data - t_start, t_mix - t_data, t_solve - t_mix, t_comp - t_solve, t_check - t_comp)
         self.solutions_ = sols
         model.provenance.update(fit_rel_error=self.fit_rel_error_, mse=self.mse_)
         return self

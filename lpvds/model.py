@@ -41,6 +41,18 @@ class SubsystemModel:
     P: np.ndarray
     D: np.ndarray
 
+    def __post_init__(self):
+        # W (n + p, K n): [x, w] @ W gives every component's A_k x + B_k w at once
+        K, n = self.A.shape[:2]
+        W = np.concatenate([self.A, self.B], axis=2).transpose(2, 0, 1).reshape(-1, K * n)
+        object.__setattr__(self, "_W", W)
+
+    def f_scaled(self, x_own: np.ndarray, w: np.ndarray) -> np.ndarray:
+        """ẋ_i (M, n) for scaled x_i (M, n) and w_i (M, p)."""
+        K, n = self.A.shape[:2]
+        z = (np.hstack([x_own, w]) @ self._W).reshape(-1, K, n)
+        return np.einsum("mk,mki->mi", self.mixture.gamma(x_own), z)
+
 
 @dataclass
 class Model:
@@ -72,12 +84,7 @@ class Model:
         """ẋ for scaled states x (M, n), shape (M, n)."""
         out = np.empty_like(x)
         for sub, part in zip(self.layout.subsystems, self.parts):
-            xi, wi = x[:, sub.owns], x[:, sub.reads]
-            g = part.mixture.gamma(xi)                                       # (M, K)
-            z = np.einsum("kij,mj->mki", part.A, xi)
-            if sub.p:
-                z += np.einsum("kij,mj->mki", part.B, wi)
-            out[:, sub.owns] = np.einsum("mk,mki->mi", g, z)
+            out[:, sub.owns] = part.f_scaled(x[:, sub.owns], x[:, sub.reads])
         return out
 
     def f(self, q: np.ndarray) -> np.ndarray:

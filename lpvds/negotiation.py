@@ -83,7 +83,7 @@ class NegotiationSettings:
     max_rounds: int = 8
     rho: float = 0.3
     tol: float = 0.01
-    certify_every: int = 2
+    certify_every: int = 4
     budget_scale: float = 0.1
     eps: float = 1e-3
     s_min: float = 1e-3
