@@ -91,8 +91,8 @@ class LPVDS:
 
     layout: "per-joint", "monolithic", "groups=[[0,1,2],[3,4],[5,6]]", a layout file, or a Layout.
     method: "compositional" (negotiated supply rates, the default), "coupled" (all subsystems in one
-    SDP, the reference), "monolithic" (one LPV-DS on the full state) or "lstsq" (unconstrained floor,
-    never certified). n_components: K per subsystem, or "auto" (BIC). xi: decay rate ξ [1/s].
+    SDP, the reference), "monolithic" (one LPV-DS on the full state) or "lstsq" (unconstrained floor:
+    no stability constraint; the check decides, and it usually fails). n_components: K per subsystem, or "auto" (BIC). xi: decay rate ξ [1/s].
     max_points: training samples kept (every s-th). backend: who solves subsystems (default: this
     process); it has ``start(slices, settings)`` and is called with a list of SolveRequest.
     on_round: called with each negotiation RoundReport. check_samples: states sampled by the check.

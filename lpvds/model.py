@@ -151,19 +151,28 @@ class Model:
         if not path.is_file():
             raise ModelFileError(f"{path}: no such model file")
         try:
-            with np.load(path, allow_pickle=False) as z:
+            z = np.load(path, allow_pickle=False)
+            if not isinstance(z, np.lib.npyio.NpzFile):
+                raise ValueError("a plain .npy array, not an .npz archive")
+            with z:
                 a = {k: z[k] for k in z.files}
         except (OSError, ValueError, zipfile.BadZipFile, EOFError) as e:
             raise ModelFileError(f"{path}: not an lpvds model file ({e})") from None
         try:
             meta = json.loads(str(a["meta"]))
+            if not isinstance(meta, dict):
+                raise ModelFileError(f"{path}: metadata is not a JSON object")
             if meta.get("format") != FORMAT:
                 raise ModelFileError(f"{path}: not an lpvds model file (format {meta.get('format')!r})")
             if meta.get("version") != VERSION:
                 raise ModelFileError(f"{path}: model file version {meta.get('version')} (this lpvds reads {VERSION})")
             n = len(a["target"])
+            N = int(meta["n_subsystems"])
+            for k, size in (("scale", n), ("mu", N)):
+                if a[k].shape != (size,):
+                    raise ModelFileError(f"{path}: field {k} has shape {a[k].shape}, expected ({size},)")
             subs, parts = [], []
-            for i in range(int(meta["n_subsystems"])):
+            for i in range(N):
                 g = lambda k: a[f"s{i}.{k}"]
                 subs.append(Subsystem(tuple(int(c) for c in g("owns")), tuple(int(c) for c in g("reads"))))
                 parts.append(SubsystemModel(Mixture(g("weights"), g("means"), g("precisions_cholesky")),
@@ -174,6 +183,8 @@ class Model:
                     if g(k).shape != shape:
                         raise ModelFileError(f"{path}: subsystem {i} field {k} has shape {g(k).shape}, expected {shape}")
             layout = Layout(n, tuple(subs), meta.get("layout", "custom"))
+        except ModelFileError:
+            raise
         except KeyError as e:
             raise ModelFileError(f"{path}: model file lacks {e}") from None
         except (ValueError, TypeError) as e:

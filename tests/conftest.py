@@ -10,7 +10,11 @@ from scipy.integrate import solve_ivp
 
 from lpvds.data import from_arrays
 
-PANDA_OPENBOX = Path("/work/shared/data/panda_joint/openbox.npz")
+from lpvds.examples import OPENBOX
+
+# the shared data set when this checkout sits beside it, else the copy shipped as package data
+_SHARED = Path(__file__).resolve().parents[2] / "shared" / "data" / "panda_joint" / "openbox.npz"
+PANDA_OPENBOX = _SHARED if _SHARED.exists() else OPENBOX
 
 
 def pytest_configure(config):
@@ -63,3 +67,11 @@ def panda_path() -> Path:
     if not PANDA_OPENBOX.is_file():
         pytest.skip(f"{PANDA_OPENBOX} not present")
     return PANDA_OPENBOX
+
+
+@pytest.fixture(scope="session")
+def learned(small_demos):
+    """A per-joint compositional LPVDS fitted on `small_demos` (K = 2), shared by the tests that
+    only read it (copy the model before changing it)."""
+    from lpvds.learner import LPVDS
+    return LPVDS(layout="per-joint", n_components=2, check_samples=2000).fit_demos(small_demos)

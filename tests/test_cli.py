@@ -1,0 +1,83 @@
+"""The `lpvds` command as a user runs it: real processes, real files, the issue's JSON keys."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from lpvds.examples import OPENBOX
+
+
+def lpvds(*args, cwd=None):
+    return subprocess.run([sys.executable, "-m", "lpvds.cli", *map(str, args)], capture_output=True, text=True, cwd=cwd)
+
+
+@pytest.fixture(scope="module")
+def small_file(tmp_path_factory, small_demos):
+    path = tmp_path_factory.mktemp("data") / "small.npz"
+    np.savez(path, x=np.array(small_demos.x), x_dot=np.array(small_demos.x_dot), t=small_demos.t[0],
+             q_target=small_demos.target)
+    return path
+
+
+def test_learn_json_then_check(tmp_path, small_file):
+    model = tmp_path / "m.npz"
+    r = lpvds("learn", small_file, "--out", model, "--json", "--components", "2")
+    assert r.returncode == 0, r.stderr
+    out = json.loads(r.stdout)
+    for key in ("certified", "fit_rel_error", "mse", "margin", "wall_s", "rounds", "n", "subsystems"):
+        assert key in out
+    assert out["certified"] is True and out["n"] == 3 and len(out["subsystems"]) == 3
+    assert "round" in r.stderr  # progress and the table go to stderr with --json
+    c = lpvds("check", model, small_file, "--json", "--samples", "5000")
+    assert c.returncode == 0, c.stderr
+    res = json.loads(c.stdout)
+    assert res["certified"] is True and res["converged"] == 1.0
+    assert res["dtw"] >= 0 and res["rmse"] >= 0
+    png = tmp_path / "p.png"
+    p = lpvds("plot", model, small_file, "--png", png)
+    assert p.returncode == 0 and png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+@pytest.mark.parametrize("content", [b"not data", b""])
+def test_learn_on_junk_fails_cleanly(tmp_path, content):
+    junk = tmp_path / "junk.npz"
+    junk.write_bytes(content)
+    r = lpvds("learn", junk, "--out", tmp_path / "m.npz")
+    assert r.returncode == 2
+    assert "Traceback" not in r.stderr + r.stdout and "junk.npz" in r.stderr
+    assert not (tmp_path / "m.npz").exists()
+
+
+def test_bad_layout_and_missing_model(tmp_path, small_file):
+    r = lpvds("learn", small_file, "--out", tmp_path / "m.npz", "--layout", "groups=[[0,1],[1,2]]")
+    assert r.returncode == 2 and "owned" in r.stderr and not (tmp_path / "m.npz").exists()
+    r = lpvds("check", tmp_path / "nothing.npz")
+    assert r.returncode == 2 and "Traceback" not in r.stderr
+
+
+def test_check_fails_on_a_planted_unstable_model(tmp_path, small_file):
+    model = tmp_path / "m.npz"
+    assert lpvds("learn", small_file, "--out", model, "--components", "2", "--quiet").returncode == 0
+    arrays = dict(np.load(model))
+    arrays["s0.A"] = np.abs(arrays["s0.A"]) + 1.0        # subsystem 0 now pushes away from the target
+    np.savez(model, **arrays)
+    r = lpvds("check", model, "--json", "--samples", "2000")
+    assert r.returncode == 3
+    out = json.loads(r.stdout)
+    assert out["certified"] is False and any("subsystem 0" in f for f in out["failures"])
+
+
+def test_panda_example_per_joint(tmp_path):
+    """The built-in Panda example: certified, every rollout reaches the target (≤ 1e-3 rad)."""
+    model = tmp_path / "m.npz"
+    r = lpvds("learn", OPENBOX, "--out", model, "--json")
+    assert r.returncode == 0, r.stderr
+    assert json.loads(r.stdout)["certified"] is True
+    c = lpvds("check", model, OPENBOX, "--json")
+    assert c.returncode == 0, c.stderr
+    assert json.loads(c.stdout)["converged"] == 1.0

@@ -1,0 +1,40 @@
+"""The core package loads none of the process-level stacks (zenoh, rerun, pinocchio)."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+FORBIDDEN = ("zenoh", "rerun", "rerun_bindings", "pinocchio", "pin")
+
+SCRIPT = r"""
+import importlib, json, pkgutil, sys
+import lpvds, lpvds.learner, lpvds.model, lpvds.certificate
+names = sorted(m.name for m in pkgutil.walk_packages(lpvds.__path__, "lpvds."))
+for name in names:
+    importlib.import_module(name)
+loaded = sorted({m.split(".")[0] for m in sys.modules})
+print(json.dumps({"modules": names, "loaded": loaded}))
+"""
+
+
+def _run() -> dict:
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    out = subprocess.run([sys.executable, "-c", SCRIPT], capture_output=True, text=True, env=env,
+                         cwd=ROOT, timeout=120)
+    assert out.returncode == 0, out.stderr
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def test_core_imports_no_process_stacks():
+    res = _run()
+    # every module of the package was imported (the walk found them all)
+    on_disk = {f"lpvds.{p.stem}" for p in (ROOT / "lpvds").glob("*.py") if p.stem != "__init__"}
+    assert on_disk <= set(res["modules"])
+    assert {"lpvds.learner", "lpvds.model", "lpvds.certificate"} <= set(res["modules"])
+    leaked = sorted(set(FORBIDDEN) & set(res["loaded"]))
+    assert not leaked, f"importing lpvds loaded {leaked}"
