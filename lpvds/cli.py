@@ -46,7 +46,8 @@ def cmd_learn(args) -> int:
 
     def on_round(r):
         cert = f"  certified {r.certified_fit:.4f}" if r.certified_fit is not None else ""
-        _say(args, f"round {r.round:2d}  rel. error {r.fit:.4f}{cert}  primal {r.primal:.2g}  dual {r.dual:.2g}  {r.wall_s * 1e3:.0f} ms")
+        _say(args, f"round {r.round:2d}  rel. error {r.fit:.4f}{cert}  primal {r.primal:.2g}  dual {r.dual:.2g}  "
+             f"margin {r.margin:.2g}  {r.wall_s * 1e3:.0f} ms")
 
     n_comp = args.components if args.components == "auto" else int(args.components)
     learner = LPVDS(args.layout, args.method, n_components=n_comp, xi=args.xi, max_points=args.max_points,
@@ -81,7 +82,7 @@ def cmd_learn(args) -> int:
                      "timings": {"imports_s": tm.imports_s, "data_s": tm.data_s, "mixtures_s": tm.mixtures_s, "solves_s": tm.solves_s,
                                  "composition_s": tm.composition_s, "check_s": tm.check_s},
                      "round_history": [{"round": r.round, "fit": r.fit, "certified_fit": r.certified_fit,
-                                        "primal": r.primal, "dual": r.dual, "wall_s": r.wall_s} for r in learner.rounds_],
+                                        "primal": r.primal, "dual": r.dual, "margin": r.margin, "wall_s": r.wall_s} for r in learner.rounds_],
                      "certificate": {k: v for k, v in cert.to_dict().items() if k != "failures"},
                      "failures": list(cert.failures), "out": str(args.out)}))
     return EXIT_OK if cert.certified else EXIT_NOT_CERTIFIED

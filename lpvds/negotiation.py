@@ -7,7 +7,7 @@ subsystems own their fits. The loop is ADMM on the supply rates D_i:
     compose   Z   ← nearest budgets to D + U that compose      (coordinator, n × n LMI)
     price     U   ← U + D − Z                                  (coordinator)
 
-and every ``certify_every`` rounds, and at the end, each subsystem fits under the cap
+and every ``certify_every`` rounds (not the first), and at the end, each subsystem fits under the cap
 D_i ⪯ Z_i: since the Z_i compose, those answers form a certifiable model whatever the round.
 The best certified round is kept. A round is a list of :class:`SolveRequest` handed to
 ``solve_subsystems(requests) -> solutions``, so a coordinator can serve them from remote workers.
@@ -21,7 +21,7 @@ from typing import Callable, Sequence
 
 import numpy as np
 
-from lpvds.composition import BudgetProjection, small_gain_budgets
+from lpvds.composition import BudgetProjection, composition_matrix, small_gain_budgets
 from lpvds.layout import Layout
 from lpvds.subsystem import SubsystemSolution
 
@@ -50,13 +50,15 @@ SolveSubsystems = Callable[[Sequence[SolveRequest]], Sequence[SubsystemSolution]
 class RoundReport:
     """round: index; fit: Σ_i fit_i of the proposals [(data unit/s)²]; certified_fit: of the
     capped answers when this round certified (else None); primal/dual: ADMM residuals ‖D − Z‖,
-    ρ‖Z − Z_prev‖; wall_s: the round's wall time; solve_s, subsystem_fit: per subsystem."""
+    ρ‖Z − Z_prev‖; margin: −λ_max(Σ T_iᵀ Z_i T_i) of the budgets handed out (> 0 composes);
+    wall_s: the round's wall time; solve_s, subsystem_fit: per subsystem."""
 
     round: int
     fit: float
     certified_fit: float | None
     primal: float
     dual: float
+    margin: float
     wall_s: float
     solve_s: tuple
     subsystem_fit: tuple
@@ -101,8 +103,9 @@ def negotiate(layout: Layout, solve_subsystems: SolveSubsystems, *, rate: float 
     best_fit = np.inf
     for r in range(settings.max_rounds + 1):
         t0 = time.perf_counter()
+        budgets_used = Z
         last = r == settings.max_rounds
-        certify = r % settings.certify_every == 0 or last
+        certify = (r > 0 and r % settings.certify_every == 0) or last
         requests = [SolveRequest(i, r, Z[i], Z[i]) for i in range(N)] if certify else []
         if not last:
             requests += [SolveRequest(i, r, Z[i] - U[i], None) for i in range(N)]
@@ -123,7 +126,8 @@ def negotiate(layout: Layout, solve_subsystems: SolveSubsystems, *, rate: float 
             U = [u + p.D - z for u, p, z in zip(U, proposals, Z_new)]
             Z = Z_new
         shown = proposals or certified
-        rep = RoundReport(r, float(sum(s.fit for s in shown)), cert_fit, primal, dual, time.perf_counter() - t0,
+        margin = -float(np.linalg.eigvalsh(composition_matrix(layout, budgets_used, np.ones(N))).max())
+        rep = RoundReport(r, float(sum(s.fit for s in shown)), cert_fit, primal, dual, margin, time.perf_counter() - t0,
                           tuple(s.solve_s for s in shown), tuple(s.fit for s in shown))
         result.rounds.append(rep)
         if on_round:
@@ -135,7 +139,7 @@ def negotiate(layout: Layout, solve_subsystems: SolveSubsystems, *, rate: float 
         refined = list(solve_subsystems([SolveRequest(i, r + 1, result.budgets[i], result.budgets[i],
                                                       result.solutions[i].P, True) for i in range(N)]))
         fit = float(sum(s.fit for s in refined))
-        rep = RoundReport(r + 1, fit, fit, 0.0, 0.0, time.perf_counter() - t0,
+        rep = RoundReport(r + 1, fit, fit, 0.0, 0.0, result.rounds[-1].margin, time.perf_counter() - t0,
                           tuple(s.solve_s for s in refined), tuple(s.fit for s in refined))
         result.rounds.append(rep)
         if on_round:
