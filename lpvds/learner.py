@@ -51,12 +51,25 @@ class LocalSubsystems:
         self.solvers = [SubsystemSolver(d, settings) for d in slices]
 
     def __call__(self, requests: Sequence[SolveRequest]) -> list[SubsystemSolution]:
-        def one(r: SolveRequest):
-            sv = self.solvers[r.subsystem]
-            if r.refine_p:
-                return sv.solve_refined(r.center, r.P, r.cap)
-            return sv.solve(r.center, r.P, r.cap)
-        return list(self._pool.map(one, requests))
+        # one task per subsystem: its compiled problem holds parameter values, so two requests
+        # for the same subsystem must never run at once
+        by_subsystem: dict[int, list[int]] = {}
+        for k, r in enumerate(requests):
+            by_subsystem.setdefault(r.subsystem, []).append(k)
+
+        def run(indices):
+            out = []
+            for k in indices:
+                r = requests[k]
+                sv = self.solvers[r.subsystem]
+                out.append(sv.solve_refined(r.center, r.P, r.cap) if r.refine_p else sv.solve(r.center, r.P, r.cap))
+            return out
+
+        answers: list = [None] * len(requests)
+        for indices, sols in zip(by_subsystem.values(), self._pool.map(run, by_subsystem.values())):
+            for k, sol in zip(indices, sols):
+                answers[k] = sol
+        return answers
 
     def close(self) -> None:
         self._pool.shutdown()

@@ -99,6 +99,7 @@ def negotiate(layout: Layout, solve_subsystems: SolveSubsystems, *, rate: float 
     project = BudgetProjection(layout, eps=settings.eps, s_min=settings.s_min)
     Z = project(small_gain_budgets(layout, settings.budget_scale * rate))
     U = [np.zeros_like(z) for z in Z]
+    rounds: list[RoundReport] = []
     result: NegotiationResult | None = None
     best_fit = np.inf
     for r in range(settings.max_rounds + 1):
@@ -116,7 +117,7 @@ def negotiate(layout: Layout, solve_subsystems: SolveSubsystems, *, rate: float 
         if certified is not None and np.isfinite(best_fit):
             gain = (best_fit - cert_fit) / cert_fit
         if certified is not None and cert_fit < best_fit:
-            result = NegotiationResult(certified, [z.copy() for z in Z], result.rounds if result else [])
+            result = NegotiationResult(certified, [z.copy() for z in Z], rounds)
             best_fit = cert_fit
         primal = dual = 0.0
         if proposals:
@@ -129,7 +130,7 @@ def negotiate(layout: Layout, solve_subsystems: SolveSubsystems, *, rate: float 
         margin = -float(np.linalg.eigvalsh(composition_matrix(layout, budgets_used, np.ones(N))).max())
         rep = RoundReport(r, float(sum(s.fit for s in shown)), cert_fit, primal, dual, margin, time.perf_counter() - t0,
                           tuple(s.solve_s for s in shown), tuple(s.fit for s in shown))
-        result.rounds.append(rep)
+        rounds.append(rep)
         if on_round:
             on_round(rep)
         if last or (certify and r > 0 and gain < settings.tol):

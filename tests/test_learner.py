@@ -149,3 +149,29 @@ def test_panda_per_joint_against_monolithic(panda_path):
     assert comp.certificate_.certified, comp.certificate_.failures
     assert mono.certificate_.certified, mono.certificate_.failures
     assert comp.fit_rel_error_ <= 1.5 * mono.fit_rel_error_
+
+
+def test_local_backend_serialises_requests_of_one_subsystem(small_demos):
+    """A round asks the same subsystem twice (certify + propose): answers match solving one by one."""
+    from lpvds.composition import BudgetProjection, small_gain_budgets
+    from lpvds.layout import per_joint
+    from lpvds.learner import LocalSubsystems, subsystem_slices
+    from lpvds.negotiation import SolveRequest
+    from lpvds.preprocessing import training_set
+    from lpvds.subsystem import SolverSettings
+
+    layout = per_joint(3)
+    slices = subsystem_slices(layout, training_set(small_demos))
+    budgets = BudgetProjection(layout)(small_gain_budgets(layout, 0.1))
+    backend = LocalSubsystems(threads=2)
+    backend.start(slices, SolverSettings(n_components=2))
+    try:
+        requests = [SolveRequest(i, 0, b, b) for i, b in enumerate(budgets)]
+        requests += [SolveRequest(i, 0, b, None) for i, b in enumerate(budgets)]
+        answers = backend(requests * 3)
+        for r, a in zip(requests * 3, answers):
+            alone = backend.solvers[r.subsystem].solve(r.center, r.P, r.cap)
+            assert abs(a.fit - alone.fit) <= 1e-7 * max(1.0, alone.fit)
+            np.testing.assert_allclose(a.D, alone.D, atol=1e-6)
+    finally:
+        backend.close()
