@@ -42,7 +42,7 @@ def main() -> int:
     hdr = (f"{'task':<9} {'method':<13} {'layout':<17} {'fit':>6} {'× mono':>6} {'cert':>4} {'margin':>7} "
            f"{'conv':>5} {'DTW':>6} {'RMSE':>6} {'rounds':>6} {'learn s':>7} {'data':>5} {'mix':>5} {'solve':>5} "
            f"{'comp':>5} {'check':>5}")
-    print(hdr)
+    print(hdr, flush=True)
     print("-" * len(hdr))
     for path in files:
         demos = load_demos(path)

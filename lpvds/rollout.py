@@ -17,10 +17,11 @@ class Rollout:
 
 
 def rollout(f, starts: np.ndarray, target: np.ndarray, *, t_max: float = 120.0, dt: float = 0.01,
-            tol: float = 1e-3) -> list[Rollout]:
+            tol: float = 1e-3, escape: float | None = None) -> list[Rollout]:
     """Integrate q̇ = f(q) (f vectorised over rows) from each row of ``starts`` (D, n).
 
-    Stops when every rollout is within tol/2 of ``target`` or at t_max [s]."""
+    Stops when every rollout is within tol/2 of ``target``, when one is farther than ``escape``
+    from it (default 10× the farthest start: an unstable model), or at t_max [s]."""
     starts = np.atleast_2d(np.asarray(starts, dtype=float))
     D, n = starts.shape
 
@@ -30,9 +31,15 @@ def rollout(f, starts: np.ndarray, target: np.ndarray, *, t_max: float = 120.0, 
     def all_in(_, y):
         return np.linalg.norm(y.reshape(D, n) - target, axis=1).max() - tol / 2
 
-    all_in.terminal = True
+    if escape is None:
+        escape = 10 * max(1e-3, float(np.linalg.norm(starts - target, axis=1).max()))
+
+    def one_out(_, y):
+        return escape - np.linalg.norm(y.reshape(D, n) - target, axis=1).max()
+
+    all_in.terminal = one_out.terminal = True
     sol = solve_ivp(rhs, (0.0, t_max), starts.ravel(), method="RK45", rtol=1e-7, atol=1e-9,
-                    dense_output=True, events=all_in)
+                    dense_output=True, events=[all_in, one_out])
     t_end = float(sol.t[-1])
     t = np.arange(0.0, t_end + dt / 2, dt)
     y = sol.sol(t).T.reshape(len(t), D, n)
