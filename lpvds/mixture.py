@@ -48,10 +48,11 @@ class Mixture:
 
 
 def fit_mixture(x: np.ndarray, n_components: int | str = "auto", *, k_range: tuple[int, int] = (2, 6),
-                reg_covar: float = 1e-4, seed: int = 0, max_points: int = 600) -> Mixture:
+                reg_covar: float = 1e-4, seed: int = 0, max_points: int = 600, tol: float = 1e-2) -> Mixture:
     """Fit γ on scaled data x of shape (M, d), on at most ``max_points`` evenly spaced samples.
 
-    n_components: an int, or "auto" for the lowest BIC over k_range (inclusive).
+    n_components: an int, or "auto" for the lowest BIC over k_range (inclusive). tol: EM stops
+    when the mean log-likelihood gains less (1e-2 is ample for gating and halves the EM time).
     """
     from sklearn.exceptions import ConvergenceWarning
     from sklearn.mixture import GaussianMixture
@@ -62,7 +63,7 @@ def fit_mixture(x: np.ndarray, n_components: int | str = "auto", *, k_range: tup
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", ConvergenceWarning)
             return GaussianMixture(k, covariance_type="full", reg_covar=reg_covar, random_state=seed,
-                                   init_params="k-means++", max_iter=200).fit(data)
+                                   init_params="k-means++", max_iter=200, tol=tol).fit(data)
 
     sub = x[:: max(1, len(x) // max_points)]
     if n_components == "auto":

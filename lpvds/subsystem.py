@@ -148,42 +148,56 @@ class SubsystemSolver:
         self.R, self.C, self.c0 = gram_factor(phi, data.x_dot * self.sqrt_w, settings.ridge)
         self.P_init = lyapunov_init(data.x, data.w, data.x_dot, settings.kappa)
         self.timings = {"mixture_s": t1 - t0, "gram_s": time.perf_counter() - t1}
-        self._problem = self._p_problem = None
+        self._problem = self._p_problem = self._problem_P = None
 
     @property
     def K(self) -> int:
         return self.mixture.n_components
 
-    def _build_problem(self):
+    def _build_problem(self, P: np.ndarray):
+        """The fit problem for a fixed P (a constant: compiling products of parameters and
+        variables costs ~5× more, and P changes only when refined); center and cap are DPP
+        parameters, so rounds re-solve without recompiling."""
         import cvxpy as cp
         n, p, K, s = self.n, self.p, self.K, self.settings
         m = n + p
         theta = cp.Variable((K * m, n))
         D = cp.Variable((m, m), symmetric=True)
-        P = cp.Parameter((n, n), symmetric=True)
         center = cp.Parameter((m, m), symmetric=True)
         cap = cp.Parameter((m, m), symmetric=True)
         cons = [D << cap]
+        # L_k = H_k vec(Θ) + L_k(0) − D: the Θ-part as one constant matrix per k keeps the
+        # expression tree a few nodes deep (compiling is then ~10× faster than atom by atom)
+        vec_theta = cp.vec(theta, order="F")
+        basis = np.eye(K * m * n)
+        zero = np.zeros((m, m))
+        H = np.zeros((K, m * m, K * m * n))
+        for j in range(K * m * n):
+            A_j, B_j = split_theta(basis[j].reshape((K * m, n), order="F"), K, n)
+            k = (j % (K * m)) // m
+            H[k, :, j] = dissipativity_lmi(A_j[k], B_j[k], P, zero, 0.0, p).ravel(order="F")
+        offset = dissipativity_lmi(np.zeros((n, n)), np.zeros((n, p)), P, zero, s.xi, p)
         for k in range(K):
-            blk = theta[k * m:(k + 1) * m]
-            cons.append(dissipativity_lmi(blk[:n].T, blk[n:].T, P, D, s.xi, p) << -s.eps * np.eye(m))
+            L = cp.reshape(H[k] @ vec_theta, (m, m), order="F") + offset - D
+            cons.append((L + L.T) / 2 << -s.eps * np.eye(m))
         cost = (cp.sum_squares(self.R.T @ theta @ np.diag(self.sqrt_w) - self.C)
                 + s.rho / 2 * cp.sum_squares(D - center))
-        self._problem = (cp.Problem(cp.Minimize(cost), cons), theta, D, P, center, cap)
+        self._problem = (cp.Problem(cp.Minimize(cost), cons), theta, D, center, cap)
+        self._problem_P = P.copy()
 
     def solve(self, center: np.ndarray, P: np.ndarray | None = None, cap: np.ndarray | None = None) -> SubsystemSolution:
         """center, cap: (p+n, p+n) as (w, x); cap None means ‖D‖ ≤ d_max (a free proposal);
         P: (n, n), None for the Lyapunov initialisation. With ``cap`` a budget that composes,
         the answer composes too."""
         t0 = time.perf_counter()
-        if self._problem is None:
-            self._build_problem()
-        prob, theta, D, P_par, center_par, cap_par = self._problem
+        P = self.P_init if P is None else (np.asarray(P, dtype=float) + np.asarray(P, dtype=float).T) / 2
+        if self._problem is None or not np.array_equal(P, self._problem_P):
+            self._build_problem(P)
+        prob, theta, D, center_par, cap_par = self._problem
         m = self.n + self.p
-        P = self.P_init if P is None else np.asarray(P, dtype=float)
         cap = self.settings.d_max * np.eye(m) if cap is None else np.asarray(cap, dtype=float)
         center = np.asarray(center, dtype=float)
-        P_par.value, center_par.value, cap_par.value = (P + P.T) / 2, (center + center.T) / 2, (cap + cap.T) / 2
+        center_par.value, cap_par.value = (center + center.T) / 2, (cap + cap.T) / 2
         solve_sdp(prob, "subsystem fit")
         A, B = split_theta(theta.value, self.K, self.n)
         Dv = (D.value + D.value.T) / 2
