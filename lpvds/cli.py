@@ -1,4 +1,4 @@
-"""The ``lpvds`` command: learn, check, plot, demo. Argument parsing and printing only."""
+"""The ``lpvds`` command: learn, check, plot, demo, worker, router. Argument parsing and printing only."""
 
 from __future__ import annotations
 
@@ -52,7 +52,11 @@ def cmd_learn(args) -> int:
     n_comp = args.components if args.components == "auto" else int(args.components)
     learner = LPVDS(args.layout, args.method, n_components=n_comp, xi=args.xi, max_points=args.max_points,
                     max_rounds=args.rounds, seed=args.seed, on_round=on_round)
-    learner.fit_demos(demos)
+    distributed = args.method == "compositional" and (args.connect or args.workers > 0)
+    if distributed:
+        _fit_distributed(args, learner, demos)
+    else:
+        learner.fit_demos(demos)
     model, cert, tm = learner.model_, learner.certificate_, learner.timings_
     model.provenance["box"] = [np.min(np.concatenate(demos.x), 0).tolist(), np.max(np.concatenate(demos.x), 0).tolist()]
     model.save(args.out)
@@ -86,6 +90,67 @@ def cmd_learn(args) -> int:
                      "certificate": {k: v for k, v in cert.to_dict().items() if k != "failures"},
                      "failures": list(cert.failures), "out": str(args.out)}))
     return EXIT_OK if cert.certified else EXIT_NOT_CERTIFIED
+
+
+def _zenoh_conf(mode: str, listen: list[str], connect: list[str]):
+    import zenoh
+    from lpvds.wire import zenoh_config_json
+    zenoh.init_log_from_env_or("error")
+    return zenoh.Config.from_json5(zenoh_config_json(mode=mode, listen=listen, connect=connect))
+
+
+def _fit_distributed(args, learner, demos) -> None:
+    """The job over Zenoh: workers already running (--connect) or N local ones (--workers)."""
+    import zenoh
+    from coordinator.backend import ZenohSubsystems
+    from coordinator.local_workers import LocalWorkers, free_loopback_port
+
+    events = lambda msg: _say(args, f"coordinator: {msg}")
+    if args.connect:
+        conf, workers, wait = _zenoh_conf("peer", [], [args.connect]), None, args.worker_timeout
+    else:
+        endpoint = f"tcp/127.0.0.1:{free_loopback_port()}"
+        conf, wait = _zenoh_conf("peer", [endpoint], []), max(args.worker_timeout, 60.0)
+    with zenoh.open(conf) as session:
+        if not args.connect:
+            workers = LocalWorkers(args.workers, endpoint)
+            _say(args, f"coordinator: started {args.workers} local workers on {endpoint}")
+        try:
+            backend = ZenohSubsystems(session, wait_for_workers=wait, on_event=events)
+            if not args.connect:  # wait for all local workers, so that the work is spread over them
+                deadline = time.monotonic() + wait
+                while len(backend.live_workers()) < args.workers and time.monotonic() < deadline:
+                    time.sleep(0.02)
+            _say(args, f"coordinator: job {backend.job}, {len(backend.live_workers())} workers")
+            learner.backend = backend
+            try:
+                learner.fit_demos(demos)
+            finally:
+                backend.close()
+        finally:
+            if workers is not None:
+                workers.stop()
+
+
+# -- worker, router -------------------------------------------------------------------------------
+def cmd_worker(args) -> int:
+    from subsystem_worker.worker import serve
+    conf = _zenoh_conf(args.mode, args.listen or [], args.connect or [])
+    serve(conf, worker_id=args.id, log=(lambda *a, **k: None) if args.quiet else print)
+    return EXIT_OK
+
+
+def cmd_router(args) -> int:
+    import signal
+    import threading
+    import zenoh
+    stop = threading.Event()
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, lambda *_: stop.set())
+    with zenoh.open(_zenoh_conf("router", args.listen, args.connect or [])):
+        print(f"lpvds router: listening on {', '.join(args.listen)}", flush=True)
+        stop.wait()
+    return EXIT_OK
 
 
 # -- check ----------------------------------------------------------------------------------------
@@ -177,8 +242,27 @@ def build_parser() -> argparse.ArgumentParser:
     lp.add_argument("--rounds", type=int, default=8, help="most negotiation rounds")
     lp.add_argument("--max-points", type=int, default=4000, help="most training samples (evenly thinned)")
     lp.add_argument("--seed", type=int, default=0)
+    lp.add_argument("--workers", type=int, default=0,
+                    help="solve subsystems in N local worker processes over Zenoh (0: in this process)")
+    lp.add_argument("--connect", help="use workers already running, reached through this Zenoh endpoint "
+                                      "(e.g. tcp/127.0.0.1:7447, a router or a worker listening)")
+    lp.add_argument("--worker-timeout", type=float, default=10.0,
+                    help="seconds to wait for a first worker before failing")
     lp.add_argument("--quiet", action="store_true")
     lp.set_defaults(run=cmd_learn)
+
+    wp = sub.add_parser("worker", help="a subsystem worker: solves subsystems for coordinators over Zenoh")
+    wp.add_argument("--connect", action="append", help="Zenoh endpoint to connect to (repeatable)")
+    wp.add_argument("--listen", action="append", help="Zenoh endpoint to listen on, e.g. tcp/127.0.0.1:7448")
+    wp.add_argument("--mode", default="peer", choices=["peer", "client"])
+    wp.add_argument("--id", help="worker id (default: host-pid)")
+    wp.add_argument("--quiet", action="store_true")
+    wp.set_defaults(run=cmd_worker, json=False)
+
+    rp = sub.add_parser("router", help="a Zenoh router (a Python session in router mode)")
+    rp.add_argument("--listen", action="append", default=None, help="endpoint (default tcp/127.0.0.1:7447)")
+    rp.add_argument("--connect", action="append", help="other routers to connect to")
+    rp.set_defaults(run=cmd_router, json=False)
 
     cp = sub.add_parser("check", help="independent certificate check; exit 0 only when certified")
     cp.add_argument("model", type=Path)
@@ -203,6 +287,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    if args.command == "router" and not args.listen:
+        args.listen = ["tcp/127.0.0.1:7447"]
     try:
         return args.run(args)
     except (LPVDSError, OSError) as e:
