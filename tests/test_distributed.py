@@ -1,0 +1,155 @@
+"""Coordinator and subsystem workers as real processes talking Zenoh on loopback."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+
+import numpy as np
+import pytest
+
+zenoh = pytest.importorskip("zenoh")
+
+from coordinator.backend import ZenohSubsystems  # noqa: E402
+from coordinator.local_workers import free_loopback_port  # noqa: E402
+from lpvds import LPVDS, load_demos  # noqa: E402
+from lpvds.errors import LPVDSError  # noqa: E402
+from lpvds.examples import OPENBOX  # noqa: E402
+from lpvds.wire import zenoh_config_json  # noqa: E402
+
+
+def start_worker(endpoint: str, wid: str) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", "lpvds.cli", "worker", "--connect", endpoint, "--id", wid],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+
+
+@pytest.fixture
+def coordinator_session():
+    endpoint = f"tcp/127.0.0.1:{free_loopback_port()}"
+    with zenoh.open(zenoh.Config.from_json5(zenoh_config_json(listen=[endpoint]))) as session:
+        yield session, endpoint
+
+
+@pytest.fixture
+def workers(coordinator_session):
+    _, endpoint = coordinator_session
+    procs = {f"w{k}": start_worker(endpoint, f"w{k}") for k in range(3)}
+    yield procs
+    for p in procs.values():
+        if p.poll() is None:
+            p.send_signal(signal.SIGTERM)
+    for p in procs.values():
+        try:
+            p.wait(10)
+        except subprocess.TimeoutExpired:
+            p.kill()
+
+
+def wait_for(backend, n, timeout=60.0):
+    deadline = time.monotonic() + timeout
+    while len(backend.live_workers()) < n:
+        assert time.monotonic() < deadline, f"only {backend.live_workers()} of {n} workers came up"
+        time.sleep(0.05)
+
+
+@pytest.fixture(scope="module")
+def openbox():
+    return load_demos(OPENBOX)
+
+
+@pytest.fixture(scope="module")
+def in_process(openbox):
+    return LPVDS("per-joint").fit_demos(openbox)
+
+
+def test_three_workers_solve_openbox(coordinator_session, workers, openbox, in_process):
+    session, _ = coordinator_session
+    backend = ZenohSubsystems(session, wait_for_workers=60)
+    wait_for(backend, 3)
+    est = LPVDS("per-joint", backend=backend).fit_demos(openbox)
+    backend.close()
+    assert est.certificate_.certified
+    assert set(backend.assignment.values()) == {"w0", "w1", "w2"}  # 7 subsystems spread over 3 workers
+    assert est.fit_rel_error_ == pytest.approx(in_process.fit_rel_error_, rel=1e-6)
+    q = np.concatenate(openbox.x)[::50]
+    np.testing.assert_allclose(est.predict(q), in_process.predict(q), atol=1e-6)
+
+
+def test_worker_killed_mid_job(coordinator_session, workers, openbox, in_process):
+    session, _ = coordinator_session
+    events = []
+    backend = ZenohSubsystems(session, wait_for_workers=60, on_event=events.append)
+    wait_for(backend, 3)
+
+    def kill_at_round(r):
+        if r.round == 2:
+            workers["w1"].send_signal(signal.SIGKILL)
+
+    est = LPVDS("per-joint", backend=backend, on_round=kill_at_round).fit_demos(openbox)
+    backend.close()
+    assert workers["w1"].wait(5) == -signal.SIGKILL
+    assert est.certificate_.certified
+    assert backend.losses >= 1 and "w1" not in backend.assignment.values()
+    assert any("w1" in e for e in events)
+    assert est.fit_rel_error_ == pytest.approx(in_process.fit_rel_error_, rel=1e-6)
+
+
+def test_worker_started_after_the_coordinator(coordinator_session, openbox):
+    session, endpoint = coordinator_session
+    backend = ZenohSubsystems(session, wait_for_workers=60)
+    assert backend.live_workers() == []
+    late = start_worker(endpoint, "late")
+    try:
+        est = LPVDS("per-joint", backend=backend, max_rounds=2).fit_demos(openbox)
+        assert est.certificate_.certified and set(backend.assignment.values()) == {"late"}
+    finally:
+        backend.close()
+        late.send_signal(signal.SIGTERM)
+        assert late.wait(10) == 0  # SIGTERM: a clean exit
+
+
+def test_no_workers_fails_with_a_clear_message(coordinator_session, small_demos):
+    session, _ = coordinator_session
+    backend = ZenohSubsystems(session, wait_for_workers=1.0)
+    t0 = time.monotonic()
+    with pytest.raises(LPVDSError, match="no subsystem workers"):
+        LPVDS("per-joint", backend=backend).fit_demos(small_demos)
+    assert time.monotonic() - t0 < 10
+    backend.close()
+
+
+def test_cli_connect_without_workers(tmp_path):
+    port = free_loopback_port()
+    r = subprocess.run([sys.executable, "-m", "lpvds.cli", "learn", str(OPENBOX), "--out", str(tmp_path / "m.npz"),
+                        "--connect", f"tcp/127.0.0.1:{port}", "--worker-timeout", "1"],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "no subsystem workers" in r.stderr and "Traceback" not in r.stderr
+    assert not (tmp_path / "m.npz").exists()
+
+
+def test_worker_answers_junk_with_an_error_and_keeps_serving(coordinator_session, workers):
+    session, _ = coordinator_session
+    backend = ZenohSubsystems(session, wait_for_workers=60)
+    wait_for(backend, 3)
+    for payload in (b"junk", b"\x81\xa1v\x07"):
+        replies = list(session.get("lpvds/worker/w0/rpc", payload=payload, timeout=10))
+        assert len(replies) == 1 and replies[0].err is not None
+        reason = replies[0].err.payload.to_bytes().decode()
+        assert "msgpack" in reason or "version" in reason
+    assert "w0" in backend.live_workers()
+    backend.close()
+
+
+def test_embedded_workers_cli(tmp_path):
+    out = tmp_path / "m.npz"
+    r = subprocess.run([sys.executable, "-m", "lpvds.cli", "learn", str(OPENBOX), "--out", str(out), "--workers", "2",
+                        "--json", "--rounds", "4"], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    import json
+    assert json.loads(r.stdout)["certified"] is True and out.exists()
+    time.sleep(0.5)
+    assert "lpvds.cli worker" not in subprocess.run(["ps", "-eo", "args"], capture_output=True, text=True).stdout
