@@ -7,6 +7,7 @@ import signal
 import socket
 import subprocess
 import sys
+import time
 
 
 def free_loopback_port() -> int:
@@ -16,15 +17,65 @@ def free_loopback_port() -> int:
         return s.getsockname()[1]
 
 
-class LocalWorkers:
-    """N ``lpvds worker`` processes connecting to ``endpoint``; stopped (SIGTERM, then SIGKILL) on exit."""
+class _Forked:
+    """A forked child, with the part of Popen's interface that LocalWorkers uses."""
 
-    def __init__(self, n: int, endpoint: str, *, prefix: str = "local"):
-        env = dict(os.environ, OMP_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1")
-        self.procs = [subprocess.Popen([sys.executable, "-m", "lpvds.cli", "worker", "--connect", endpoint,
-                                        "--id", f"{prefix}-{os.getpid()}-{k}", "--quiet"],
-                                       env=env, stdin=subprocess.DEVNULL)
-                      for k in range(n)]
+    def __init__(self, pid: int):
+        self.pid, self.returncode = pid, None
+
+    def poll(self):
+        if self.returncode is None:
+            pid, status = os.waitpid(self.pid, os.WNOHANG)
+            if pid:
+                self.returncode = os.waitstatus_to_exitcode(status)
+        return self.returncode
+
+    def send_signal(self, sig):
+        if self.poll() is None:
+            os.kill(self.pid, sig)
+
+    def kill(self):
+        self.send_signal(signal.SIGKILL)
+
+    def wait(self, timeout=None):
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while self.poll() is None:
+            if deadline is not None and time.monotonic() > deadline:
+                raise subprocess.TimeoutExpired(f"pid {self.pid}", timeout)
+            time.sleep(0.01)
+        return self.returncode
+
+
+class LocalWorkers:
+    """N worker processes connecting to ``endpoint``; stopped (SIGTERM, then SIGKILL) on exit.
+
+    ``fork=True`` (Linux) forks this process, whose numpy, scipy, cvxpy and scikit-learn are
+    already imported, so that workers are ready in milliseconds; it must be called before this
+    process opens a Zenoh session. Otherwise each worker is a fresh ``lpvds worker`` process.
+    """
+
+    def __init__(self, n: int, endpoint: str, *, prefix: str = "local", fork: bool = False):
+        self.procs = []
+        for k in range(n):
+            wid = f"{prefix}-{os.getpid()}-{k}"
+            if fork and hasattr(os, "fork"):
+                pid = os.fork()
+                if pid == 0:  # the worker
+                    code = 1
+                    try:
+                        from lpvds.wire import zenoh_config_json
+                        from subsystem_worker.worker import serve
+                        import zenoh
+                        serve(zenoh.Config.from_json5(zenoh_config_json(connect=[endpoint])), worker_id=wid,
+                              log=lambda *a, **kw: None)
+                        code = 0
+                    finally:
+                        os._exit(code)
+                self.procs.append(_Forked(pid))
+            else:
+                env = dict(os.environ, OMP_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1")
+                self.procs.append(subprocess.Popen([sys.executable, "-m", "lpvds.cli", "worker", "--connect", endpoint,
+                                                    "--id", wid, "--quiet"], env=env, stdin=subprocess.DEVNULL))
 
     def stop(self, timeout: float = 5.0) -> None:
         for p in self.procs:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -104,17 +105,19 @@ def _fit_distributed(args, learner, demos) -> None:
     import zenoh
     from coordinator.backend import ZenohSubsystems
     from coordinator.local_workers import LocalWorkers, free_loopback_port
+    from lpvds.learner import import_solvers
 
     events = lambda msg: _say(args, f"coordinator: {msg}")
+    workers = None
     if args.connect:
-        conf, workers, wait = _zenoh_conf("peer", [], [args.connect]), None, args.worker_timeout
+        conf, wait = _zenoh_conf("peer", [], [args.connect]), args.worker_timeout
     else:
         endpoint = f"tcp/127.0.0.1:{free_loopback_port()}"
         conf, wait = _zenoh_conf("peer", [endpoint], []), max(args.worker_timeout, 60.0)
+        import_solvers()  # the forked workers inherit them
+        workers = LocalWorkers(args.workers, endpoint, fork=True)  # before this process opens a session
+        _say(args, f"coordinator: started {args.workers} local workers on {endpoint}")
     with zenoh.open(conf) as session:
-        if not args.connect:
-            workers = LocalWorkers(args.workers, endpoint)
-            _say(args, f"coordinator: started {args.workers} local workers on {endpoint}")
         try:
             backend = ZenohSubsystems(session, wait_for_workers=wait, on_event=events)
             if not args.connect:  # wait for all local workers, so that the work is spread over them
@@ -217,7 +220,8 @@ def cmd_demo(args) -> int:
     model_path, png = out / "openbox-model.npz", out / "openbox-rollouts.png"
     base = argparse.Namespace(json=False, quiet=False)
     learn = argparse.Namespace(**vars(base), data=OPENBOX, layout=args.layout, method="compositional",
-                               out=model_path, components="auto", xi=0.05, rounds=8, max_points=4000, seed=0)
+                               out=model_path, components="auto", xi=0.05, rounds=8, max_points=4000, seed=0,
+                               workers=os.cpu_count() or 1, connect=None, worker_timeout=10.0)
     rc = cmd_learn(learn)
     print()
     rc = max(rc, cmd_check(argparse.Namespace(**vars(base), model=model_path, data=OPENBOX, samples=100_000)))
@@ -242,8 +246,9 @@ def build_parser() -> argparse.ArgumentParser:
     lp.add_argument("--rounds", type=int, default=8, help="most negotiation rounds")
     lp.add_argument("--max-points", type=int, default=4000, help="most training samples (evenly thinned)")
     lp.add_argument("--seed", type=int, default=0)
-    lp.add_argument("--workers", type=int, default=0,
-                    help="solve subsystems in N local worker processes over Zenoh (0: in this process)")
+    lp.add_argument("--workers", type=int, default=os.cpu_count() or 1,
+                    help="solve subsystems in N local worker processes over Zenoh on loopback "
+                         "(default: the number of cores; 0: in this process)")
     lp.add_argument("--connect", help="use workers already running, reached through this Zenoh endpoint "
                                       "(e.g. tcp/127.0.0.1:7447, a router or a worker listening)")
     lp.add_argument("--worker-timeout", type=float, default=10.0,
