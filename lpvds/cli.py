@@ -53,7 +53,7 @@ def cmd_learn(args) -> int:
     n_comp = args.components if args.components == "auto" else int(args.components)
     learner = LPVDS(args.layout, args.method, n_components=n_comp, xi=args.xi, max_points=args.max_points,
                     max_rounds=args.rounds, seed=args.seed, on_round=on_round)
-    distributed = args.method == "compositional" and (args.connect or args.workers > 0)
+    distributed = args.method == "compositional" and (args.connect or args.zenoh_config or args.workers > 0)
     if distributed:
         _fit_distributed(args, learner, demos)
     else:
@@ -93,10 +93,18 @@ def cmd_learn(args) -> int:
     return EXIT_OK if cert.certified else EXIT_NOT_CERTIFIED
 
 
-def _zenoh_conf(mode: str, listen: list[str], connect: list[str]):
+def _zenoh_conf(mode: str, listen: list[str], connect: list[str], config: Path | None = None):
+    """A zenoh.Config: from a JSON5 file (see deploy/), else loopback-safe defaults and the flags."""
     import zenoh
     from lpvds.wire import zenoh_config_json
     zenoh.init_log_from_env_or("error")
+    if config is not None:
+        if not Path(config).is_file():
+            raise LPVDSError(f"Zenoh configuration {config} does not exist")
+        try:
+            return zenoh.Config.from_file(str(config))
+        except Exception as e:
+            raise LPVDSError(f"Zenoh configuration {config}: {e}") from None
     return zenoh.Config.from_json5(zenoh_config_json(mode=mode, listen=listen, connect=connect))
 
 
@@ -109,8 +117,9 @@ def _fit_distributed(args, learner, demos) -> None:
 
     events = lambda msg: _say(args, f"coordinator: {msg}")
     workers = None
-    if args.connect:
-        conf, wait = _zenoh_conf("peer", [], [args.connect]), args.worker_timeout
+    if args.connect or args.zenoh_config:
+        conf = _zenoh_conf("peer", [], [args.connect] if args.connect else [], args.zenoh_config)
+        wait = args.worker_timeout
     else:
         endpoint = f"tcp/127.0.0.1:{free_loopback_port()}"
         conf, wait = _zenoh_conf("peer", [endpoint], []), max(args.worker_timeout, 60.0)
@@ -120,7 +129,7 @@ def _fit_distributed(args, learner, demos) -> None:
     with zenoh.open(conf) as session:
         try:
             backend = ZenohSubsystems(session, wait_for_workers=wait, on_event=events)
-            if not args.connect:  # wait for all local workers, so that the work is spread over them
+            if workers is not None:  # wait for all local workers, so that the work is spread over them
                 deadline = time.monotonic() + wait
                 while len(backend.live_workers()) < args.workers and time.monotonic() < deadline:
                     time.sleep(0.02)
@@ -138,7 +147,7 @@ def _fit_distributed(args, learner, demos) -> None:
 # -- worker, router -------------------------------------------------------------------------------
 def cmd_worker(args) -> int:
     from subsystem_worker.worker import serve
-    conf = _zenoh_conf(args.mode, args.listen or [], args.connect or [])
+    conf = _zenoh_conf(args.mode, args.listen or [], args.connect or [], args.config)
     serve(conf, worker_id=args.id, log=(lambda *a, **k: None) if args.quiet else print)
     return EXIT_OK
 
@@ -150,8 +159,9 @@ def cmd_router(args) -> int:
     stop = threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: stop.set())
-    with zenoh.open(_zenoh_conf("router", args.listen, args.connect or [])):
-        print(f"lpvds router: listening on {', '.join(args.listen)}", flush=True)
+    with zenoh.open(_zenoh_conf("router", args.listen, args.connect or [], args.config)):
+        print(f"lpvds router: listening on {'the endpoints of ' + str(args.config) if args.config else ', '.join(args.listen)}",
+              flush=True)
         stop.wait()
     return EXIT_OK
 
@@ -221,7 +231,7 @@ def cmd_demo(args) -> int:
     base = argparse.Namespace(json=False, quiet=False)
     learn = argparse.Namespace(**vars(base), data=OPENBOX, layout=args.layout, method="compositional",
                                out=model_path, components="auto", xi=0.05, rounds=8, max_points=4000, seed=0,
-                               workers=os.cpu_count() or 1, connect=None, worker_timeout=10.0)
+                               workers=os.cpu_count() or 1, connect=None, zenoh_config=None, worker_timeout=10.0)
     rc = cmd_learn(learn)
     print()
     rc = max(rc, cmd_check(argparse.Namespace(**vars(base), model=model_path, data=OPENBOX, samples=100_000)))
@@ -251,6 +261,7 @@ def build_parser() -> argparse.ArgumentParser:
                          "(default: the number of cores; 0: in this process)")
     lp.add_argument("--connect", help="use workers already running, reached through this Zenoh endpoint "
                                       "(e.g. tcp/127.0.0.1:7447, a router or a worker listening)")
+    lp.add_argument("--zenoh-config", type=Path, help="a Zenoh JSON5 configuration (see deploy/) instead of --connect")
     lp.add_argument("--worker-timeout", type=float, default=10.0,
                     help="seconds to wait for a first worker before failing")
     lp.add_argument("--quiet", action="store_true")
@@ -260,6 +271,7 @@ def build_parser() -> argparse.ArgumentParser:
     wp.add_argument("--connect", action="append", help="Zenoh endpoint to connect to (repeatable)")
     wp.add_argument("--listen", action="append", help="Zenoh endpoint to listen on, e.g. tcp/127.0.0.1:7448")
     wp.add_argument("--mode", default="peer", choices=["peer", "client"])
+    wp.add_argument("--config", type=Path, help="a Zenoh JSON5 configuration (see deploy/); overrides the flags above")
     wp.add_argument("--id", help="worker id (default: host-pid)")
     wp.add_argument("--quiet", action="store_true")
     wp.set_defaults(run=cmd_worker, json=False)
@@ -267,6 +279,7 @@ def build_parser() -> argparse.ArgumentParser:
     rp = sub.add_parser("router", help="a Zenoh router (a Python session in router mode)")
     rp.add_argument("--listen", action="append", default=None, help="endpoint (default tcp/127.0.0.1:7447)")
     rp.add_argument("--connect", action="append", help="other routers to connect to")
+    rp.add_argument("--config", type=Path, help="a Zenoh JSON5 configuration (see deploy/)")
     rp.set_defaults(run=cmd_router, json=False)
 
     cp = sub.add_parser("check", help="independent certificate check; exit 0 only when certified")

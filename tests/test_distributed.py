@@ -153,3 +153,36 @@ def test_embedded_workers_cli(tmp_path):
     assert json.loads(r.stdout)["certified"] is True and out.exists()
     time.sleep(0.5)
     assert "lpvds.cli worker" not in subprocess.run(["ps", "-eo", "args"], capture_output=True, text=True).stdout
+
+
+DEPLOY = __import__("pathlib").Path(__file__).resolve().parents[1] / "deploy"
+
+
+@pytest.mark.parametrize("name", sorted(p.name for p in DEPLOY.glob("*.json5")))
+def test_deploy_configs_parse_and_stay_off_multicast(name):
+    text = (DEPLOY / name).read_text()
+    zenoh.Config.from_file(str(DEPLOY / name))
+    assert "0.0.0.0" not in text and "[::]" not in text
+
+
+def test_worker_through_a_router(small_demos, tmp_path):
+    """Router (a Python session in router mode), a client-mode worker and the coordinator on loopback."""
+    endpoint = f"tcp/127.0.0.1:{free_loopback_port()}"
+    router = subprocess.Popen([sys.executable, "-m", "lpvds.cli", "router", "--listen", endpoint],
+                              stdout=subprocess.PIPE, text=True)
+    try:
+        assert "listening" in router.stdout.readline()
+        worker = subprocess.Popen([sys.executable, "-m", "lpvds.cli", "worker", "--mode", "client", "--connect", endpoint,
+                                   "--id", "remote"], stdout=subprocess.DEVNULL)
+        try:
+            with zenoh.open(zenoh.Config.from_json5(zenoh_config_json(mode="client", connect=[endpoint]))) as s:
+                backend = ZenohSubsystems(s, wait_for_workers=60)
+                est = LPVDS("per-joint", backend=backend, n_components=2, max_rounds=2).fit_demos(small_demos)
+                backend.close()
+            assert est.certificate_.certified and set(backend.assignment.values()) == {"remote"}
+        finally:
+            worker.send_signal(signal.SIGTERM)
+            assert worker.wait(10) == 0
+    finally:
+        router.send_signal(signal.SIGTERM)
+        assert router.wait(10) == 0
