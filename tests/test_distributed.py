@@ -186,3 +186,10 @@ def test_worker_through_a_router(small_demos, tmp_path):
     finally:
         router.send_signal(signal.SIGTERM)
         assert router.wait(10) == 0
+
+
+@pytest.mark.slow
+def test_twenty_kill_a_worker_runs_lose_no_job():
+    sys.path.insert(0, str(DEPLOY.parent / "bench"))
+    import kill_loop
+    assert kill_loop.main(["--runs", "20"]) == 0
