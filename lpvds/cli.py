@@ -60,6 +60,7 @@ def cmd_learn(args) -> int:
         learner.fit_demos(demos)
     model, cert, tm = learner.model_, learner.certificate_, learner.timings_
     model.provenance["box"] = [np.min(np.concatenate(demos.x), 0).tolist(), np.max(np.concatenate(demos.x), 0).tolist()]
+    model.provenance["starts"] = [x[0].tolist() for x in demos.x]
     model.save(args.out)
     wall = time.perf_counter() - t0
 
@@ -164,6 +165,81 @@ def cmd_router(args) -> int:
               flush=True)
         stop.wait()
     return EXIT_OK
+
+
+# -- simulate -------------------------------------------------------------------------------------
+def _rerun_target(args, default_rrd: Path):
+    """(recording, viewer) for --rrd / --serve / --connect URL."""
+    from runtime import viz
+    if getattr(args, "serve", False):
+        from runtime.serve import WebViewer
+        viewer = WebViewer()
+        return viz.open_recording(connect=viewer.grpc_url), viewer
+    url = getattr(args, "rerun_url", None)
+    if url:
+        return viz.open_recording(connect=url), None
+    return viz.open_recording(rrd=args.rrd or default_rrd), None
+
+
+def _finish_rerun(args, rec, viewer) -> Path | None:
+    from runtime import viz
+    path = viz.close_recording(rec)
+    if path is not None:
+        _say(args, f"rerun recording written to {path}  (open it with: rerun {path})")
+    if viewer is not None:
+        print(f"rerun web viewer: {viewer.web_url}   (Ctrl-C stops it)", file=sys.stderr if args.json else sys.stdout,
+              flush=True)
+        try:
+            while viewer.proc.poll() is None:
+                time.sleep(0.5)
+        except KeyboardInterrupt:
+            pass
+        finally:
+            viewer.stop()
+    return path
+
+
+def cmd_simulate(args) -> int:
+    from lpvds.model import Model
+    from runtime import viz
+    from runtime.robot import load_panda
+    from runtime.simulation import Push, simulate
+
+    model = Model.load(args.model)
+    if model.n != 7:
+        raise LPVDSError(f"{args.model} is a {model.n}-D model; the simulated Panda has 7 joints")
+    demos = None
+    if args.data:
+        from lpvds.data import load_demos
+        demos = load_demos(args.data)
+        if not 0 <= args.start < demos.n_demos:
+            raise LPVDSError(f"--start {args.start}: {args.data} has demos 0..{demos.n_demos - 1}")
+        q0 = demos.x[args.start][0]
+    elif model.provenance.get("starts"):
+        q0 = np.array(model.provenance["starts"][min(args.start, len(model.provenance["starts"]) - 1)])
+    else:
+        raise LPVDSError("give --data DEMOS: the model file does not record where its demonstrations start")
+    robot = load_panda()
+    if np.any(q0 < robot.q_min) or np.any(q0 > robot.q_max):
+        raise LPVDSError("the start configuration is outside the Panda's joint limits")
+    push = None
+    if args.push is not None:
+        tau = np.zeros(7)
+        tau[[1, 3]] = args.push_torque
+        push = Push(args.push, tau, args.push_duration)
+    result = simulate(robot, model.f, q0, model.target, mode=args.mode, seconds=args.seconds, push=push)
+    rec, viewer = _rerun_target(args, Path(args.model).with_suffix(".sim.rrd"))
+    viz.log_joint_series(rec, demos, result)
+    viz.log_task_space(rec, robot, demos, result)
+    summary = result.summary()
+    _say(args, f"{args.mode}: {'converged' if result.converged else 'NOT converged'} after {summary['sim_seconds']:.2f} s "
+               f"simulated; final error {result.final_error_rad:.2e} rad, tracking RMS {result.tracking_rms_rad:.2e} rad, "
+               f"max |τ|/τ_max {result.max_torque_ratio:.2f}, realtime factor {result.realtime_factor:.0f}")
+    if args.json:
+        print(_json({**summary, "mode": args.mode, "rrd": str(args.rrd or Path(args.model).with_suffix(".sim.rrd"))
+                     if not (args.serve or args.rerun_url) else None}))
+    _finish_rerun(args, rec, viewer)
+    return EXIT_OK if result.converged else EXIT_NOT_CERTIFIED
 
 
 # -- check ----------------------------------------------------------------------------------------
@@ -295,6 +371,23 @@ def build_parser() -> argparse.ArgumentParser:
     pp.add_argument("data", type=Path)
     pp.add_argument("--png", type=Path, required=True)
     pp.set_defaults(run=cmd_plot, json=False)
+
+    sp = sub.add_parser("simulate", help="drive a simulated Franka Panda with the learned DS (Rerun output)")
+    sp.add_argument("model", type=Path)
+    sp.add_argument("--data", type=Path, help="demonstrations: start state and the demos shown")
+    sp.add_argument("--start", type=int, default=0, help="which demo's first sample to start from")
+    sp.add_argument("--mode", default="plan", choices=["plan", "reactive"])
+    sp.add_argument("--seconds", type=float, default=20.0, help="time limit [s] of simulated time")
+    sp.add_argument("--push", type=float, metavar="T", help="apply a torque impulse at T [s] (joints 2 and 4)")
+    sp.add_argument("--push-torque", type=float, default=20.0, help="[N·m]")
+    sp.add_argument("--push-duration", type=float, default=0.1, help="[s]")
+    out = sp.add_mutually_exclusive_group()
+    out.add_argument("--rrd", type=Path, help="write the recording here (default: MODEL.sim.rrd)")
+    out.add_argument("--serve", action="store_true", help="serve the web viewer on 127.0.0.1 and print its URL")
+    out.add_argument("--connect", dest="rerun_url", help="stream to a running viewer, e.g. rerun+http://127.0.0.1:9876/proxy")
+    sp.add_argument("--json", action="store_true")
+    sp.add_argument("--quiet", action="store_true")
+    sp.set_defaults(run=cmd_simulate)
 
     dp = sub.add_parser("demo", help="learn, check and plot the built-in openbox example")
     dp.add_argument("--out", type=Path, default=Path("lpvds-demo"), help="folder for the outputs")

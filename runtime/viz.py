@@ -1,0 +1,171 @@
+"""Rerun logging of demonstrations, DS rollouts, executed motion and solves (helpers take a stream).
+
+Entities (one default blueprint, ``blueprint()``):
+  joints/j{k}/demo{d}, joints/j{k}/ds, joints/j{k}/robot   joint k [rad]: red demos, blue DS, black robot
+  control/tracking_error [rad], control/torque/j{k} [N·m]
+  world/robot/...   the Panda's meshes (URDF), moving;  world/paths/{demos,ds,robot}  TCP paths,
+  world/triads/{ds,robot}  orientation triads along them
+  solve/...         live solve monitoring (``RoundLogger``)
+Series are sent with ``send_columns`` after the loop, so logging never slows the 1 kHz loop.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+os.environ.setdefault("TELEMETRY_ENABLED", "false")  # no usage analytics from the SDK or the rerun CLI
+
+RED, BLUE, BLACK, GREY = [214, 39, 40], [31, 119, 180], [20, 20, 20], [150, 150, 150]
+TIMELINE = "sim_time"
+
+
+def blueprint(n_joints: int = 7):
+    import rerun.blueprint as rrb
+    joints = rrb.Grid(*[rrb.TimeSeriesView(origin=f"joints/j{k}", name=f"joint {k + 1} [rad]") for k in range(n_joints)],
+                      grid_columns=2)
+    return rrb.Blueprint(rrb.Horizontal(
+        rrb.Vertical(rrb.Spatial3DView(origin="world", name="task space"),
+                     rrb.Horizontal(rrb.TimeSeriesView(origin="control/tracking_error", name="tracking error [rad]"),
+                                    rrb.TimeSeriesView(origin="control/torque", name="torque [N·m]")),
+                     row_shares=[3, 2]),
+        rrb.Tabs(joints, rrb.Vertical(rrb.TimeSeriesView(origin="solve/fit", name="relative error per round"),
+                                      rrb.TimeSeriesView(origin="solve/margin", name="certificate margins"),
+                                      rrb.TimeSeriesView(origin="solve/solve_s", name="solve time [s]"),
+                                      name="solve")),
+        column_shares=[3, 2]), collapse_panels=True)
+
+
+def open_recording(*, rrd: Path | None = None, connect: str | None = None, app_id: str = "lpvds"):
+    """A RecordingStream writing to ``rrd`` (written to a temporary file, renamed by ``close_recording``)
+    or streaming to a running viewer at ``connect`` (a rerun+http:// URL)."""
+    import rerun as rr
+    rec = rr.RecordingStream(app_id)
+    if rrd is not None:
+        rrd = Path(rrd)
+        rrd.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=rrd.parent, prefix=f".{rrd.name}.", suffix=".tmp")
+        os.close(fd)
+        rec.save(tmp, default_blueprint=blueprint())
+        rec._lpvds_paths = (Path(tmp), rrd)
+    elif connect is not None:
+        rec.connect_grpc(connect, default_blueprint=blueprint())
+    return rec
+
+
+def close_recording(rec) -> Path | None:
+    rec.flush()
+    paths = getattr(rec, "_lpvds_paths", None)
+    rec.disconnect()
+    if paths:
+        tmp, final = paths
+        tmp.replace(final)
+        return final
+    return None
+
+
+def _series(rec, path: str, t: np.ndarray, y: np.ndarray, color, width: float = 1.5, name: str | None = None):
+    import rerun as rr
+    rec.log(path, rr.SeriesLines(colors=[color], widths=[width], names=[name or path.rsplit("/", 1)[-1]]), static=True)
+    rec.send_columns(path, indexes=[rr.TimeColumn(TIMELINE, duration=t)], columns=rr.Scalars.columns(scalars=y))
+
+
+def log_joint_series(rec, demos, result) -> None:
+    """Demonstrations (red), DS rollout (blue), executed (black); tracking error and torques."""
+    n = result.q.shape[1]
+    for k in range(n):
+        for d, (x, t) in enumerate(zip(demos.x, demos.t)) if demos is not None else []:
+            _series(rec, f"joints/j{k}/demo{d}", t - t[0], x[:, k], RED, 1.0, "demonstration")
+        if len(result.plan):
+            _series(rec, f"joints/j{k}/ds", result.plan_t, result.plan[:, k], BLUE, 2.0, "DS rollout")
+        _series(rec, f"joints/j{k}/robot", result.t, result.q[:, k], BLACK, 2.0, "robot")
+        _series(rec, f"control/torque/j{k}", result.t, result.tau[:, k], GREY, 1.0, f"τ{k + 1}")
+    if len(result.plan):
+        ref = np.array([np.interp(result.t, result.plan_t, result.plan[:, k]) for k in range(n)]).T
+        _series(rec, "control/tracking_error", result.t, np.linalg.norm(ref - result.q, axis=1), BLACK, 1.5,
+                "‖q_DS − q‖")
+
+
+def _triads(rec, path, pos, rot, every, length=0.04):
+    import rerun as rr
+    idx = np.arange(0, len(pos), every)
+    origins = np.repeat(pos[idx], 3, axis=0)
+    vectors = np.concatenate([rot[i].T * length for i in idx])  # columns of R: the frame's x, y, z axes
+    colors = np.tile([[220, 40, 40], [40, 180, 40], [40, 80, 220]], (len(idx), 1))
+    rec.log(path, rr.Arrows3D(origins=origins, vectors=vectors, colors=colors), static=True)
+
+
+def log_task_space(rec, robot, demos, result, *, robot_rate: float = 30.0) -> None:
+    """TCP paths of demos, DS and robot with orientation triads, and the robot's meshes moving."""
+    import rerun as rr
+    rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
+    if demos is not None:
+        paths = [robot.ee_pose(x[::10])[0] for x in demos.x]
+        rec.log("world/paths/demos", rr.LineStrips3D(paths, colors=[RED], radii=0.002), static=True)
+    if len(result.plan):
+        pos, rot = robot.ee_pose(result.plan[::5])
+        rec.log("world/paths/ds", rr.LineStrips3D([pos], colors=[BLUE], radii=0.003), static=True)
+        _triads(rec, "world/triads/ds", pos, rot, max(1, len(pos) // 12))
+    pos, rot = robot.ee_pose(result.q[::50])
+    rec.log("world/paths/robot", rr.LineStrips3D([pos], colors=[BLACK], radii=0.0025), static=True)
+    _triads(rec, "world/triads/robot", pos, rot, max(1, len(pos) // 12))
+    log_robot(rec, robot, result.t, result.q, rate=robot_rate)
+
+
+def _urdf_with_absolute_meshes(robot) -> Path:
+    """A copy of panda.urdf whose package:// mesh paths are absolute (Rerun's loader needs files)."""
+    share = robot.urdf.parents[3]  # .../share/example-robot-data/robots/panda_description/urdf
+    text = robot.urdf.read_text().replace("package://example-robot-data/", f"{share.parent}/example-robot-data/")
+    out = Path(tempfile.gettempdir()) / f"lpvds-panda-{os.getuid()}.urdf"
+    out.write_text(text)
+    return out
+
+
+def log_robot(rec, robot, t: np.ndarray, q: np.ndarray, *, rate: float = 30.0) -> None:
+    """The URDF (static) and its 7 joint transforms at ``rate`` [Hz] on the sim_time timeline."""
+    import rerun as rr
+    import rerun.urdf as rru
+    urdf = _urdf_with_absolute_meshes(robot)
+    rec.log_file_from_path(urdf, entity_path_prefix="world/robot", static=True)
+    tree = rru.UrdfTree.from_file_path(urdf)
+    joints = [tree.get_joint_by_name(f"panda_joint{k + 1}") for k in range(q.shape[1])]
+    step = max(1, int(round(1.0 / (rate * max(1e-9, float(np.median(np.diff(t))))))))
+    for i in range(0, len(t), step):
+        rec.set_time(TIMELINE, duration=float(t[i]))
+        for k, joint in enumerate(joints):
+            rec.log(f"world/robot/joints/{joint.name}", joint.compute_transform(float(q[i, k]), clamp=False))
+
+
+class RoundLogger:
+    """on_round callback for LPVDS: logs each negotiation round on the ``round`` timeline."""
+
+    def __init__(self, rec):
+        import rerun as rr
+        self.rec, self.rr = rec, rr
+        rec.log("solve/fit/proposals", rr.SeriesLines(colors=[BLUE], names=["proposals"]), static=True)
+        rec.log("solve/fit/certified", rr.SeriesLines(colors=[BLACK], names=["certified"]), static=True)
+
+    def __call__(self, r) -> None:
+        rr, rec = self.rr, self.rec
+        rec.set_time("round", sequence=r.round)
+        rec.log("solve/fit/proposals", rr.Scalars(r.fit))
+        if r.certified_fit is not None:
+            rec.log("solve/fit/certified", rr.Scalars(r.certified_fit))
+        rec.log("solve/margin/composition", rr.Scalars(r.margin))
+        rec.log("solve/negotiation/primal", rr.Scalars(r.primal))
+        rec.log("solve/negotiation/dual", rr.Scalars(r.dual))
+        for i, (f, s) in enumerate(zip(r.subsystem_fit, r.solve_s)):
+            rec.log(f"solve/subsystem_fit/s{i}", rr.Scalars(f))
+            rec.log(f"solve/solve_s/s{i}", rr.Scalars(s))
+        rec.log("solve/log", rr.TextLog(f"round {r.round}: fit {r.fit:.4f}"
+                                        + (f", certified {r.certified_fit:.4f}" if r.certified_fit is not None else "")))
+
+    def final(self, certificate) -> None:
+        rr, rec = self.rr, self.rec
+        for i, v in enumerate(certificate.lmi_max):
+            rec.log(f"solve/margin/lmi_s{i}", rr.Scalars(-v))
+        rec.log("solve/log", rr.TextLog(("certified" if certificate.certified else "NOT certified")
+                                        + f", margin {certificate.margin:.3g}"))
