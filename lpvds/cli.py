@@ -50,9 +50,26 @@ def cmd_learn(args) -> int:
         _say(args, f"round {r.round:2d}  rel. error {r.fit:.4f}{cert}  primal {r.primal:.2g}  dual {r.dual:.2g}  "
              f"margin {r.margin:.2g}  {r.wall_s * 1e3:.0f} ms")
 
+    rec = viewer = round_logger = None
+    zenoh_connect = args.connect
+    if args.rerun:
+        from runtime.viz import RoundLogger
+        if args.connect and args.connect.startswith("rerun+"):  # --connect URL is the viewer's, with --rerun
+            args.rerun_url, zenoh_connect = args.connect, None
+        else:
+            args.rerun_url = None
+        rec, viewer = _rerun_target(args, Path(args.out).with_suffix(".solve.rrd"))
+        round_logger = RoundLogger(rec)
+
+    def on_round_all(r):
+        on_round(r)
+        if round_logger:
+            round_logger(r)
+
     n_comp = args.components if args.components == "auto" else int(args.components)
     learner = LPVDS(args.layout, args.method, n_components=n_comp, xi=args.xi, max_points=args.max_points,
-                    max_rounds=args.rounds, seed=args.seed, on_round=on_round)
+                    max_rounds=args.rounds, seed=args.seed, on_round=on_round_all)
+    args.connect = zenoh_connect
     distributed = args.method == "compositional" and (args.connect or args.zenoh_config or args.workers > 0)
     if distributed:
         _fit_distributed(args, learner, demos)
@@ -63,6 +80,8 @@ def cmd_learn(args) -> int:
     model.provenance["starts"] = [x[0].tolist() for x in demos.x]
     model.save(args.out)
     wall = time.perf_counter() - t0
+    if round_logger:
+        round_logger.final(cert)
 
     rows = []
     for i, (sub, sol) in enumerate(zip(learner.layout_.subsystems, learner.solutions_)):
@@ -91,6 +110,8 @@ def cmd_learn(args) -> int:
                                         "primal": r.primal, "dual": r.dual, "margin": r.margin, "wall_s": r.wall_s} for r in learner.rounds_],
                      "certificate": {k: v for k, v in cert.to_dict().items() if k != "failures"},
                      "failures": list(cert.failures), "out": str(args.out)}))
+    if rec is not None:
+        _finish_rerun(args, rec, viewer)
     return EXIT_OK if cert.certified else EXIT_NOT_CERTIFIED
 
 
@@ -299,20 +320,26 @@ def cmd_plot(args) -> int:
 
 # -- demo -----------------------------------------------------------------------------------------
 def cmd_demo(args) -> int:
-    """Learn on the built-in example, check the certificate, roll out and plot."""
+    """Learn on the built-in example, check the certificate, plot the rollouts, simulate the Panda."""
     from lpvds.examples import OPENBOX
 
     out = Path(args.out)
     model_path, png = out / "openbox-model.npz", out / "openbox-rollouts.png"
     base = argparse.Namespace(json=False, quiet=False)
+    rrd = out / "openbox-sim.rrd"
     learn = argparse.Namespace(**vars(base), data=OPENBOX, layout=args.layout, method="compositional",
                                out=model_path, components="auto", xi=0.05, rounds=8, max_points=4000, seed=0,
-                               workers=os.cpu_count() or 1, connect=None, zenoh_config=None, worker_timeout=10.0)
+                               workers=os.cpu_count() or 1, connect=None, zenoh_config=None, worker_timeout=10.0,
+                               rerun=False, rrd=None, serve=False)
     rc = cmd_learn(learn)
     print()
     rc = max(rc, cmd_check(argparse.Namespace(**vars(base), model=model_path, data=OPENBOX, samples=100_000)))
     cmd_plot(argparse.Namespace(model=model_path, data=OPENBOX, png=png))
-    print(f"\ndemo outputs in {out}/: {model_path.name} (model), {png.name} (demos in red, DS rollouts in blue)")
+    print()
+    cmd_simulate(argparse.Namespace(**vars(base), model=model_path, data=OPENBOX, start=0, mode="plan", seconds=20.0,
+                                    push=None, push_torque=20.0, push_duration=0.1, rrd=rrd, serve=False, rerun_url=None))
+    print(f"\ndemo outputs in {out}/: {model_path.name} (model), {png.name} (demos in red, DS rollouts in blue), "
+          f"{rrd.name} (the simulated Panda: rerun {rrd})")
     return rc
 
 
@@ -340,6 +367,11 @@ def build_parser() -> argparse.ArgumentParser:
     lp.add_argument("--zenoh-config", type=Path, help="a Zenoh JSON5 configuration (see deploy/) instead of --connect")
     lp.add_argument("--worker-timeout", type=float, default=10.0,
                     help="seconds to wait for a first worker before failing")
+    lp.add_argument("--rerun", action="store_true",
+                    help="watch the solve live in Rerun: rounds, fits, supply-rate negotiation, μ and margins "
+                         "(with --rrd FILE, --serve, or --connect rerun+http://...)")
+    lp.add_argument("--rrd", type=Path, help="with --rerun: write the solve recording here (default: OUT.solve.rrd)")
+    lp.add_argument("--serve", action="store_true", help="with --rerun: serve the web viewer on 127.0.0.1")
     lp.add_argument("--quiet", action="store_true")
     lp.set_defaults(run=cmd_learn)
 
@@ -389,7 +421,7 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--quiet", action="store_true")
     sp.set_defaults(run=cmd_simulate)
 
-    dp = sub.add_parser("demo", help="learn, check and plot the built-in openbox example")
+    dp = sub.add_parser("demo", help="learn, check, plot and simulate the built-in openbox example")
     dp.add_argument("--out", type=Path, default=Path("lpvds-demo"), help="folder for the outputs")
     dp.add_argument("--layout", default="per-joint")
     dp.set_defaults(run=cmd_demo, json=False)

@@ -125,18 +125,26 @@ def _urdf_with_absolute_meshes(robot) -> Path:
 
 
 def log_robot(rec, robot, t: np.ndarray, q: np.ndarray, *, rate: float = 30.0) -> None:
-    """The URDF (static) and its 7 joint transforms at ``rate`` [Hz] on the sim_time timeline."""
+    """The URDF (static) and its 7 joint transforms at ``rate`` [Hz] on the sim_time timeline,
+    sent as columns: T_joint(q) = T_origin · Rot(axis, q), as the URDF defines a revolute joint."""
     import rerun as rr
     import rerun.urdf as rru
+    from scipy.spatial.transform import Rotation
     urdf = _urdf_with_absolute_meshes(robot)
     rec.log_file_from_path(urdf, entity_path_prefix="world/robot", static=True)
     tree = rru.UrdfTree.from_file_path(urdf)
-    joints = [tree.get_joint_by_name(f"panda_joint{k + 1}") for k in range(q.shape[1])]
     step = max(1, int(round(1.0 / (rate * max(1e-9, float(np.median(np.diff(t))))))))
-    for i in range(0, len(t), step):
-        rec.set_time(TIMELINE, duration=float(t[i]))
-        for k, joint in enumerate(joints):
-            rec.log(f"world/robot/joints/{joint.name}", joint.compute_transform(float(q[i, k]), clamp=False))
+    idx = np.arange(0, len(t), step)
+    for k in range(q.shape[1]):
+        joint = tree.get_joint_by_name(f"panda_joint{k + 1}")
+        origin = Rotation.from_euler("xyz", joint.origin_rpy)   # URDF rpy: fixed axes x, y, z
+        rot = origin * Rotation.from_rotvec(np.outer(q[idx, k], joint.axis))
+        n = len(idx)
+        rec.send_columns(f"world/robot/joints/{joint.name}", indexes=[rr.TimeColumn(TIMELINE, duration=t[idx])],
+                         columns=rr.Transform3D.columns(translation=np.tile(joint.origin_xyz, (n, 1)),
+                                                        quaternion=rot.as_quat(),  # x, y, z, w
+                                                        parent_frame=[joint.parent_link] * n,
+                                                        child_frame=[joint.child_link] * n))
 
 
 class RoundLogger:

@@ -104,3 +104,16 @@ def test_simulate_rejects_a_model_of_the_wrong_size(tmp_path, small_demos):
     r = subprocess.run([sys.executable, "-m", "lpvds.cli", "simulate", str(tmp_path / "m3.npz")],
                        capture_output=True, text=True)
     assert r.returncode == 2 and "7 joints" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_learn_rerun_logs_every_round(tmp_path):
+    rrd = tmp_path / "solve.rrd"
+    r = subprocess.run([sys.executable, "-m", "lpvds.cli", "learn", str(OPENBOX), "--out", str(tmp_path / "m.npz"),
+                        "--workers", "0", "--rerun", "--rrd", str(rrd), "--json", "--rounds", "4"],
+                       capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    rounds = json.loads(r.stdout)["rounds"]
+    rows = rrd_rows(rrd)
+    assert rows["/solve/fit/proposals"] == rounds and rows["/solve/margin/composition"] == rounds
+    assert rows["/solve/fit/certified"] >= 1 and rows["/solve/solve_s/s6"] == rounds
+    assert rows["/solve/margin/lmi_s0"] == 1  # the final certificate's margins
