@@ -328,7 +328,7 @@ def cmd_demo(args) -> int:
     base = argparse.Namespace(json=False, quiet=False)
     rrd = out / "openbox-sim.rrd"
     learn = argparse.Namespace(**vars(base), data=OPENBOX, layout=args.layout, method="compositional",
-                               out=model_path, components="auto", xi=0.05, rounds=8, max_points=4000, seed=0,
+                               out=model_path, components="auto", xi=0.05, rounds=6, max_points=4000, seed=0,
                                workers=os.cpu_count() or 1, connect=None, zenoh_config=None, worker_timeout=10.0,
                                rerun=False, rrd=None, serve=False)
     rc = cmd_learn(learn)
@@ -356,7 +356,7 @@ def build_parser() -> argparse.ArgumentParser:
     lp.add_argument("--json", action="store_true", help="print one JSON object on stdout (tables go to stderr)")
     lp.add_argument("--components", default="auto", help="mixture components K per subsystem, or auto (BIC)")
     lp.add_argument("--xi", type=float, default=0.05, help="decay rate ξ in V̇ ≤ −ξV [1/s]")
-    lp.add_argument("--rounds", type=int, default=8, help="most negotiation rounds")
+    lp.add_argument("--rounds", type=int, default=6, help="most negotiation rounds")
     lp.add_argument("--max-points", type=int, default=4000, help="most training samples (evenly thinned)")
     lp.add_argument("--seed", type=int, default=0)
     lp.add_argument("--workers", type=int, default=os.cpu_count() or 1,

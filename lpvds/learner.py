@@ -115,7 +115,7 @@ class LPVDS:
 
     def __init__(self, layout: str | Layout = "per-joint", method: str = "compositional", *,
                  n_components: int | str = "auto", xi: float = 0.05, max_points: int = 4000,
-                 max_rounds: int = 8, seed: int = 0, backend=None,
+                 max_rounds: int = 6, seed: int = 0, backend=None,
                  on_round: Callable[[RoundReport], None] | None = None, check_samples: int = 100_000):
         self.layout = layout
         self.method = method
