@@ -189,6 +189,9 @@ class ZenohSubsystems:
                 if out is None:
                     continue
                 progressed = True
+                if p.request is None:
+                    self.on_event(f"subsystem {i} ready on worker {p.worker}: K = {out['K']}, "
+                                  f"mixture and Gram factor built in {out['setup_s']:.2f} s")
                 if p.request is None and items[k][1] is not None:   # the re-sent setup is in place
                     needs_setup.discard(i)
                     launch(i)
