@@ -11,13 +11,17 @@ from lpvds.errors import SolverError
 CLARABEL_OPTIONS = {"tol_gap_abs": 1e-7, "tol_gap_rel": 1e-7, "tol_feas": 1e-8, "max_iter": 300}
 
 
-def solve(problem, what: str) -> None:
+#: For inner steps whose answer is only a proposal (never part of a certificate): a looser gap.
+PROPOSAL_OPTIONS = {**CLARABEL_OPTIONS, "tol_gap_abs": 1e-5, "tol_gap_rel": 1e-5}
+
+
+def solve(problem, what: str, options: dict = CLARABEL_OPTIONS) -> None:
     """Solve a cvxpy problem with Clarabel; raise SolverError unless the status is "optimal"."""
     import cvxpy as cp
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", UserWarning)  # "solution may be inaccurate": we raise below
-            problem.solve(solver=cp.CLARABEL, **CLARABEL_OPTIONS)
+            problem.solve(solver=cp.CLARABEL, **options)
     except cp.SolverError as e:
         raise SolverError(f"{what}: Clarabel failed ({e})", "solver_error", problem) from None
     if problem.status != cp.OPTIMAL:

@@ -24,7 +24,7 @@ import numpy as np
 import scipy.linalg as sla
 
 from lpvds.errors import SolverError
-from lpvds.sdp import solve as solve_sdp
+from lpvds.sdp import CLARABEL_OPTIONS, PROPOSAL_OPTIONS, solve as solve_sdp
 from lpvds.mixture import Mixture, fit_mixture
 
 
@@ -195,10 +195,11 @@ class SubsystemSolver:
             self._build_problem(P)
         prob, theta, D, center_par, cap_par = self._problem
         m = self.n + self.p
-        cap = self.settings.d_max * np.eye(m) if cap is None else np.asarray(cap, dtype=float)
+        free = cap is None
+        cap = self.settings.d_max * np.eye(m) if free else np.asarray(cap, dtype=float)
         center = np.asarray(center, dtype=float)
         center_par.value, cap_par.value = (center + center.T) / 2, (cap + cap.T) / 2
-        solve_sdp(prob, "subsystem fit")
+        solve_sdp(prob, "subsystem fit", PROPOSAL_OPTIONS if free else CLARABEL_OPTIONS)
         A, B = split_theta(theta.value, self.K, self.n)
         Dv = (D.value + D.value.T) / 2
         return SubsystemSolution(A, B, P, Dv, self.fit_residual(theta.value),
