@@ -3,15 +3,32 @@
     python docs/screenshot.py MODEL --out docs/rerun-viewer.png
 
 Needs Debian's chromium (/usr/bin/chromium). The viewer is served by the rerun CLI on 127.0.0.1.
+
+``chromium --screenshot`` captures as soon as the page has loaded, before the wasm viewer has fetched the
+recording and drawn it (a blank dark page), so Chromium is driven over the DevTools protocol instead
+(``--remote-debugging-port`` on 127.0.0.1, a minimal stdlib WebSocket client below): open the viewer,
+wait until its canvas exists and consecutive captures stop changing, then ``Page.captureScreenshot``.
+Without a GPU the viewer renders through WebGL on SwiftShader (the "Software rasterizer" badge).
+Only 127.0.0.1 is reachable from the browser (``--host-resolver-rules``).
 """
 
 from __future__ import annotations
 
 import argparse
+import base64
+import io
+import itertools
+import json
+import os
+import socket
+import struct
 import subprocess
 import sys
 import tempfile
+import time
+import urllib.request
 from pathlib import Path
+from urllib.parse import urlsplit
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
@@ -24,13 +41,157 @@ from runtime.robot import load_panda  # noqa: E402
 from runtime.serve import WebViewer  # noqa: E402
 from runtime.simulation import simulate  # noqa: E402
 
+CHROMIUM_FLAGS = ["--headless=new", "--no-sandbox", "--disable-quic", "--no-first-run",
+                  "--disable-background-networking", "--disable-component-update", "--disable-sync",
+                  "--use-angle=swiftshader", "--enable-unsafe-swiftshader", "--ignore-gpu-blocklist",
+                  "--hide-scrollbars", "--remote-debugging-address=127.0.0.1", "--remote-debugging-port=0",
+                  # the viewer page also asks for fonts.googleapis.com, api.github.com (update check),
+                  # app.rerun.io (examples) and tel.rerun.io (telemetry): no name but 127.0.0.1 resolves, no DNS
+                  "--host-resolver-rules=MAP * ~NOTFOUND, EXCLUDE 127.0.0.1"]
+
+
+class DevTools:
+    """A minimal client of the Chrome DevTools protocol over one WebSocket (RFC 6455, text frames only)."""
+
+    def __init__(self, ws_url: str, timeout: float = 30.0):
+        u = urlsplit(ws_url)
+        self.sock = socket.create_connection((u.hostname, u.port), timeout=timeout)
+        key = base64.b64encode(os.urandom(16)).decode()
+        self.sock.sendall((f"GET {u.path} HTTP/1.1\r\nHost: {u.hostname}:{u.port}\r\nUpgrade: websocket\r\n"
+                           f"Connection: Upgrade\r\nSec-WebSocket-Key: {key}\r\nSec-WebSocket-Version: 13\r\n\r\n").encode())
+        head = b""
+        while b"\r\n\r\n" not in head:
+            chunk = self.sock.recv(4096)
+            if not chunk:
+                raise ConnectionError("DevTools closed the connection during the handshake")
+            head += chunk
+        status = head.split(b"\r\n", 1)[0]
+        if b" 101 " not in status:
+            raise ConnectionError(f"DevTools refused the WebSocket: {status!r}")
+        self.buf = head.split(b"\r\n\r\n", 1)[1]
+        self.ids = itertools.count(1)
+        self.errors: list[str] = []
+
+    def _read(self, n: int) -> bytes:
+        while len(self.buf) < n:
+            chunk = self.sock.recv(1 << 20)
+            if not chunk:
+                raise ConnectionError("DevTools closed the connection")
+            self.buf += chunk
+        out, self.buf = self.buf[:n], self.buf[n:]
+        return out
+
+    def _send(self, text: str) -> None:
+        data, mask = text.encode(), os.urandom(4)
+        n = len(data)
+        head = bytes([0x81]) + (bytes([0x80 | n]) if n < 126 else
+                                bytes([0x80 | 126]) + struct.pack(">H", n) if n < 1 << 16 else
+                                bytes([0x80 | 127]) + struct.pack(">Q", n))
+        self.sock.sendall(head + mask + bytes(b ^ mask[i % 4] for i, b in enumerate(data)))
+
+    def _recv(self) -> dict:
+        message = b""
+        while True:
+            b0, b1 = self._read(2)
+            n = b1 & 0x7F
+            if n == 126:
+                n = struct.unpack(">H", self._read(2))[0]
+            elif n == 127:
+                n = struct.unpack(">Q", self._read(8))[0]
+            payload = self._read(n)  # frames from the server are not masked
+            if b0 & 0x0F in (0x0, 0x1):  # continuation / text
+                message += payload
+                if b0 & 0x80:
+                    return json.loads(message)
+            elif b0 & 0x0F == 0x8:
+                raise ConnectionError("DevTools closed the WebSocket")
+
+    def call(self, method: str, **params) -> dict:
+        i = next(self.ids)
+        self._send(json.dumps({"id": i, "method": method, "params": params}))
+        while True:
+            m = self._recv()
+            if m.get("id") == i:
+                if "error" in m:
+                    raise RuntimeError(f"{method}: {m['error']}")
+                return m.get("result", {})
+            p = m.get("params", {})
+            if m.get("method") == "Runtime.exceptionThrown":
+                self.errors.append(p.get("exceptionDetails", {}).get("text", "exception"))
+            elif m.get("method") == "Runtime.consoleAPICalled" and p.get("type") == "error":
+                self.errors.append(" ".join(str(a.get("value", a.get("description", ""))) for a in p.get("args", [])))
+
+    def evaluate(self, expression: str):
+        return self.call("Runtime.evaluate", expression=expression, returnByValue=True).get("result", {}).get("value")
+
+    def close(self) -> None:
+        self.sock.close()
+
+
+def spread(png: bytes) -> int:
+    """Range of grey levels in the capture: a blank (single-colour) page gives ~0."""
+    from PIL import Image
+    lo, hi = Image.open(io.BytesIO(png)).convert("L").getextrema()
+    return hi - lo
+
+
+def capture(url: str, out: Path, *, width: int, height: int, wait_ms: int, min_ms: int = 8000) -> None:
+    """Open ``url`` in headless Chromium and write a PNG once the viewer has drawn and settled."""
+    with tempfile.TemporaryDirectory() as profile:
+        proc = subprocess.Popen(["/usr/bin/chromium", *CHROMIUM_FLAGS, f"--user-data-dir={profile}",
+                                 f"--window-size={width},{height}", "about:blank"],
+                                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        try:
+            port_file, deadline = Path(profile) / "DevToolsActivePort", time.monotonic() + 30
+            while not (port_file.exists() and port_file.read_text().strip()):
+                if proc.poll() is not None or time.monotonic() > deadline:
+                    raise RuntimeError("chromium did not open its DevTools port")
+                time.sleep(0.1)
+            port = int(port_file.read_text().split()[0])
+            with urllib.request.urlopen(f"http://127.0.0.1:{port}/json/list", timeout=10) as r:
+                page = next(t for t in json.load(r) if t["type"] == "page")
+            cdp = DevTools(page["webSocketDebuggerUrl"])
+            try:
+                cdp.call("Runtime.enable")
+                cdp.call("Page.enable")
+                cdp.call("Emulation.setDeviceMetricsOverride", width=width, height=height,
+                         deviceScaleFactor=1, mobile=False)
+                cdp.call("Page.navigate", url=url)
+                t0, previous, png = time.monotonic(), None, b""
+                while (elapsed := (time.monotonic() - t0) * 1000) < wait_ms:
+                    time.sleep(1.0)
+                    if not cdp.evaluate("!!document.querySelector('canvas') && document.readyState === 'complete'"):
+                        continue
+                    png = base64.b64decode(cdp.call("Page.captureScreenshot", format="png")["data"])
+                    if elapsed >= min_ms and png == previous and spread(png) > 32:
+                        break  # two identical, non-blank frames a second apart: loaded and drawn
+                    previous = png
+                else:
+                    print(f"warning: the viewer had not settled after {wait_ms} ms; keeping the last capture",
+                          file=sys.stderr)
+                if not png or spread(png) <= 32:
+                    raise RuntimeError("the viewer drew nothing (blank page); page errors: "
+                                       + ("; ".join(cdp.errors[-5:]) or "none"))
+            finally:
+                cdp.close()
+        finally:
+            proc.terminate()
+            try:
+                proc.wait(10)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_bytes(png)
+
 
 def main() -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("model", type=Path)
     ap.add_argument("--out", type=Path, default=ROOT / "docs" / "rerun-viewer.png")
-    ap.add_argument("--wait-ms", type=int, default=25000)
+    ap.add_argument("--wait-ms", type=int, default=90000, help="longest wait for the viewer to draw and settle")
+    ap.add_argument("--size", default="1600x1000", help="viewport WIDTHxHEIGHT in CSS pixels")
     args = ap.parse_args()
+    width, height = map(int, args.size.lower().split("x"))
     model, demos, robot = Model.load(args.model), load_demos(OPENBOX), load_panda()
     result = simulate(robot, model.f, demos.x[0][0], model.target, seconds=20)
     viewer = WebViewer()
@@ -39,13 +200,7 @@ def main() -> int:
         viz.log_joint_series(rec, demos, result)
         viz.log_task_space(rec, robot, demos, result)
         rec.flush()
-        with tempfile.TemporaryDirectory() as profile:
-            cmd = ["/usr/bin/chromium", "--headless=new", "--no-sandbox", "--disable-quic", "--no-first-run",
-                   "--disable-background-networking", "--disable-component-update", "--disable-sync",
-                   "--use-angle=swiftshader", "--enable-unsafe-swiftshader", "--ignore-gpu-blocklist",
-                   f"--user-data-dir={profile}", "--window-size=1600,1000", "--hide-scrollbars",
-                   f"--timeout={args.wait_ms}", f"--screenshot={args.out.resolve()}", viewer.web_url]
-            subprocess.run(cmd, check=True, timeout=args.wait_ms / 1000 + 60, capture_output=True)
+        capture(viewer.web_url, args.out.resolve(), width=width, height=height, wait_ms=args.wait_ms)
         viz.close_recording(rec)
     finally:
         viewer.stop()

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 import shutil
+import signal
 import socket
 import subprocess
 import sys
@@ -30,7 +31,8 @@ class WebViewer:
         env = dict(os.environ, TELEMETRY_ENABLED="false")
         self.proc = subprocess.Popen([rerun_cli(), "--serve-web", "--bind", "127.0.0.1", "--port", str(self.grpc_port),
                                       "--web-viewer-port", str(self.web_port)], env=env,
-                                     stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+                                     stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                                     start_new_session=True)  # `rerun` is a wrapper: stop its whole group
         deadline = time.monotonic() + 20
         while True:
             try:
@@ -50,9 +52,13 @@ class WebViewer:
         return f"http://127.0.0.1:{self.web_port}/?url={self.grpc_url}"
 
     def stop(self) -> None:
-        if self.proc.poll() is None:
-            self.proc.terminate()
+        for sig in (signal.SIGTERM, signal.SIGKILL):
+            try:
+                os.killpg(self.proc.pid, sig)
+            except ProcessLookupError:
+                return
             try:
                 self.proc.wait(5)
+                return
             except subprocess.TimeoutExpired:
-                self.proc.kill()
+                continue

@@ -21,6 +21,7 @@ os.environ.setdefault("TELEMETRY_ENABLED", "false")  # no usage analytics from t
 
 RED, BLUE, BLACK, GREY = [214, 39, 40], [31, 119, 180], [20, 20, 20], [150, 150, 150]
 TIMELINE = "sim_time"
+BASE_FRAME = "panda_link0"  # the URDF's root link: Pinocchio's forward kinematics are in this frame
 
 
 def blueprint(n_joints: int = 7):
@@ -95,7 +96,8 @@ def _triads(rec, path, pos, rot, every, length=0.04):
     origins = np.repeat(pos[idx], 3, axis=0)
     vectors = np.concatenate([rot[i].T * length for i in idx])  # columns of R: the frame's x, y, z axes
     colors = np.tile([[220, 40, 40], [40, 180, 40], [40, 80, 220]], (len(idx), 1))
-    rec.log(path, rr.Arrows3D(origins=origins, vectors=vectors, colors=colors), static=True)
+    rec.log(path, rr.Arrows3D(origins=origins, vectors=vectors, colors=colors), rr.CoordinateFrame(BASE_FRAME),
+            static=True)
 
 
 def log_task_space(rec, robot, demos, result, *, robot_rate: float = 30.0) -> None:
@@ -104,13 +106,16 @@ def log_task_space(rec, robot, demos, result, *, robot_rate: float = 30.0) -> No
     rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
     if demos is not None:
         paths = [robot.ee_pose(x[::10])[0] for x in demos.x]
-        rec.log("world/paths/demos", rr.LineStrips3D(paths, colors=[RED], radii=0.002), static=True)
+        rec.log("world/paths/demos", rr.LineStrips3D(paths, colors=[RED], radii=0.002), rr.CoordinateFrame(BASE_FRAME),
+                static=True)
     if len(result.plan):
         pos, rot = robot.ee_pose(result.plan[::5])
-        rec.log("world/paths/ds", rr.LineStrips3D([pos], colors=[BLUE], radii=0.003), static=True)
+        rec.log("world/paths/ds", rr.LineStrips3D([pos], colors=[BLUE], radii=0.003), rr.CoordinateFrame(BASE_FRAME),
+                static=True)
         _triads(rec, "world/triads/ds", pos, rot, max(1, len(pos) // 12))
     pos, rot = robot.ee_pose(result.q[::50])
-    rec.log("world/paths/robot", rr.LineStrips3D([pos], colors=[BLACK], radii=0.0025), static=True)
+    rec.log("world/paths/robot", rr.LineStrips3D([pos], colors=[BLACK], radii=0.0025), rr.CoordinateFrame(BASE_FRAME),
+            static=True)
     _triads(rec, "world/triads/robot", pos, rot, max(1, len(pos) // 12))
     log_robot(rec, robot, result.t, result.q, rate=robot_rate)
 
