@@ -193,3 +193,33 @@ def test_twenty_kill_a_worker_runs_lose_no_job():
     sys.path.insert(0, str(DEPLOY.parent / "bench"))
     import kill_loop
     assert kill_loop.main(["--runs", "20"]) == 0
+
+
+def test_two_jobs_at_once_on_the_same_workers(coordinator_session, workers, small_demos, small_demos_4d):
+    """Two coordinators' jobs interleave on the same workers; each gets its own answers."""
+    session, _ = coordinator_session
+    probe = ZenohSubsystems(session, wait_for_workers=60)
+    wait_for(probe, 3)
+    probe.close()
+    results, errors = {}, []
+
+    def job(name, demos):
+        try:
+            backend = ZenohSubsystems(session, wait_for_workers=10)
+            results[name] = (LPVDS("per-joint", backend=backend, n_components=2).fit_demos(demos), backend.job)
+            backend.close()
+        except Exception as e:  # reported below
+            errors.append(e)
+
+    threads = [threading.Thread(target=job, args=a) for a in (("3d", small_demos), ("4d", small_demos_4d))]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(120)
+    assert not errors, errors
+    assert results["3d"][1] != results["4d"][1]
+    for name, demos in (("3d", small_demos), ("4d", small_demos_4d)):
+        est = results[name][0]
+        alone = LPVDS("per-joint", n_components=2).fit_demos(demos)
+        assert est.certificate_.certified and est.model_.n == demos.n
+        assert est.fit_rel_error_ == pytest.approx(alone.fit_rel_error_, rel=1e-6)
