@@ -68,7 +68,7 @@ def cmd_learn(args) -> int:
 
     n_comp = args.components if args.components == "auto" else int(args.components)
     learner = LPVDS(args.layout, args.method, n_components=n_comp, xi=args.xi, max_points=args.max_points,
-                    max_rounds=args.rounds, seed=args.seed, on_round=on_round_all)
+                    max_rounds=args.rounds, seed=args.seed, on_round=on_round_all, refine_p=args.refine_p)
     args.connect = zenoh_connect
     distributed = args.method == "compositional" and (args.connect or args.zenoh_config or args.workers > 0)
     if distributed:
@@ -330,7 +330,7 @@ def cmd_demo(args) -> int:
     learn = argparse.Namespace(**vars(base), data=OPENBOX, layout=args.layout, method="compositional",
                                out=model_path, components="auto", xi=0.05, rounds=6, max_points=4000, seed=0,
                                workers=os.cpu_count() or 1, connect=None, zenoh_config=None, worker_timeout=10.0,
-                               rerun=False, rrd=None, serve=False)
+                               rerun=False, rrd=None, serve=False, refine_p=False)
     rc = cmd_learn(learn)
     print()
     rc = max(rc, cmd_check(argparse.Namespace(**vars(base), model=model_path, data=OPENBOX, samples=100_000)))
@@ -359,6 +359,8 @@ def build_parser() -> argparse.ArgumentParser:
     lp.add_argument("--rounds", type=int, default=6, help="most negotiation rounds")
     lp.add_argument("--max-points", type=int, default=4000, help="most training samples (evenly thinned)")
     lp.add_argument("--seed", type=int, default=0)
+    lp.add_argument("--refine-p", action="store_true",
+                    help="alternate P-steps and re-fits after the solve (P otherwise stays at its Lyapunov start)")
     lp.add_argument("--workers", type=int, default=os.cpu_count() or 1,
                     help="solve subsystems in N local worker processes over Zenoh on loopback "
                          "(default: the number of cores; 0: in this process)")

@@ -17,7 +17,7 @@ from lpvds.subsystem import SubsystemSolution, SubsystemSolver, dissipativity_lm
 
 
 def solve_coupled(layout: Layout, solvers: list[SubsystemSolver], *, eps: float = 1e-3,
-                  alternations: int = 2) -> list[SubsystemSolution]:
+                  alternations: int = 0) -> list[SubsystemSolution]:
     """Joint fit of all subsystems (their Gram factors and mixtures taken from ``solvers``)."""
     import cvxpy as cp
     Ps = [sv.P_init for sv in solvers]

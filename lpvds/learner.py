@@ -109,6 +109,8 @@ class LPVDS:
     max_points: training samples kept (every s-th). backend: who solves subsystems (default: this
     process); it has ``start(slices, settings)`` and is called with a list of SolveRequest.
     on_round: called with each negotiation RoundReport. check_samples: states sampled by the check.
+    refine_p: alternate P-steps (maximal LMI slack for fixed A, B) and re-fits after the solve
+    (P otherwise stays at its Lyapunov initialisation; on the Panda tasks refining changed nothing).
 
     After ``fit``: model_, certificate_, rounds_, timings_, fit_rel_error_, mse_, layout_.
     """
@@ -116,7 +118,8 @@ class LPVDS:
     def __init__(self, layout: str | Layout = "per-joint", method: str = "compositional", *,
                  n_components: int | str = "auto", xi: float = 0.05, max_points: int = 4000,
                  max_rounds: int = 6, seed: int = 0, backend=None,
-                 on_round: Callable[[RoundReport], None] | None = None, check_samples: int = 100_000):
+                 on_round: Callable[[RoundReport], None] | None = None, check_samples: int = 100_000,
+                 refine_p: bool = False):
         self.layout = layout
         self.method = method
         self.n_components = n_components
@@ -127,6 +130,7 @@ class LPVDS:
         self.backend = backend
         self.on_round = on_round
         self.check_samples = check_samples
+        self.refine_p = refine_p
 
     # -- fitting -------------------------------------------------------------------------------
     def fit(self, X: np.ndarray, X_dot: np.ndarray, target: np.ndarray | None = None) -> "LPVDS":
@@ -180,7 +184,8 @@ class LPVDS:
                     return r
 
                 result = negotiate(layout, backend, rate=rate,
-                                   settings=NegotiationSettings(max_rounds=self.max_rounds, rho=settings.rho),
+                                   settings=NegotiationSettings(max_rounds=self.max_rounds, rho=settings.rho,
+                                                                refine_p=self.refine_p),
                                    on_round=relative)
                 sols = result.solutions
             elif self.method == "coupled":
@@ -188,7 +193,7 @@ class LPVDS:
             elif self.method == "monolithic":
                 m = layout.n
                 cap = -NegotiationSettings().eps * np.eye(m)  # the same composition margin as the others
-                sols = list(backend([SolveRequest(0, 0, cap, cap, None, True)]))
+                sols = list(backend([SolveRequest(0, 0, cap, cap, None, self.refine_p)]))
             else:
                 sols = [sv.least_squares() for sv in backend.solvers]
         finally:

@@ -83,7 +83,9 @@ class NegotiationSettings:
     tol: stop when a certification improves the fit by less than this (relative);
     certify_every: rounds between certifications; budget_scale: first small-gain budgets, relative
     to the data's rate ‖ẋ‖/‖x‖; eps: composition margin; s_min: least D11 eigenvalue handed out;
-    relaxation: ADMM over-relaxation α in (0, 2) (1.8: the same fit in 6 rounds as 8 plain ones)."""
+    relaxation: ADMM over-relaxation α in (0, 2) (1.8: the same fit in 6 rounds as 8 plain ones);
+    refine_p: a last certified round that alternates P-steps and re-fits for subsystems with n_i > 1
+    (off by default: on the Panda tasks it changed the fit by < 1e-8 and cost 0.3 s)."""
 
     max_rounds: int = 6
     rho: float = 0.3
@@ -93,6 +95,7 @@ class NegotiationSettings:
     eps: float = 1e-3
     s_min: float = 1e-3
     relaxation: float = 1.8
+    refine_p: bool = False
 
 
 def negotiate(layout: Layout, solve_subsystems: SolveSubsystems, *, rate: float = 1.0,
@@ -141,7 +144,7 @@ def negotiate(layout: Layout, solve_subsystems: SolveSubsystems, *, rate: float 
             on_round(rep)
         if last or (certify and r > 0 and gain < settings.tol):
             break
-    if any(s.n > 1 for s in layout.subsystems):  # a last certified round with P refined
+    if settings.refine_p and any(s.n > 1 for s in layout.subsystems):  # a last round with P refined
         t0 = time.perf_counter()
         refined = list(solve_subsystems([SolveRequest(i, r + 1, result.budgets[i], result.budgets[i],
                                                       result.solutions[i].P, True) for i in range(N)]))
