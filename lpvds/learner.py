@@ -75,11 +75,23 @@ class LocalSubsystems:
         self._pool.shutdown()
 
 
+_WARM = False
+
+
 def import_solvers() -> float:
-    """Import cvxpy and scikit-learn's mixtures (a fixed start-up cost); returns the seconds spent."""
+    """Import cvxpy and scikit-learn and run each once on a toy problem (their lazy imports and
+    first-call set-up are a fixed start-up cost, once per process); returns the seconds spent."""
+    global _WARM
     t0 = time.perf_counter()
-    import cvxpy  # noqa: F401
-    import sklearn.mixture  # noqa: F401
+    if not _WARM:
+        import cvxpy as cp
+
+        from lpvds.mixture import fit_mixture
+        from lpvds.sdp import solve
+        fit_mixture(np.linspace(0.0, 1.0, 20)[:, None], 2)
+        X = cp.Variable((2, 2), symmetric=True)
+        solve(cp.Problem(cp.Minimize(cp.trace(X)), [X >> np.eye(2)]), "warm-up")
+        _WARM = True
     return time.perf_counter() - t0
 
 
