@@ -93,7 +93,7 @@ class ZenohSubsystems:
         workers = self._wait_for_workers()
         self.assignment = {i: workers[i % len(workers)] for i in range(len(slices))}
         self.attempts = {i: 0 for i in range(len(slices))}
-        self._run([(i, None) for i in range(len(slices))])
+        self.setup_s = [msg["setup_s"] for msg in self._run([(i, None) for i in range(len(slices))])]
 
     def __call__(self, requests: Sequence[SolveRequest]) -> list[SubsystemSolution]:
         return self._run([(r.subsystem, r) for r in requests])

@@ -260,7 +260,7 @@ def cmd_simulate(args) -> int:
         print(_json({**summary, "mode": args.mode, "rrd": str(args.rrd or Path(args.model).with_suffix(".sim.rrd"))
                      if not (args.serve or args.rerun_url) else None}))
     _finish_rerun(args, rec, viewer)
-    return EXIT_OK if result.converged else EXIT_NOT_CERTIFIED
+    return EXIT_OK  # a run that did not converge within --seconds is reported ("converged": false), not an error
 
 
 # -- check ----------------------------------------------------------------------------------------
@@ -343,6 +343,46 @@ def cmd_demo(args) -> int:
     return rc
 
 
+# -- bench ----------------------------------------------------------------------------------------
+def cmd_bench(args) -> int:
+    from lpvds import benchmark
+    if args.compare:
+        print(benchmark.compare(*args.compare))
+        return EXIT_OK
+    from lpvds.data import load_demos
+    from lpvds.examples import OPENBOX
+    tasks = [load_demos(p) for p in (args.data or [OPENBOX])]
+    try:
+        ns = [int(v) for v in args.n.split(",")]
+    except ValueError:
+        raise LPVDSError(f"--n takes comma-separated dimensions, e.g. 7,14,28,56, not {args.n!r}") from None
+    rows = []
+    for n in ns:
+        demos = benchmark.dataset(tasks, n)
+        name = Path(tasks[0].source).stem if n == 7 else f"{n // 7} arms"
+        for method in args.methods.split(","):
+            if method == "monolithic" and n > args.max_monolithic_n:
+                _say(args, f"n = {n}: monolithic skipped (above --max-monolithic-n {args.max_monolithic_n}; "
+                           f"it grows like n^3.7)")
+                continue
+            layout = benchmark.layout_for(n) if method == "compositional" else "monolithic"
+            _say(args, f"n = {n}: {method} ...")
+            rows.append(benchmark.run_row(demos, name, layout, method))
+            print(benchmark.table(rows[-1:]).splitlines()[-1] if len(rows) > 1 else benchmark.table(rows), flush=True)
+    exps = benchmark.fitted_exponents(rows)
+    print("\n" + benchmark.table(rows))
+    if exps:
+        print("time ∝ n^k: " + ", ".join(f"{m} k = {k:.2f}" for m, k in exps.items()))
+    if args.json:
+        tmp = Path(str(args.json) + ".tmp")
+        tmp.write_text(json.dumps({"rows": rows, "exponents": exps}, indent=1))
+        tmp.replace(args.json)
+        print(f"rows written to {args.json}")
+    if args.png:
+        print(f"plot written to {benchmark.plot(rows, args.png)}")
+    return EXIT_OK
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="lpvds", description="Certified compositional LPV-DS learning.")
     sub = p.add_subparsers(dest="command", required=True)
@@ -422,6 +462,17 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--json", action="store_true")
     sp.add_argument("--quiet", action="store_true")
     sp.set_defaults(run=cmd_simulate)
+
+    bp = sub.add_parser("bench", help="compositional vs monolithic vs least squares, by state dimension")
+    bp.add_argument("--n", default="7,14,28", help="dimensions, multiples of 7 (arms stacked), e.g. 7,14,28,56")
+    bp.add_argument("--data", type=Path, action="append", help="tasks the arms perform (default: the built-in example)")
+    bp.add_argument("--methods", default="compositional,monolithic,lstsq")
+    bp.add_argument("--max-monolithic-n", type=int, default=28, help="skip the monolithic method above this n")
+    bp.add_argument("--json", type=Path, help="save the rows ({\"rows\": [...]})")
+    bp.add_argument("--png", type=Path, help="log-log plot of time vs n with fitted exponents")
+    bp.add_argument("--compare", type=Path, nargs=2, metavar=("A", "B"), help="compare two saved runs")
+    bp.add_argument("--quiet", action="store_true")
+    bp.set_defaults(run=cmd_bench)
 
     dp = sub.add_parser("demo", help="learn, check, plot and simulate the built-in openbox example")
     dp.add_argument("--out", type=Path, default=Path("lpvds-demo"), help="folder for the outputs")

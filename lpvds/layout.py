@@ -111,19 +111,29 @@ def groups(n: int, owns: list[list[int]], reads: list[list[int]] | None = None) 
                   "groups=" + json.dumps(owns, separators=(",", ":")))
 
 
+def per_arm(n: int, joints: int = 7) -> Layout:
+    """Several arms side by side: each arm (``joints`` consecutive coordinates) a subsystem that
+    reads none of the others (arms that do not interact)."""
+    if n % joints:
+        raise LayoutError(f"per-arm needs n to be a multiple of {joints}, got n = {n}")
+    return Layout(n, tuple(Subsystem(tuple(range(a, a + joints))) for a in range(0, n, joints)), "per-arm")
+
+
 def monolithic(n: int) -> Layout:
     """One subsystem that owns everything and reads nothing (the classic LPV-DS)."""
     return Layout(n, (Subsystem(tuple(range(n))),), "monolithic")
 
 
 def parse_layout(spec: str, n: int) -> Layout:
-    """Layout from the CLI's ``--layout``: 'per-joint', 'monolithic', 'groups=[[..],..][;reads=[[..],..]]',
+    """Layout from the CLI's ``--layout``: 'per-joint', 'per-arm', 'monolithic', 'groups=[[..],..][;reads=[[..],..]]',
     or the path of a JSON/TOML file with ``subsystems = [{owns = [...], reads = [...]}, ...]``."""
     spec = spec.strip()
     if spec == "per-joint":
         return per_joint(n)
     if spec == "monolithic":
         return monolithic(n)
+    if spec == "per-arm":
+        return per_arm(n)
     if spec.startswith("groups="):
         m = re.fullmatch(r"groups=(\[.*?\]\])(?:;reads=(\[.*\]))?", spec.replace(" ", ""))
         try:
@@ -145,4 +155,5 @@ def parse_layout(spec: str, n: int) -> Layout:
         except (ValueError, UnicodeDecodeError) as e:
             raise LayoutError(f"layout file {path}: {e}") from None
         return Layout.from_dict(d, n)
-    raise LayoutError(f"unknown layout {spec!r}: use per-joint, monolithic, groups=[[...],...] or a .json/.toml file")
+    raise LayoutError(f"unknown layout {spec!r}: use per-joint, per-arm, monolithic, groups=[[...],...] "
+                      f"or a .json/.toml file")

@@ -49,6 +49,7 @@ class LocalSubsystems:
     def start(self, slices: Sequence[SubsystemData], settings: SolverSettings) -> None:
         # serially: the mixture fits hold the GIL, threads would only add contention
         self.solvers = [SubsystemSolver(d, settings) for d in slices]
+        self.setup_s = [sv.timings["mixture_s"] + sv.timings["gram_s"] for sv in self.solvers]
 
     def __call__(self, requests: Sequence[SolveRequest]) -> list[SubsystemSolution]:
         # one task per subsystem: its compiled problem holds parameter values, so two requests
@@ -233,6 +234,7 @@ class LPVDS:
         self.mse_ = mse(q_dot, f_q)
         self.timings_ = Timings(t_imports, t_data - t_start, t_mix - t_data, t_solve - t_mix, t_comp - t_solve, t_check - t_comp)
         self.solutions_ = sols
+        self.setup_s_ = list(getattr(backend, "setup_s", []))  # each subsystem's mixture + Gram factor [s]
         model.provenance.update(fit_rel_error=self.fit_rel_error_, mse=self.mse_)
         return self
 

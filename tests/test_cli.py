@@ -81,3 +81,26 @@ def test_panda_example_per_joint(tmp_path):
     c = lpvds("check", model, OPENBOX, "--json")
     assert c.returncode == 0, c.stderr
     assert json.loads(c.stdout)["converged"] == 1.0
+
+
+def test_bench_rows_and_compare(tmp_path):
+    out, png = tmp_path / "b.json", tmp_path / "b.png"
+    r = lpvds("bench", "--n", "7", "--methods", "compositional,lstsq", "--json", out, "--png", png)
+    assert r.returncode == 0, r.stderr
+    rows = json.loads(out.read_text())["rows"]
+    assert [row["method"] for row in rows] == ["compositional", "lstsq"]
+    for key in ("n", "layout", "method", "certified", "fit_rel_error", "wall_s", "makespan_s"):
+        assert all(key in row for row in rows)
+    assert rows[0]["certified"] and rows[1]["fit_rel_error"] <= rows[0]["fit_rel_error"]
+    assert png.read_bytes()[:4] == b"\x89PNG"
+    c = lpvds("bench", "--compare", out, out)
+    assert c.returncode == 0 and c.stdout.count("1.00") >= 4
+
+
+def test_per_arm_layout():
+    from lpvds.layout import LayoutError, parse_layout
+    lay = parse_layout("per-arm", 14)
+    assert [s.owns for s in lay.subsystems] == [tuple(range(7)), tuple(range(7, 14))]
+    assert all(not s.reads for s in lay.subsystems)
+    with pytest.raises(LayoutError, match="multiple of 7"):
+        parse_layout("per-arm", 10)

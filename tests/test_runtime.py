@@ -77,7 +77,7 @@ def test_simulate_cli_writes_a_recording_rerun_can_read(model_file, tmp_path):
     rrd = tmp_path / "run.rrd"
     r = subprocess.run([sys.executable, "-m", "lpvds.cli", "simulate", str(model_file), "--data", str(OPENBOX),
                         "--seconds", "3", "--rrd", str(rrd), "--json"], capture_output=True, text=True)
-    assert r.returncode in (0, 3), r.stderr  # 3 s is too short to converge: exit 3, but a full recording
+    assert r.returncode == 0, r.stderr  # 3 s is too short to converge: reported, with a full recording
     out = json.loads(r.stdout)
     for key in ("final_error_rad", "tracking_rms_rad", "realtime_factor", "max_torque_ratio", "converged"):
         assert key in out

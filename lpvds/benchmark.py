@@ -1,0 +1,120 @@
+"""Side-by-side benchmark rows: compositional vs monolithic vs the least-squares floor, by n.
+
+Data sets: n = 7 is the openbox example; n = 7·a stacks a arms (``lpvds.stacking``) doing the
+given tasks. Layouts: per-joint at n = 7, per-arm above (each arm a subsystem). makespan_s is the
+critical path with one worker per subsystem: data + the slowest subsystem set-up + Σ over rounds
+of the slowest subsystem solve + composition + check (for monolithic, makespan = wall).
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+from lpvds.data import Demos
+from lpvds.evaluation import score_rollouts
+from lpvds.layout import Layout, per_arm
+from lpvds.learner import LPVDS
+from lpvds.stacking import stack_arms
+
+COLUMNS = ("data", "n", "layout", "method", "K", "fit_rel_error", "rmse", "dtw", "certified", "margin", "wall_s",
+           "makespan_s", "workers")
+
+
+def dataset(tasks: list[Demos], n: int) -> Demos:
+    if n % 7:
+        raise ValueError(f"n must be a multiple of 7 (arms of a Panda), got {n}")
+    return tasks[0] if n == 7 else stack_arms(tasks, n // 7)
+
+
+def layout_for(n: int) -> Layout | str:
+    return "per-joint" if n == 7 else per_arm(n)
+
+
+def run_row(demos: Demos, name: str, layout, method: str, *, workers: int = 1) -> dict:
+    t0 = time.perf_counter()
+    est = LPVDS(layout, method).fit_demos(demos)
+    wall = time.perf_counter() - t0
+    tm = est.timings_
+    if method == "compositional":
+        setup = max(est.setup_s_) if est.setup_s_ else tm.mixtures_s
+        solves = sum(max(r.solve_s) for r in est.rounds_)
+        makespan = tm.data_s + setup + solves + tm.composition_s + tm.check_s
+    else:
+        makespan = wall
+    scores = score_rollouts(est.model_, demos)
+    return {"data": name, "n": est.model_.n, "layout": est.layout_.name, "method": method,
+            "K": max(p.mixture.n_components for p in est.model_.parts), "fit_rel_error": est.fit_rel_error_,
+            "rmse": scores.rmse, "dtw": scores.dtw, "converged": scores.converged,
+            "certified": bool(est.certificate_.certified), "margin": est.certificate_.margin, "wall_s": wall,
+            "makespan_s": makespan, "workers": workers}
+
+
+def fitted_exponents(rows: list[dict]) -> dict:
+    """Slope of log(time) against log(n) per method (makespan for compositional, wall otherwise)."""
+    out = {}
+    for method in sorted({r["method"] for r in rows}):
+        pts = [(r["n"], r["makespan_s"]) for r in rows if r["method"] == method and r["makespan_s"] > 0]
+        if len({n for n, _ in pts}) >= 2:
+            n, t = np.array(pts, dtype=float).T
+            out[method] = float(np.polyfit(np.log(n), np.log(t), 1)[0])
+    return out
+
+
+def table(rows: list[dict]) -> str:
+    head = (f"{'data':<18} {'n':>3} {'layout':<12} {'method':<13} {'K':>2} {'fit':>7} {'RMSE':>7} {'DTW':>7} "
+            f"{'cert':>4} {'margin':>8} {'wall s':>8} {'makespan s':>10} {'workers':>7}")
+    lines = [head, "-" * len(head)]
+    for r in rows:
+        lay = r["layout"] if len(r["layout"]) <= 12 else r["layout"][:9] + "..."
+        lines.append(f"{r['data'][:18]:<18} {r['n']:>3} {lay:<12} {r['method']:<13} {r['K']:>2} {r['fit_rel_error']:>7.4f} "
+                     f"{r['rmse']:>7.3f} {r['dtw']:>7.3f} {'yes' if r['certified'] else 'NO':>4} {r['margin']:>8.1e} "
+                     f"{r['wall_s']:>8.2f} {r['makespan_s']:>10.2f} {r['workers']:>7}")
+    return "\n".join(lines)
+
+
+def compare(a: Path, b: Path) -> str:
+    """Rows of two saved runs matched on (n, layout, method): fit and time ratios b / a."""
+    def load(p):
+        d = json.loads(Path(p).read_text())
+        return {(r["n"], r["layout"], r["method"]): r for r in (d["rows"] if isinstance(d, dict) else d)}
+    ra, rb = load(a), load(b)
+    lines = [f"{'n':>3} {'layout':<12} {'method':<13} {'fit A':>7} {'fit B':>7} {'fit B/A':>7} {'makespan A':>10} "
+             f"{'makespan B':>10} {'B/A':>6}"]
+    for key in sorted(set(ra) & set(rb)):
+        x, y = ra[key], rb[key]
+        lines.append(f"{key[0]:>3} {key[1][:12]:<12} {key[2]:<13} {x['fit_rel_error']:>7.4f} {y['fit_rel_error']:>7.4f} "
+                     f"{y['fit_rel_error'] / x['fit_rel_error']:>7.2f} {x['makespan_s']:>10.2f} {y['makespan_s']:>10.2f} "
+                     f"{y['makespan_s'] / x['makespan_s']:>6.2f}")
+    only = sorted(set(ra) ^ set(rb))
+    if only:
+        lines.append(f"in one run only: {only}")
+    return "\n".join(lines)
+
+
+def plot(rows: list[dict], path: Path) -> Path:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, ax = plt.subplots(figsize=(6, 4.2))
+    exps = fitted_exponents(rows)
+    for method, style in (("compositional", "o-"), ("monolithic", "s--"), ("lstsq", "^:")):
+        pts = sorted((r["n"], r["makespan_s"]) for r in rows if r["method"] == method)
+        if pts:
+            n, t = zip(*pts)
+            label = method + (f" (∝ n^{exps[method]:.2f})" if method in exps else "")
+            ax.loglog(n, t, style, label=label)
+    ax.set_xlabel("state dimension n")
+    ax.set_ylabel("time [s] (compositional: makespan)")
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.tmp.png")
+    fig.savefig(tmp, dpi=110)
+    plt.close(fig)
+    tmp.replace(path)
+    return path
