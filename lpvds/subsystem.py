@@ -22,6 +22,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import scipy.linalg as sla
+import scipy.sparse as sp
 
 from lpvds.errors import SolverError
 from lpvds.sdp import CLARABEL_OPTIONS, PROPOSAL_OPTIONS, solve as solve_sdp
@@ -169,16 +170,21 @@ class SubsystemSolver:
         # L_k = H_k vec(Θ) + L_k(0) − D: the Θ-part as one constant matrix per k keeps the
         # expression tree a few nodes deep (compiling is then ~10× faster than atom by atom)
         vec_theta = cp.vec(theta, order="F")
-        basis = np.eye(K * m * n)
         zero = np.zeros((m, m))
-        H = np.zeros((K, m * m, K * m * n))
-        for j in range(K * m * n):
-            A_j, B_j = split_theta(basis[j].reshape((K * m, n), order="F"), K, n)
+        rows, cols, vals = ([[] for _ in range(K)] for _ in range(3))
+        for j in range(K * m * n):   # the image of each basis vector of Θ (sparse: ~2m entries)
+            e = np.zeros(K * m * n)
+            e[j] = 1.0
+            A_j, B_j = split_theta(e.reshape((K * m, n), order="F"), K, n)
             k = (j % (K * m)) // m
-            H[k, :, j] = dissipativity_lmi(A_j[k], B_j[k], P, zero, 0.0, p).ravel(order="F")
+            col = dissipativity_lmi(A_j[k], B_j[k], P, zero, 0.0, p).ravel(order="F")
+            nz = np.flatnonzero(col)
+            rows[k].append(nz); cols[k].append(np.full(len(nz), j)); vals[k].append(col[nz])
         offset = dissipativity_lmi(np.zeros((n, n)), np.zeros((n, p)), P, zero, s.xi, p)
         for k in range(K):
-            L = cp.reshape(H[k] @ vec_theta, (m, m), order="F") + offset - D
+            H = sp.csr_matrix((np.concatenate(vals[k]), (np.concatenate(rows[k]), np.concatenate(cols[k]))),
+                              shape=(m * m, K * m * n))
+            L = cp.reshape(H @ vec_theta, (m, m), order="F") + offset - D
             cons.append((L + L.T) / 2 << -s.eps * np.eye(m))
         cost = (cp.sum_squares(self.R.T @ theta @ np.diag(self.sqrt_w) - self.C)
                 + s.rho / 2 * cp.sum_squares(D - center))
