@@ -86,8 +86,9 @@ def cmd_learn(args) -> int:
     rows = []
     for i, (sub, sol) in enumerate(zip(learner.layout_.subsystems, learner.solutions_)):
         rows.append({"subsystem": i, "owns": list(sub.owns), "reads": list(sub.reads), "K": sol.mixture.n_components,
-                     "fit": sol.fit, "lmi_max": cert.lmi_max[i], "mu": float(model.mu[i]), "solve_s": sol.solve_s})
-    _say(args, "", f"{'sub':>3} {'owns':<12} {'reads':>5} {'K':>2} {'fit':>9} {'λmax LMI':>10} {'μ':>7}",
+                     "fit": learner.subsystem_fit_[i], "lmi_max": cert.lmi_max[i], "mu": float(model.mu[i]),
+                     "solve_s": sol.solve_s})
+    _say(args, "", f"{'sub':>3} {'owns':<12} {'reads':>5} {'K':>2} {'rel. err':>9} {'λmax LMI':>10} {'μ':>7}",
          *[f"{r['subsystem']:>3} {str(r['owns']):<12} {len(r['reads']):>5} {r['K']:>2} {r['fit']:>9.4g} "
            f"{r['lmi_max']:>10.3g} {r['mu']:>7.3g}" for r in rows],
          "", f"{'certified' if cert.certified else 'NOT CERTIFIED'}: margin {cert.margin:.3g}, "
@@ -98,7 +99,7 @@ def cmd_learn(args) -> int:
          f"{len(learner.rounds_)} rounds)",
          f"time: data {tm.data_s:.3f} s, mixtures {tm.mixtures_s:.3f} s, subsystem solves {tm.solves_s:.3f} s, "
          f"composition {tm.composition_s:.3f} s, check {tm.check_s:.3f} s  (learn {tm.total_s:.3f} s; "
-         f"+ {tm.imports_s:.2f} s importing cvxpy and scikit-learn)",
+         f"+ {tm.imports_s + getattr(args, 'startup_s', 0.0):.2f} s start-up: importing and warming cvxpy, scikit-learn)",
          f"model written to {args.out}")
     if args.json:
         print(_json({"certified": cert.certified, "fit_rel_error": learner.fit_rel_error_, "mse": learner.mse_,
@@ -145,7 +146,7 @@ def _fit_distributed(args, learner, demos) -> None:
     else:
         endpoint = f"tcp/127.0.0.1:{free_loopback_port()}"
         conf, wait = _zenoh_conf("peer", [endpoint], []), max(args.worker_timeout, 60.0)
-        import_solvers()  # the forked workers inherit them
+        args.startup_s = import_solvers()  # the forked workers inherit them
         workers = LocalWorkers(args.workers, endpoint, fork=True)  # before this process opens a session
         _say(args, f"coordinator: started {args.workers} local workers on {endpoint}")
     with zenoh.open(conf) as session:

@@ -125,7 +125,8 @@ class LPVDS:
     refine_p: alternate P-steps (maximal LMI slack for fixed A, B) and re-fits after the solve
     (P otherwise stays at its Lyapunov initialisation; on the Panda tasks refining changed nothing).
 
-    After ``fit``: model_, certificate_, rounds_, timings_, fit_rel_error_, mse_, layout_.
+    After ``fit``: model_, certificate_, rounds_, timings_, fit_rel_error_, mse_, layout_,
+    solutions_ and subsystem_fit_ (per subsystem), setup_s_.
     """
 
     def __init__(self, layout: str | Layout = "per-joint", method: str = "compositional", *,
@@ -183,10 +184,10 @@ class LPVDS:
             backend.start(slices, settings)
             t_mix = time.perf_counter()
             rounds: list[RoundReport] = []
+            # fits reported as relative errors Σ‖ẋ−f‖²/Σ‖ẋ‖² (data units)
+            norm = float(sum(np.sum(d.x_dot ** 2 * d.weight) for d in slices) / len(ts.x))
             if self.method == "compositional":
                 rate = float(np.sqrt(np.mean(ts.x_dot ** 2)))
-                # report each round's fits as relative errors Σ‖ẋ−f‖²/Σ‖ẋ‖² (data units)
-                norm = float(sum(np.sum(d.x_dot ** 2 * d.weight) for d in slices) / len(ts.x))
 
                 def relative(r: RoundReport) -> RoundReport:
                     r = replace(r, fit=r.fit / norm, subsystem_fit=tuple(f / norm for f in r.subsystem_fit),
@@ -234,6 +235,7 @@ class LPVDS:
         self.mse_ = mse(q_dot, f_q)
         self.timings_ = Timings(t_imports, t_data - t_start, t_mix - t_data, t_solve - t_mix, t_comp - t_solve, t_check - t_comp)
         self.solutions_ = sols
+        self.subsystem_fit_ = [s.fit / norm for s in sols]  # each subsystem's share of the relative error
         self.setup_s_ = list(getattr(backend, "setup_s", []))  # each subsystem's mixture + Gram factor [s]
         model.provenance.update(fit_rel_error=self.fit_rel_error_, mse=self.mse_)
         return self
