@@ -41,7 +41,15 @@ def cmd_learn(args) -> int:
     from lpvds.learner import LPVDS
 
     t0 = time.perf_counter()
-    demos = load_demos(args.data)
+    kw = {}
+    if args.target:
+        if not (Path(args.data).is_dir() or Path(args.data).suffix.lower() == ".csv"):
+            raise LPVDSError("--target chooses the attractor of raw recordings (.csv); other formats carry theirs")
+        try:
+            kw["target"] = [float(v) for v in args.target.split(",")]
+        except ValueError:
+            raise LPVDSError(f"--target takes comma-separated joint values [rad], not {args.target!r}") from None
+    demos = load_demos(args.data, **kw)
     for note in demos.notes:
         _say(args, f"data: {note}")
 
@@ -331,7 +339,7 @@ def cmd_demo(args) -> int:
     learn = argparse.Namespace(**vars(base), data=OPENBOX, layout=args.layout, method="compositional",
                                out=model_path, components="auto", xi=0.05, rounds=6, max_points=4000, seed=0,
                                workers=os.cpu_count() or 1, connect=None, zenoh_config=None, worker_timeout=10.0,
-                               rerun=False, rrd=None, serve=False, refine_p=False)
+                               rerun=False, rrd=None, serve=False, refine_p=False, target=None)
     rc = cmd_learn(learn)
     print()
     rc = max(rc, cmd_check(argparse.Namespace(**vars(base), model=model_path, data=OPENBOX, samples=100_000)))
@@ -400,6 +408,8 @@ def build_parser() -> argparse.ArgumentParser:
     lp.add_argument("--rounds", type=int, default=6, help="most negotiation rounds")
     lp.add_argument("--max-points", type=int, default=4000, help="most training samples (evenly thinned)")
     lp.add_argument("--seed", type=int, default=0)
+    lp.add_argument("--target", help="attractor of raw .csv recordings, comma-separated [rad] "
+                                     "(default: the mean final configuration of the demos that come to rest)")
     lp.add_argument("--refine-p", action="store_true",
                     help="alternate P-steps and re-fits after the solve (P otherwise stays at its Lyapunov start)")
     lp.add_argument("--workers", type=int, default=os.cpu_count() or 1,

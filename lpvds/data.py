@@ -365,14 +365,16 @@ def _read_csv(path: Path) -> tuple[list[str], np.ndarray, np.ndarray | None, lis
     return names, a[:, :-1], t - t[0], notes
 
 
-def load_franka_csv(path, *, end_tolerance: float = 0.05) -> Demos:
+def load_franka_csv(path, *, end_tolerance: float = 0.05, target=None, repair: bool = True) -> Demos:
     """Load libfranka joint recordings: one CSV (one demo) or a directory of *.csv (sorted).
 
     Columns ``q_0_`` ... ``q_<k>_`` [rad] and optionally a time column (time, t or timestamp;
     s, or ms / ns detected from the median step); without one, 1 kHz is assumed. Each demo is
     resampled onto a uniform grid (step = its median step, np.interp) and its velocities are
-    estimated with a Savitzky-Golay derivative (window about 51 ms, polyorder 3). The target is
-    the mean final configuration. All of this is recorded in the notes.
+    estimated with a Savitzky-Golay derivative (window about 51 ms, polyorder 3). With ``repair``
+    (the default), raw-recording problems are repaired as :mod:`lpvds.repair` describes (rest
+    trimmed, non-stopping demos cut, joint-limit stretches left out, attractor chosen: ``target``,
+    or the mean final configuration). All of this is recorded in the notes.
     """
     path = _exists(path)
     files = sorted(path.glob("*.csv")) if path.is_dir() else [path]
@@ -409,7 +411,12 @@ def load_franka_csv(path, *, end_tolerance: float = 0.05) -> Demos:
         notes.append(f"resampled onto a uniform {step * 1e3:.3g} ms grid (np.interp); velocities "
                      f"by scipy.signal.savgol_filter(window={window} samples = "
                      f"{window * step * 1e3:.3g} ms, polyorder={SAVGOL_ORDER}, deriv=1)")
-    demos = from_arrays(xs, xds, ts, source=str(path), names=names,
+    if repair:
+        from lpvds.repair import repair as repair_recordings
+        xs, xds, ts, target, fixes = repair_recordings(xs, xds, ts, source=str(path), target=target,
+                                                       end_tolerance=end_tolerance)
+        notes += fixes
+    demos = from_arrays(xs, xds, ts, source=str(path), names=names, target=target,
                         end_tolerance=end_tolerance)
     notes = list(dict.fromkeys(notes + list(demos.notes)))  # drop repeats, keep order
     return replace(demos, notes=tuple(notes))

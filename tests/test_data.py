@@ -253,7 +253,7 @@ def test_csv_velocity_matches_analytic_sine(tmp_path):
     rng = np.random.default_rng(1)
     t = np.cumsum(1e-3 * (1 + rng.uniform(-0.1, 0.1, 2000)))  # 1 kHz, ±10 % jitter
     _write_csv(tmp_path / "rec.csv", t)
-    d = load_demos(tmp_path / "rec.csv", end_tolerance=1.0)
+    d = load_demos(tmp_path / "rec.csv", end_tolerance=1.0, repair=False)  # the raw loader: a sine never stops
     tg = d.t[0]
     assert d.names == tuple(f"q_{i}_" for i in range(7))
     np.testing.assert_allclose(np.diff(tg), np.diff(tg)[0])  # uniform grid
@@ -277,7 +277,7 @@ def test_csv_time_units_detected(tmp_path, scale, unit):
 def test_csv_directory_and_1khz_default(tmp_path):
     for name, n in [("b.csv", 900), ("a.csv", 1200)]:
         _write_csv(tmp_path / name, np.arange(n) * 1e-3, time_name=None, extra=False)
-    d = load_demos(tmp_path, end_tolerance=1.0)
+    d = load_demos(tmp_path, end_tolerance=1.0, repair=False)
     assert d.n_demos == 2 and [len(x) for x in d.x] == [1200, 900]  # sorted by name
     assert any("1000 Hz assumed" in s for s in d.notes)
     np.testing.assert_allclose(d.target, (d.x[0][-1] + d.x[1][-1]) / 2)
