@@ -160,9 +160,10 @@ def _fit_distributed(args, learner, demos) -> None:
     with zenoh.open(conf) as session:
         try:
             backend = ZenohSubsystems(session, wait_for_workers=wait, on_event=events)
-            if workers is not None:  # wait for all local workers, so that the work is spread over them
+            if workers is not None:  # wait for all local workers (that are still running) to spread the work
                 deadline = time.monotonic() + wait
-                while len(backend.live_workers()) < args.workers and time.monotonic() < deadline:
+                while (len(backend.live_workers()) < sum(p.poll() is None for p in workers.procs)
+                       and time.monotonic() < deadline):
                     time.sleep(0.02)
             _say(args, f"coordinator: job {backend.job}, {len(backend.live_workers())} workers")
             learner.backend = backend
