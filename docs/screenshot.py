@@ -198,7 +198,7 @@ def main() -> int:
     try:
         rec = viz.open_recording(connect=viewer.grpc_url)
         viz.log_joint_series(rec, demos, result)
-        viz.log_task_space(rec, robot, demos, result)
+        viz.log_task_space(rec, robot, demos, result, meshes="visual")
         rec.flush()
         capture(viewer.web_url, args.out.resolve(), width=width, height=height, wait_ms=args.wait_ms)
         viz.close_recording(rec)

@@ -261,7 +261,7 @@ def cmd_simulate(args) -> int:
     result = simulate(robot, model.f, q0, model.target, mode=args.mode, seconds=args.seconds, push=push)
     rec, viewer = _rerun_target(args, Path(args.model).with_suffix(".sim.rrd"))
     viz.log_joint_series(rec, demos, result)
-    viz.log_task_space(rec, robot, demos, result)
+    viz.log_task_space(rec, robot, demos, result, meshes=args.meshes)
     summary = result.summary()
     _say(args, f"{args.mode}: {'converged' if result.converged else 'NOT converged'} after {summary['sim_seconds']:.2f} s "
                f"simulated; final error {result.final_error_rad:.2e} rad, tracking RMS {result.tracking_rms_rad:.2e} rad, "
@@ -347,7 +347,8 @@ def cmd_demo(args) -> int:
     cmd_plot(argparse.Namespace(model=model_path, data=OPENBOX, png=png))
     print()
     cmd_simulate(argparse.Namespace(**vars(base), model=model_path, data=OPENBOX, start=0, mode="plan", seconds=20.0,
-                                    push=None, push_torque=20.0, push_duration=0.1, rrd=rrd, serve=False, rerun_url=None))
+                                    push=None, push_torque=20.0, push_duration=0.1, rrd=rrd, serve=False, rerun_url=None,
+                                    meshes="visual"))
     print(f"\ndemo outputs in {out}/: {model_path.name} (model), {png.name} (demos in red, DS rollouts in blue), "
           f"{rrd.name} (the simulated Panda: rerun {rrd})")
     return rc
@@ -518,6 +519,8 @@ def build_parser() -> argparse.ArgumentParser:
     out.add_argument("--rrd", type=Path, help="write the recording here (default: MODEL.sim.rrd)")
     out.add_argument("--serve", action="store_true", help="serve the web viewer on 127.0.0.1 and print its URL")
     out.add_argument("--connect", dest="rerun_url", help="stream to a running viewer, e.g. rerun+http://127.0.0.1:9876/proxy")
+    sp.add_argument("--meshes", default="light", choices=["light", "visual"],
+                    help="robot meshes in the recording: light (136 KB) or the full visual ones (11 MB)")
     sp.add_argument("--json", action="store_true")
     sp.add_argument("--quiet", action="store_true")
     sp.set_defaults(run=cmd_simulate)

@@ -100,7 +100,7 @@ def _triads(rec, path, pos, rot, every, length=0.04):
             static=True)
 
 
-def log_task_space(rec, robot, demos, result, *, robot_rate: float = 30.0) -> None:
+def log_task_space(rec, robot, demos, result, *, robot_rate: float = 30.0, meshes: str = "light") -> None:
     """TCP paths of demos, DS and robot with orientation triads, and the robot's meshes moving."""
     import rerun as rr
     rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
@@ -117,25 +117,37 @@ def log_task_space(rec, robot, demos, result, *, robot_rate: float = 30.0) -> No
     rec.log("world/paths/robot", rr.LineStrips3D([pos], colors=[BLACK], radii=0.0025), rr.CoordinateFrame(BASE_FRAME),
             static=True)
     _triads(rec, "world/triads/robot", pos, rot, max(1, len(pos) // 12))
-    log_robot(rec, robot, result.t, result.q, rate=robot_rate)
+    log_robot(rec, robot, result.t, result.q, rate=robot_rate, meshes=meshes)
 
 
-def _urdf_with_absolute_meshes(robot) -> Path:
-    """A copy of panda.urdf whose package:// mesh paths are absolute (Rerun's loader needs files)."""
-    share = robot.urdf.parents[3]  # .../share/example-robot-data/robots/panda_description/urdf
-    text = robot.urdf.read_text().replace("package://example-robot-data/", f"{share.parent}/example-robot-data/")
-    out = Path(tempfile.gettempdir()) / f"lpvds-panda-{os.getuid()}.urdf"
+def _urdf_for_rerun(robot, meshes: str) -> Path:
+    """A copy of panda.urdf that Rerun's loader can read: absolute mesh paths (it does not resolve
+    package://), no collision geometry, and with ``meshes="light"`` the 136 KB collision STLs
+    standing in for the 11 MB visual meshes."""
+    import re
+    root = robot.urdf.parents[3]  # .../share/example-robot-data
+    text = re.sub(r"<collision>.*?</collision>", "", robot.urdf.read_text(), flags=re.S)
+    if meshes == "light":
+        def light(m):
+            stl = root / "robots" / "panda_description" / "meshes" / "collision" / f"{m.group(1)}.stl"
+            return f"package://example-robot-data/robots/panda_description/meshes/collision/{m.group(1)}.stl" \
+                if stl.exists() else m.group(0)
+        text = re.sub(r"package://example-robot-data/robots/panda_description/meshes/visual/(\w+)\.dae", light, text)
+    elif meshes != "visual":
+        raise ValueError(f"meshes must be visual or light, got {meshes!r}")
+    text = text.replace("package://example-robot-data/", f"{root}/")
+    out = Path(tempfile.gettempdir()) / f"lpvds-panda-{meshes}-{os.getuid()}.urdf"
     out.write_text(text)
     return out
 
 
-def log_robot(rec, robot, t: np.ndarray, q: np.ndarray, *, rate: float = 30.0) -> None:
+def log_robot(rec, robot, t: np.ndarray, q: np.ndarray, *, rate: float = 30.0, meshes: str = "light") -> None:
     """The URDF (static) and its 7 joint transforms at ``rate`` [Hz] on the sim_time timeline,
     sent as columns: T_joint(q) = T_origin · Rot(axis, q), as the URDF defines a revolute joint."""
     import rerun as rr
     import rerun.urdf as rru
     from scipy.spatial.transform import Rotation
-    urdf = _urdf_with_absolute_meshes(robot)
+    urdf = _urdf_for_rerun(robot, meshes)
     rec.log_file_from_path(urdf, entity_path_prefix="world/robot", static=True)
     tree = rru.UrdfTree.from_file_path(urdf)
     step = max(1, int(round(1.0 / (rate * max(1e-9, float(np.median(np.diff(t))))))))
