@@ -88,8 +88,11 @@ class ZenohSubsystems:
         return workers
 
     # -- the backend protocol ------------------------------------------------------------------
-    def start(self, slices: Sequence[SubsystemData], settings: SolverSettings) -> None:
+    def start(self, slices: Sequence[SubsystemData], settings: SolverSettings, layout=None) -> None:
+        """Publish the decomposition on lpvds/job/<job>/decomposition, then send every slice."""
         self.slices, self.settings = list(slices), settings
+        if layout is not None:
+            self.session.put(f"lpvds/job/{self.job}/decomposition", wire.encode_decomposition(self.job, layout))
         workers = self._wait_for_workers()
         self.assignment = {i: workers[i % len(workers)] for i in range(len(slices))}
         self.attempts = {i: 0 for i in range(len(slices))}

@@ -46,7 +46,7 @@ class LocalSubsystems:
         self._pool = ThreadPoolExecutor(max(1, threads))
         self.solvers: list[SubsystemSolver] = []
 
-    def start(self, slices: Sequence[SubsystemData], settings: SolverSettings) -> None:
+    def start(self, slices: Sequence[SubsystemData], settings: SolverSettings, layout: Layout | None = None) -> None:
         # serially: the mixture fits hold the GIL, threads would only add contention
         self.solvers = [SubsystemSolver(d, settings) for d in slices]
         self.setup_s = [sv.timings["mixture_s"] + sv.timings["gram_s"] for sv in self.solvers]
@@ -120,7 +120,7 @@ class LPVDS:
     SDP, the reference), "monolithic" (one LPV-DS on the full state) or "lstsq" (unconstrained floor:
     no stability constraint; the check decides, and it usually fails). n_components: K per subsystem, or "auto" (BIC). xi: decay rate ξ [1/s].
     max_points: training samples kept (every s-th). backend: who solves subsystems (default: this
-    process); it has ``start(slices, settings)`` and is called with a list of SolveRequest.
+    process); it has ``start(slices, settings, layout)`` and is called with a list of SolveRequest.
     on_round: called with each negotiation RoundReport. check_samples: states sampled by the check.
     refine_p: alternate P-steps (maximal LMI slack for fixed A, B) and re-fits after the solve
     (P otherwise stays at its Lyapunov initialisation; on the Panda tasks refining changed nothing).
@@ -181,7 +181,7 @@ class LPVDS:
 
         backend = self.backend if self.backend is not None else LocalSubsystems()
         try:
-            backend.start(slices, settings)
+            backend.start(slices, settings, layout)
             t_mix = time.perf_counter()
             rounds: list[RoundReport] = []
             # fits reported as relative errors Σ‖ẋ−f‖²/Σ‖ẋ‖² (data units)

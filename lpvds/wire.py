@@ -26,11 +26,13 @@ _DTYPES = {"<f8": np.float64, "<i8": np.int64}
 
 #: fields of each message type: name -> kind ("array", "array?", "int", "float", "str", "bool", "map")
 SCHEMA = {
+    "decomposition": {"job": "str", "layout": "map"},
     "setup": {"job": "str", "subsystem": "int", "x": "array", "w": "array", "x_dot": "array",
               "weight": "array", "settings": "map"},
     "solve": {"job": "str", "attempt": "int", "subsystem": "int", "round": "int", "center": "array",
               "cap": "array?", "P": "array?", "refine_p": "bool"},
-    "reply": {"job": "str", "attempt": "int", "subsystem": "int", "round": "int", "A": "array", "B": "array",
+    "reply": {"job": "str", "attempt": "int", "subsystem": "int", "round": "int", "status": "str",
+              "A": "array", "B": "array",
               "P": "array", "D": "array", "fit": "float", "lmi_max": "float", "solve_s": "float",
               "weights": "array", "means": "array", "precisions_cholesky": "array"},
     "ready": {"job": "str", "subsystem": "int", "K": "int", "setup_s": "float"},
@@ -167,7 +169,8 @@ def decode_request(payload: bytes) -> tuple[str, int, SolveRequest]:
 
 def encode_solution(job: str, attempt: int, subsystem: int, round_: int, s: SubsystemSolution) -> bytes:
     mx = s.mixture
-    return encode("reply", job=job, attempt=attempt, subsystem=subsystem, round=round_, A=s.A, B=s.B, P=s.P, D=s.D,
+    return encode("reply", job=job, attempt=attempt, subsystem=subsystem, round=round_, status="optimal",
+                  A=s.A, B=s.B, P=s.P, D=s.D,
                   fit=s.fit, lmi_max=s.lmi_max, solve_s=s.solve_s, weights=mx.weights, means=mx.means,
                   precisions_cholesky=mx.precisions_cholesky)
 
@@ -186,6 +189,21 @@ def decode_solution(payload: bytes) -> tuple[str, int, int, int, SubsystemSoluti
         raise WireError(f"reply: mixture shapes {w.shape}, {mu.shape}, {U.shape} do not match K={K}, n={n}")
     sol = SubsystemSolution(A, B, P, D, m["fit"], m["lmi_max"], m["solve_s"], mixture=Mixture(w, mu, U))
     return m["job"], m["attempt"], m["subsystem"], m["round"], sol
+
+
+def encode_decomposition(job: str, layout) -> bytes:
+    """The job's layout (``Layout.to_dict()``: n and each subsystem's owns/reads)."""
+    return encode("decomposition", job=job, layout=layout.to_dict())
+
+
+def decode_decomposition(payload: bytes):
+    from lpvds.errors import LayoutError
+    from lpvds.layout import Layout
+    m = decode(payload, "decomposition")
+    try:
+        return m["job"], Layout.from_dict(m["layout"])
+    except LayoutError as e:
+        raise WireError(f"decomposition: {e}") from None
 
 
 def encode_ready(job: str, subsystem: int, K: int, setup_s: float) -> bytes:

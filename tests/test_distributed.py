@@ -67,13 +67,22 @@ def in_process(openbox):
 
 
 def test_three_workers_solve_openbox(coordinator_session, workers, openbox, in_process):
-    session, _ = coordinator_session
-    backend = ZenohSubsystems(session, wait_for_workers=60)
-    wait_for(backend, 3)
-    est = LPVDS("per-joint", backend=backend).fit_demos(openbox)
-    backend.close()
+    session, endpoint = coordinator_session
+    published = []
+    with zenoh.open(zenoh.Config.from_json5(zenoh_config_json(connect=[endpoint]))) as listener:
+        sub = listener.declare_subscriber("lpvds/job/*/decomposition", lambda s: published.append(s.payload.to_bytes()))
+        backend = ZenohSubsystems(session, wait_for_workers=60)
+        wait_for(backend, 3)
+        time.sleep(0.3)  # the listener's subscription reaches the coordinator
+        est = LPVDS("per-joint", backend=backend).fit_demos(openbox)
+        backend.close()
+        time.sleep(0.2)
+        sub.undeclare()
     assert est.certificate_.certified
     assert set(backend.assignment.values()) == {"w0", "w1", "w2"}  # 7 subsystems spread over 3 workers
+    from lpvds.wire import decode_decomposition
+    job, layout = decode_decomposition(published[0])
+    assert job == backend.job and layout.to_dict() == est.layout_.to_dict()
     assert est.fit_rel_error_ == pytest.approx(in_process.fit_rel_error_, rel=1e-6)
     q = np.concatenate(openbox.x)[::50]
     np.testing.assert_allclose(est.predict(q), in_process.predict(q), atol=1e-6)

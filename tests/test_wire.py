@@ -94,3 +94,13 @@ def test_mutated_payloads_never_crash(payload, flips, cut):
     for pos, val in flips:
         b[pos % len(b)] = val
     _decode_all(bytes(b[: max(1, cut % (len(b) + 1))]))
+
+
+def test_decomposition_round_trip_and_rejection():
+    from lpvds.layout import groups
+    lay = groups(7, [[0, 1, 2], [3, 4], [5, 6]])
+    job, back = wire.decode_decomposition(wire.encode_decomposition("job", lay))
+    assert job == "job" and back.to_dict() == lay.to_dict()
+    bad = wire.encode("decomposition", job="job", layout={"n": 3, "subsystems": [{"owns": [0]}, {"owns": [0]}]})
+    with pytest.raises(WireError, match="owned"):
+        wire.decode_decomposition(bad)
