@@ -81,7 +81,8 @@ class NegotiationResult:
 class NegotiationSettings:
     """max_rounds: proposal rounds; rho: ADMM penalty (must match the subsystems' SolverSettings.rho);
     tol: stop when a certification improves the fit by less than this (relative);
-    certify_every: rounds between certifications; budget_scale: first small-gain budgets, relative
+    certify_every: rounds between certifications (default: only the last round; an intermediate
+    one costs a round of solves and lets ``tol`` stop early); budget_scale: first small-gain budgets, relative
     to the data's rate ‖ẋ‖/‖x‖; eps: composition margin; s_min: least D11 eigenvalue handed out;
     relaxation: ADMM over-relaxation α in (0, 2) (1.8: the same fit in 6 rounds as 8 plain ones);
     refine_p: a last certified round that alternates P-steps and re-fits for subsystems with n_i > 1
@@ -90,7 +91,7 @@ class NegotiationSettings:
     max_rounds: int = 6
     rho: float = 0.3
     tol: float = 0.01
-    certify_every: int = 3
+    certify_every: int = 6
     budget_scale: float = 0.1
     eps: float = 1e-3
     s_min: float = 1e-3
