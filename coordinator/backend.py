@@ -10,6 +10,8 @@ to a stale attempt is ignored.
 
 from __future__ import annotations
 
+import itertools
+import queue
 import threading
 import time
 import uuid
@@ -32,9 +34,10 @@ class _Pending:
     subsystem: int
     worker: str
     attempt: int
-    handler: object
+    token: int                    # tells this query's replies from those of earlier ones
     deadline: float
     request: SolveRequest | None  # None: a setup
+    answered: bool = False
 
 
 class ZenohSubsystems:
@@ -58,6 +61,8 @@ class ZenohSubsystems:
         self.assignment: dict[int, str] = {}
         self.attempts: dict[int, int] = {}
         self.losses = 0
+        self._inbox: queue.Queue = queue.Queue()   # (token, reply or None when the query closed)
+        self._tokens = itertools.count()
         self.solvers = None  # no local solvers: the coupled method needs them in one process
 
     # -- presence ----------------------------------------------------------------------------
@@ -109,21 +114,27 @@ class ZenohSubsystems:
         worker, attempt = self.assignment[i], self.attempts[i]
         payload = (wire.encode_setup(self.job, i, self.slices[i], self.settings) if request is None
                    else wire.encode_request(self.job, attempt, request))
-        handler = self.session.get(f"{KEY_PREFIX}/{worker}/rpc", payload=payload, timeout=self.request_timeout)
-        return _Pending(i, worker, attempt, handler, time.monotonic() + self.request_timeout + 1.0, request)
+        import zenoh
+        token = next(self._tokens)
+        handler = zenoh.handlers.Callback(lambda reply: self._inbox.put((token, reply)),
+                                          lambda: self._inbox.put((token, None)))  # replies wake us: no polling
+        self.session.get(f"{KEY_PREFIX}/{worker}/rpc", handler, payload=payload, timeout=self.request_timeout)
+        return _Pending(i, worker, attempt, token, time.monotonic() + self.request_timeout + 1.0, request)
 
-    def _receive(self, p: _Pending):
-        """The reply of p, None while pending; raises WorkerLost or LPVDSError."""
+    def _check(self, p: _Pending) -> None:
+        """Raise WorkerLost when p's worker left or its deadline passed."""
         if p.worker not in self.alive:
             raise WorkerLost(f"worker {p.worker} left")
-        try:
-            reply = p.handler.try_recv()
-        except Exception:  # channel closed without a reply
-            raise WorkerLost(f"worker {p.worker} closed the query without answering") from None
+        if time.monotonic() > p.deadline:
+            raise WorkerLost(f"worker {p.worker} did not answer within {self.request_timeout:g} s")
+
+    def _interpret(self, p: _Pending, reply):
+        """What reply (None: the query closed) means for p: the answer, or None to keep waiting;
+        raises WorkerLost or LPVDSError."""
         if reply is None:
-            if time.monotonic() > p.deadline:
-                raise WorkerLost(f"worker {p.worker} did not answer within {self.request_timeout:g} s")
-            return None
+            if p.answered:
+                return None
+            raise WorkerLost(f"worker {p.worker} closed the query without answering")
         if reply.err is not None:
             reason = reply.err.payload.to_bytes().decode(errors="replace")
             if reason == "Timeout":
@@ -144,6 +155,12 @@ class ZenohSubsystems:
         if (job, attempt, i, rnd) != (self.job, p.attempt, p.subsystem, p.request.round):
             return None  # an answer to a stale attempt: ignore
         return sol
+
+    def _failed(self, i, k, p, items, needs_setup, launch, why: str) -> None:
+        self._reassign(p, why)
+        if items[k][1] is not None:
+            needs_setup.add(i)
+        launch(i)
 
     def _reassign(self, p: _Pending, why: str) -> None:
         i = p.subsystem
@@ -178,32 +195,37 @@ class ZenohSubsystems:
         for i in queues:
             launch(i)
         while pending:
-            progressed = False
             for i, (k, p) in list(pending.items()):
                 try:
-                    out = self._receive(p)
+                    self._check(p)
                 except WorkerLost as e:
-                    self._reassign(p, str(e))
-                    if items[k][1] is not None:
-                        needs_setup.add(i)
-                    launch(i)
-                    progressed = True
-                    continue
-                if out is None:
-                    continue
-                progressed = True
-                if p.request is None:
-                    self.on_event(f"subsystem {i} ready on worker {p.worker}: K = {out['K']}, "
-                                  f"mixture and Gram factor built in {out['setup_s']:.2f} s")
-                if p.request is None and items[k][1] is not None:   # the re-sent setup is in place
-                    needs_setup.discard(i)
-                    launch(i)
-                    continue
-                answers[k] = out
-                queues[i].pop(0)
-                del pending[i]
-                if queues[i]:
-                    launch(i)
-            if not progressed:
-                time.sleep(0.0003)
+                    self._failed(i, k, p, items, needs_setup, launch, str(e))
+            try:
+                token, reply = self._inbox.get(timeout=0.05)
+            except queue.Empty:
+                continue
+            match = [(i, k, p) for i, (k, p) in pending.items() if p.token == token]
+            if not match:
+                continue  # a reply or close of a query already dealt with
+            i, k, p = match[0]
+            try:
+                out = self._interpret(p, reply)
+            except WorkerLost as e:
+                self._failed(i, k, p, items, needs_setup, launch, str(e))
+                continue
+            if out is None:
+                continue
+            p.answered = True
+            if p.request is None:
+                self.on_event(f"subsystem {i} ready on worker {p.worker}: K = {out['K']}, "
+                              f"mixture and Gram factor built in {out['setup_s']:.2f} s")
+            if p.request is None and items[k][1] is not None:   # the re-sent setup is in place
+                needs_setup.discard(i)
+                launch(i)
+                continue
+            answers[k] = out
+            queues[i].pop(0)
+            del pending[i]
+            if queues[i]:
+                launch(i)
         return answers

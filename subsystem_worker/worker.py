@@ -10,6 +10,7 @@ rounds of that job; a ``solve`` message is answered with the solution. Failures 
 from __future__ import annotations
 
 import os
+import queue
 import signal
 import socket
 import threading
@@ -67,14 +68,15 @@ def serve(conf, *, worker_id: str | None = None, stop: threading.Event | None = 
         for sig in (signal.SIGTERM, signal.SIGINT):
             signal.signal(sig, lambda *_: stop.set())
     worker = Worker(worker_id or f"{socket.gethostname()}-{os.getpid()}")
+    inbox: queue.Queue = queue.Queue()
     with zenoh.open(conf) as session:
         token = session.liveliness().declare_token(f"{KEY_PREFIX}/{worker.id}")
-        queryable = session.declare_queryable(f"{KEY_PREFIX}/{worker.id}/rpc")
+        queryable = session.declare_queryable(f"{KEY_PREFIX}/{worker.id}/rpc", inbox.put)  # no polling
         log(f"lpvds worker {worker.id}: ready on {KEY_PREFIX}/{worker.id}/rpc", flush=True)
         while not stop.is_set():
-            query = queryable.try_recv()
-            if query is None:
-                time.sleep(0.0005)
+            try:
+                query = inbox.get(timeout=0.2)
+            except queue.Empty:
                 continue
             payload = query.payload.to_bytes() if query.payload is not None else b""
             try:
