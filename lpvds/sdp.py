@@ -7,8 +7,9 @@ import warnings
 from lpvds.errors import SolverError
 
 #: Feasibility as tight as Clarabel's default; optimality gap 1e-7 (the default 1e-8 stalls at
-#: 2e-8 on well-posed fits). Every LMI is re-checked in numpy afterwards anyway.
-CLARABEL_OPTIONS = {"tol_gap_abs": 1e-7, "tol_gap_rel": 1e-7, "tol_feas": 1e-8, "max_iter": 300}
+#: 2e-8 on well-posed fits). Every LMI is re-checked in numpy afterwards anyway. One thread per
+#: solve: subsystems are solved in parallel already (threads or worker processes).
+CLARABEL_OPTIONS = {"tol_gap_abs": 1e-7, "tol_gap_rel": 1e-7, "tol_feas": 1e-8, "max_iter": 300, "max_threads": 1}
 
 
 #: For inner steps whose answer is only a proposal (never part of a certificate): a looser gap.
