@@ -63,8 +63,6 @@ class LocalWorkers:
                 if pid == 0:  # the worker
                     code = 1
                     try:
-                        from threadpoolctl import threadpool_limits
-                        threadpool_limits(1)  # one BLAS thread per worker: the workers are the parallelism
                         from lpvds.wire import zenoh_config_json
                         from subsystem_worker.worker import serve
                         import zenoh

@@ -180,7 +180,7 @@ def _fit_distributed(args, learner, demos) -> None:
 def cmd_worker(args) -> int:
     from subsystem_worker.worker import serve
     conf = _zenoh_conf(args.mode, args.listen or [], args.connect or [], args.config)
-    serve(conf, worker_id=args.id, log=(lambda *a, **k: None) if args.quiet else print)
+    serve(conf, worker_id=args.id, log=(lambda *a, **k: None) if args.quiet else print, threads=args.threads)
     return EXIT_OK
 
 
@@ -483,6 +483,7 @@ def build_parser() -> argparse.ArgumentParser:
     wp.add_argument("--mode", default="peer", choices=["peer", "client"])
     wp.add_argument("--config", type=Path, help="a Zenoh JSON5 configuration (see deploy/); overrides the flags above")
     wp.add_argument("--id", help="worker id (default: host-pid)")
+    wp.add_argument("--threads", type=int, default=1, help="BLAS threads (default 1: run one worker per core)")
     wp.add_argument("--quiet", action="store_true")
     wp.set_defaults(run=cmd_worker, json=False)
 

@@ -59,10 +59,16 @@ class Worker:
         raise LPVDSError(f"a worker answers setup and solve messages, not {kind!r}")
 
 
-def serve(conf, *, worker_id: str | None = None, stop: threading.Event | None = None, log=print) -> None:
-    """Run a worker until ``stop`` is set (or SIGTERM/SIGINT when run as the main thread)."""
-    import zenoh
+def serve(conf, *, worker_id: str | None = None, stop: threading.Event | None = None, log=print,
+          threads: int = 1) -> None:
+    """Run a worker until ``stop`` is set (or SIGTERM/SIGINT when run as the main thread).
 
+    threads: BLAS threads of this process (workers are the parallelism: one per core, one thread
+    each, is the deployment this default is for)."""
+    import zenoh
+    from threadpoolctl import threadpool_limits
+
+    threadpool_limits(threads)
     stop = stop or threading.Event()
     if threading.current_thread() is threading.main_thread():
         for sig in (signal.SIGTERM, signal.SIGINT):
