@@ -98,7 +98,7 @@ def test_ik_reproduces_poses_and_ends_at_one_configuration(robot, demo_poses):
         # smooth: no branch flip (no jump far above what the speed allows)
         assert rep.max_step <= 2 * rep.peak_speed * DT + 1e-9
         assert rep.ends_at_q_final and rep.end_pos_offset < 1e-12 and rep.end_rot_offset < 1e-9
-        assert 1 <= rep.iters_max <= 50
+        assert 0 < rep.iters_max <= 50
 
 
 def test_given_q_final_is_kept(robot, demo_poses):
