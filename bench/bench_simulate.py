@@ -1,8 +1,9 @@
 """The simulated Panda following the learned openbox model: convergence, torques, realtime factor.
 
-    python bench/bench_simulate.py [--model MODEL]
+    python bench/bench_simulate.py [--model MODEL] [--seconds 10] [--xi-terminal 2]
 
-Learns the built-in example (per-joint, in process) unless --model is given, then runs the 1 kHz
+Learns the built-in example (per-joint, in process, terminal decay rate as ``lpvds demo``) unless
+--model is given, then runs the 1 kHz
 loop in plan mode, in reactive mode, and reactive with a push at 3 s, each logged to an .rrd.
 "realtime" is simulated seconds / wall seconds of the loop; "with logging" adds the Rerun logging
 of the run (series, task space, robot); "sdk start s" is the one-time start of the Rerun SDK in
@@ -33,10 +34,16 @@ from runtime.simulation import Push, simulate  # noqa: E402
 def main() -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--model", type=Path)
-    ap.add_argument("--seconds", type=float, default=20.0)
+    ap.add_argument("--seconds", type=float, default=10.0)
+    ap.add_argument("--xi-terminal", type=float, default=2.0)
     args = ap.parse_args()
     demos = load_demos(OPENBOX)
-    model = Model.load(args.model) if args.model else LPVDS("per-joint").fit_demos(demos).model_
+    if args.model:
+        model = Model.load(args.model)
+    else:
+        est = LPVDS("per-joint", xi_terminal=args.xi_terminal).fit_demos(demos)
+        model = est.model_
+        print(f"learned: fit {est.fit_rel_error_:.4f}, certified {est.certificate_.certified}")
     robot = load_panda()
     q0 = demos.x[0][0]
     print(f"{'run':<18} {'converged':>9} {'at s':>6} {'final err rad':>13} {'track RMS rad':>13} {'max τ/τmax':>10} "

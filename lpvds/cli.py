@@ -76,7 +76,8 @@ def cmd_learn(args) -> int:
 
     n_comp = args.components if args.components == "auto" else int(args.components)
     learner = LPVDS(args.layout, args.method, n_components=n_comp, xi=args.xi, max_points=args.max_points,
-                    max_rounds=args.rounds, seed=args.seed, on_round=on_round_all, refine_p=args.refine_p)
+                    max_rounds=args.rounds, seed=args.seed, on_round=on_round_all, refine_p=args.refine_p,
+                    xi_terminal=args.xi_terminal, terminal_radius=args.terminal_radius)
     args.connect = zenoh_connect
     distributed = args.method == "compositional" and (args.connect or args.zenoh_config or args.workers > 0)
     if distributed:
@@ -338,7 +339,8 @@ def cmd_demo(args) -> int:
     base = argparse.Namespace(json=False, quiet=False)
     rrd = out / "openbox-sim.rrd"
     learn = argparse.Namespace(**vars(base), data=OPENBOX, layout=args.layout, method="compositional",
-                               out=model_path, components="auto", xi=0.05, rounds=6, max_points=4000, seed=0,
+                               out=model_path, components="auto", xi=0.05, xi_terminal=2.0, terminal_radius=0.7,
+                               rounds=6, max_points=4000, seed=0,
                                workers=os.cpu_count() or 1, connect=None, zenoh_config=None, worker_timeout=10.0,
                                rerun=False, rrd=None, serve=False, refine_p=False, target=None)
     rc = cmd_learn(learn)
@@ -454,6 +456,11 @@ def build_parser() -> argparse.ArgumentParser:
     lp.add_argument("--json", action="store_true", help="print one JSON object on stdout (tables go to stderr)")
     lp.add_argument("--components", default="auto", help="mixture components K per subsystem, or auto (BIC)")
     lp.add_argument("--xi", type=float, default=0.05, help="decay rate ξ in V̇ ≤ −ξV [1/s]")
+    lp.add_argument("--xi-terminal", type=float, metavar="RATE",
+                    help="a faster decay rate [1/s] near the target (mixture components centred within "
+                         "--terminal-radius), so that motions end as briskly as demonstrated; e.g. 2")
+    lp.add_argument("--terminal-radius", type=float, default=0.7, metavar="R",
+                    help="radius of the terminal region in scaled units (each coordinate over its RMS distance from the target)")
     lp.add_argument("--rounds", type=int, default=6, help="most negotiation rounds")
     lp.add_argument("--max-points", type=int, default=4000, help="most training samples (evenly thinned)")
     lp.add_argument("--seed", type=int, default=0)

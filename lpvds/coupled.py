@@ -28,9 +28,9 @@ def solve_coupled(layout: Layout, solvers: list[SubsystemSolver], *, eps: float 
             theta = cp.Variable((K * m, n))
             D = cp.Variable((m, m), symmetric=True)
             P = cp.Parameter((n, n), symmetric=True, value=(Ps[i] + Ps[i].T) / 2)
-            for k in range(K):
+            for k, xi_k in enumerate(sv.decay_rates()):
                 blk = theta[k * m:(k + 1) * m]
-                cons.append(dissipativity_lmi(blk[:n].T, blk[n:].T, P, D, sv.settings.xi, p)
+                cons.append(dissipativity_lmi(blk[:n].T, blk[n:].T, P, D, xi_k, p)
                             << -sv.settings.eps * np.eye(m))
             cost = cost + cp.sum_squares(sv.R.T @ theta @ np.diag(sv.sqrt_w) - sv.C)
             thetas.append(theta); Ds.append(D); P_pars.append(P)
@@ -42,7 +42,7 @@ def solve_coupled(layout: Layout, solvers: list[SubsystemSolver], *, eps: float 
             A, B = split_theta(thetas[i].value, sv.K, sv.n)
             D = (Ds[i].value + Ds[i].value.T) / 2
             sols.append(SubsystemSolution(A, B, Ps[i], D, sv.fit_residual(thetas[i].value),
-                                          lmi_max_eig(A, B, Ps[i], D, sv.settings.xi), mixture=sv.mixture))
+                                          lmi_max_eig(A, B, Ps[i], D, sv.decay_rates()), mixture=sv.mixture))
         if it < alternations:
             Ps = [sv.refine_p(s.A, s.B, s.D, s.P) if sv.n > 1 else s.P for sv, s in zip(solvers, sols)]
     return sols

@@ -119,6 +119,8 @@ class LPVDS:
     method: "compositional" (negotiated supply rates, the default), "coupled" (all subsystems in one
     SDP, the reference), "monolithic" (one LPV-DS on the full state) or "lstsq" (unconstrained floor:
     no stability constraint; the check decides, and it usually fails). n_components: K per subsystem, or "auto" (BIC). xi: decay rate ξ [1/s].
+    xi_terminal: a faster decay [1/s] for components centred within terminal_radius (scaled units)
+    of the target, so that rollouts finish as briskly as the demos (None: ξ everywhere).
     max_points: training samples kept (every s-th). backend: who solves subsystems (default: this
     process); it has ``start(slices, settings, layout)`` and is called with a list of SolveRequest.
     on_round: called with each negotiation RoundReport. check_samples: states sampled by the check.
@@ -133,7 +135,7 @@ class LPVDS:
                  n_components: int | str = "auto", xi: float = 0.05, max_points: int = 4000,
                  max_rounds: int = 6, seed: int = 0, backend=None,
                  on_round: Callable[[RoundReport], None] | None = None, check_samples: int = 100_000,
-                 refine_p: bool = False):
+                 refine_p: bool = False, xi_terminal: float | None = None, terminal_radius: float = 0.7):
         self.layout = layout
         self.method = method
         self.n_components = n_components
@@ -145,6 +147,8 @@ class LPVDS:
         self.on_round = on_round
         self.check_samples = check_samples
         self.refine_p = refine_p
+        self.xi_terminal = xi_terminal
+        self.terminal_radius = terminal_radius
 
     # -- fitting -------------------------------------------------------------------------------
     def fit(self, X: np.ndarray, X_dot: np.ndarray, target: np.ndarray | None = None) -> "LPVDS":
@@ -175,7 +179,8 @@ class LPVDS:
         if self.method in ("monolithic", "lstsq"):
             layout = monolithic(n)
         settings = SolverSettings(xi=self.xi, n_components=self.n_components, seed=self.seed,
-                                  rho=NegotiationSettings().rho)
+                                  rho=NegotiationSettings().rho, xi_terminal=self.xi_terminal,
+                                  terminal_radius=self.terminal_radius)
         slices = subsystem_slices(layout, ts)
         t_data = time.perf_counter()
 
@@ -222,7 +227,8 @@ class LPVDS:
         model = Model(ts.scaling, layout, parts, mu, self.xi, tuple(demos.names),
                       provenance={"source": demos.source, "method": self.method, "layout": layout.name,
                                   "n_components": [p.mixture.n_components for p in parts],
-                                  "rounds": len(rounds), "samples": len(ts.x), "notes": list(demos.notes)})
+                                                                    "rounds": len(rounds), "samples": len(ts.x), "notes": list(demos.notes),
+                                  "xi_terminal": self.xi_terminal, "terminal_radius": self.terminal_radius})
         q = ts.scaling.from_scaled(ts.x)
         q_dot = ts.x_dot * ts.scaling.scale
         cert = check(model, q, n_samples=self.check_samples, seed=self.seed)

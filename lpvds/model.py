@@ -18,11 +18,13 @@ import os
 import tempfile
 import zipfile
 from dataclasses import dataclass, field
+from functools import cached_property
 from pathlib import Path
 
 import numpy as np
 
 from lpvds.errors import ModelFileError
+from lpvds.field import PaddedField
 from lpvds.layout import Layout, Subsystem
 from lpvds.mixture import Mixture
 from lpvds.preprocessing import Scaling
@@ -80,8 +82,14 @@ class Model:
         return bool(self.certificate.get("certified", False))
 
     # -- evaluation (vectorised over rows) ---------------------------------------------------
+    @cached_property
+    def _padded(self) -> PaddedField:
+        return PaddedField(self.layout, self.parts)
+
     def f_scaled(self, x: np.ndarray) -> np.ndarray:
         """ẋ for scaled states x (M, n), shape (M, n)."""
+        if len(x) <= 64:   # a few states (a control loop): all subsystems at once
+            return self._padded(x)
         out = np.empty_like(x)
         for sub, part in zip(self.layout.subsystems, self.parts):
             out[:, sub.owns] = part.f_scaled(x[:, sub.owns], x[:, sub.reads])

@@ -33,7 +33,9 @@ from lpvds.mixture import Mixture, fit_mixture
 class SolverSettings:
     """xi: decay rate ξ [1/s]; eps: strict-LMI margin (P is normalised to λ_min(P) ≥ 1);
     kappa: largest condition number of P; ridge: Tikhonov weight on the Gram matrix;
-    n_components: K, or "auto" (BIC); seed: mixture seed."""
+    n_components: K, or "auto" (BIC); seed: mixture seed; xi_terminal: a faster decay rate
+    [1/s] for the components centred within ``terminal_radius`` (scaled units) of the target,
+    so that the motion ends as briskly as demonstrated instead of creeping in (None: ξ everywhere)."""
 
     xi: float = 0.05
     eps: float = 1e-3
@@ -43,6 +45,8 @@ class SolverSettings:
     seed: int = 0
     d_max: float = 10.0
     rho: float = 1.0
+    xi_terminal: float | None = None
+    terminal_radius: float = 0.7
 
 
 @dataclass(frozen=True)
@@ -107,9 +111,10 @@ def dissipativity_lmi(A, B, P, D, xi: float, p: int):
 
 
 def lmi_max_eig(A, B, P, D, xi) -> float:
-    """Largest eigenvalue over k of L_k (numpy, independent of any solver)."""
+    """Largest eigenvalue over k of L_k (numpy, independent of any solver); xi: ξ, or ξ_k (K,)."""
     p = D.shape[0] - P.shape[0]
-    return max(float(np.linalg.eigvalsh(dissipativity_lmi(A[k], B[k], P, D, xi, p)).max()) for k in range(len(A)))
+    xis = np.broadcast_to(np.asarray(xi, dtype=float), (len(A),))
+    return max(float(np.linalg.eigvalsh(dissipativity_lmi(A[k], B[k], P, D, xis[k], p)).max()) for k in range(len(A)))
 
 
 def lyapunov_init(x: np.ndarray, w: np.ndarray, x_dot: np.ndarray, kappa: float) -> np.ndarray:
@@ -155,6 +160,17 @@ class SubsystemSolver:
     def K(self) -> int:
         return self.mixture.n_components
 
+    def decay_rates(self) -> np.ndarray:
+        """ξ_k (K,) [1/s] in L_k: ξ, or ``xi_terminal`` for the component nearest the target and any
+        other centred within ``terminal_radius`` of it. ξ_k ≥ ξ, so every L_k(ξ_k) ≺ 0 implies the
+        certified L_k(ξ) ≺ 0."""
+        s = self.settings
+        xis = np.full(self.K, s.xi)
+        if s.xi_terminal is not None:
+            dist = np.linalg.norm(self.mixture.means, axis=1)
+            xis[(dist <= s.terminal_radius) | (dist == dist.min())] = max(s.xi_terminal, s.xi)
+        return xis
+
     def _build_problem(self, P: np.ndarray):
         """The fit problem for a fixed P (a constant: compiling products of parameters and
         variables costs ~5× more, and P changes only when refined); center and cap are DPP
@@ -180,8 +196,9 @@ class SubsystemSolver:
             col = dissipativity_lmi(A_j[k], B_j[k], P, zero, 0.0, p).ravel(order="F")
             nz = np.flatnonzero(col)
             rows[k].append(nz); cols[k].append(np.full(len(nz), j)); vals[k].append(col[nz])
-        offset = dissipativity_lmi(np.zeros((n, n)), np.zeros((n, p)), P, zero, s.xi, p)
+        xis = self.decay_rates()
         for k in range(K):
+            offset = dissipativity_lmi(np.zeros((n, n)), np.zeros((n, p)), P, zero, xis[k], p)
             H = sp.csr_matrix((np.concatenate(vals[k]), (np.concatenate(rows[k]), np.concatenate(cols[k]))),
                               shape=(m * m, K * m * n))
             L = cp.reshape(H @ vec_theta, (m, m), order="F") + offset - D
@@ -209,7 +226,7 @@ class SubsystemSolver:
         A, B = split_theta(theta.value, self.K, self.n)
         Dv = (D.value + D.value.T) / 2
         return SubsystemSolution(A, B, P, Dv, self.fit_residual(theta.value),
-                                 lmi_max_eig(A, B, P, Dv, self.settings.xi), time.perf_counter() - t0,
+                                 lmi_max_eig(A, B, P, Dv, self.decay_rates()), time.perf_counter() - t0,
                                  mixture=self.mixture)
 
     def solve_refined(self, center, P=None, cap=None, alternations: int = 1) -> SubsystemSolution:

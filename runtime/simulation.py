@@ -56,20 +56,29 @@ class SimResult:
                 "converged": self.converged, "sim_seconds": float(self.t[-1]), "wall_s": self.wall_s}
 
 
-def plan_trajectory(f, q0: np.ndarray, target: np.ndarray, seconds: float, dt: float) -> np.ndarray:
-    """The DS integrated from q0 with RK4 at dt [s]: (T, 7) with T = seconds/dt + 1."""
-    steps = int(round(seconds / dt))
-    out = np.empty((steps + 1, len(q0)))
-    q = np.array(q0, dtype=float)
-    out[0] = q
-    for k in range(steps):
-        k1 = f(q)
-        k2 = f(q + dt / 2 * k1)
-        k3 = f(q + dt / 2 * k2)
-        k4 = f(q + dt * k3)
-        q = q + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
-        out[k + 1] = q
-    return out
+def plan_trajectory(f, q0: np.ndarray, target: np.ndarray, seconds: float, dt: float = 0.01,
+                    tol: float = 1e-4) -> np.ndarray:
+    """The DS integrated from q0 (adaptive RK45, dense output sampled every dt [s]) until
+    ‖q − q*‖ ≤ tol or ``seconds``: (T, 7), T ≤ seconds/dt + 1."""
+    from scipy.integrate import solve_ivp
+
+    def inside(_, q):
+        return float(np.linalg.norm(q - target)) - tol
+
+    inside.terminal = True
+    sol = solve_ivp(lambda _, q: f(q), (0.0, seconds), np.array(q0, dtype=float), method="RK45", rtol=1e-6,
+                    atol=1e-8, dense_output=True, events=inside)
+    t = np.arange(0.0, min(float(sol.t[-1]), seconds) + dt / 2, dt)
+    return sol.sol(t).T
+
+
+def _interpolate(t_plan: np.ndarray, y: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """y (T_p, n) sampled at the uniform t_plan, linearly interpolated at t (T,), held after the end."""
+    dt = t_plan[1] - t_plan[0] if len(t_plan) > 1 else 1.0
+    s = np.clip(t / dt, 0, len(t_plan) - 1)
+    j = np.minimum(s.astype(int), max(len(t_plan) - 2, 0))
+    a = (s - j)[:, None]
+    return y[j] + a * (y[np.minimum(j + 1, len(y) - 1)] - y[j])
 
 
 def simulate(robot: Panda, f, q0: np.ndarray, target: np.ndarray, *, mode: str = "plan", seconds: float = 10.0,
@@ -78,7 +87,8 @@ def simulate(robot: Panda, f, q0: np.ndarray, target: np.ndarray, *, mode: str =
     """Run the loop from rest at q0; stops ``settle`` s after ‖q − q*‖ ≤ tol, or at ``seconds``.
 
     f: q (7,) -> q̇ (7,) in rad/s. In reactive mode the DS is asked at ``ds_rate`` [Hz] (zero-order
-    hold in between); in plan mode the plan is integrated at 100 Hz and interpolated."""
+    hold in between); in plan mode the plan (100 Hz samples of the DS rollout) is interpolated.
+    wall_s counts the plan's integration and the loop."""
     import pinocchio as pin
 
     if mode not in ("plan", "reactive"):
@@ -88,49 +98,52 @@ def simulate(robot: Panda, f, q0: np.ndarray, target: np.ndarray, *, mode: str =
     q, v = np.array(q0, dtype=float), np.zeros(len(q0))
     zeros = np.zeros(len(q0))
     K, Dg, tau_max, v_max = STIFFNESS, DAMPING, robot.tau_max, robot.v_max
+    lo, hi = -tau_max, tau_max
+    start = time.perf_counter()
     plan_dt = 0.01  # the DS rollout: tracked in plan mode, the reference for tracking_rms in both
-    plan = plan_trajectory(lambda x: np.clip(f(x), -v_max, v_max), q, target, seconds, plan_dt)
+    plan = plan_trajectory(lambda x: np.minimum(np.maximum(f(x), -v_max), v_max), q, target, seconds, plan_dt)
     plan_t = np.arange(len(plan)) * plan_dt
-    plan_v = np.gradient(plan, plan_dt, axis=0)
-    T = np.empty(n_steps + 1)
-    Q, V, QD, VD, TAU = (np.empty((n_steps + 1, len(q0))) for _ in range(5))
+    T = np.arange(n_steps + 1) * dt
+    Q, V, TAU = (np.empty((n_steps + 1, len(q0))) for _ in range(3))
+    if mode == "plan":
+        QD = _interpolate(plan_t, plan, T)
+        VD = _interpolate(plan_t, np.gradient(plan, plan_dt, axis=0) if len(plan) > 1 else 0 * plan, T)
+        VD[T > plan_t[-1]] = 0.0
+        plan_inside = np.sum((QD - target) ** 2, axis=1) <= tol ** 2
+    else:
+        QD, VD = Q, np.empty((n_steps + 1, len(q0)))
     push_steps = (int(round(push.t_start / dt)), int(round((push.t_start + push.duration) / dt))) if push else (-1, -1)
     ds_every = max(1, int(round(1.0 / (ds_rate * dt))))
-    inside_since = None
-    start = time.perf_counter()
+    settle_steps = int(round(settle / dt))
+    tol2 = tol * tol
+    inside_since = -1
     k = 0
     vd = zeros
     for k in range(n_steps + 1):
-        t = k * dt
         if mode == "plan":
-            j = min(int(t / plan_dt), len(plan) - 2)
-            a = t / plan_dt - j
-            qd = plan[j] + a * (plan[j + 1] - plan[j])
-            vd = plan_v[j] + a * (plan_v[j + 1] - plan_v[j])
-            tau = K * (qd - q) + Dg * (vd - v)
+            tau = K * (QD[k] - q) + Dg * (VD[k] - v)
         else:
             if k % ds_every == 0:
-                vd = np.clip(f(q), -v_max, v_max)
-            qd = q
+                vd = np.minimum(np.maximum(f(q), -v_max), v_max)
+            VD[k] = vd
             tau = 2.0 * Dg * (vd - v)
-        tau = np.clip(tau + pin.rnea(model, data, q, v, zeros), -tau_max, tau_max)
-        T[k], Q[k], V[k], QD[k], VD[k], TAU[k] = t, q, v, qd, vd, tau
-        err = np.linalg.norm(q - target)
-        if err <= tol and (mode == "reactive" or t >= plan_t[-1] or np.linalg.norm(qd - target) <= tol):
-            inside_since = t if inside_since is None else inside_since
-            if t - inside_since >= settle:
+        tau = np.minimum(np.maximum(tau + pin.rnea(model, data, q, v, zeros), lo), hi)
+        Q[k], V[k], TAU[k] = q, v, tau
+        e = q - target
+        if e @ e <= tol2 and (mode == "reactive" or plan_inside[k]):
+            inside_since = k if inside_since < 0 else inside_since
+            if k - inside_since >= settle_steps:
                 break
         else:
-            inside_since = None
-        ext = push.tau if push_steps[0] <= k < push_steps[1] else zeros
-        acc = pin.aba(model, data, q, v, tau + ext)
+            inside_since = -1
+        acc = pin.aba(model, data, q, v, tau + push.tau if push_steps[0] <= k < push_steps[1] else tau)
         v = v + dt * acc
         q = q + dt * v
     wall = time.perf_counter() - start
     n = k + 1
     T, Q, V, QD, VD, TAU = T[:n], Q[:n], V[:n], QD[:n], VD[:n], TAU[:n]
     final = float(np.linalg.norm(Q[-1] - target))
-    ref = np.array([np.interp(T, plan_t, plan[:, j]) for j in range(plan.shape[1])]).T
+    ref = _interpolate(plan_t, plan, T)
     track = float(np.sqrt(np.mean(np.sum((ref - Q) ** 2, axis=1))))
     g_free = np.abs(TAU) / tau_max
     return SimResult(T, Q, V, QD, VD, TAU, plan_t, plan, wall, final <= tol, final, track, float(g_free.max()))

@@ -1,8 +1,8 @@
 """Rerun logging of demonstrations, DS rollouts, executed motion and solves (helpers take a stream).
 
 Entities (one default blueprint, ``blueprint()``):
-  joints/j{k}/demo{d}, joints/j{k}/ds, joints/j{k}/robot   joint k [rad]: red demos, blue DS, black robot
-  control/tracking_error [rad], control/torque/j{k} [N·m]
+  joints/j{k}/demos (or demo{d}), joints/j{k}/ds, joints/j{k}/robot   joint k [rad]: red demos, blue DS,
+  black robot;  control/tracking_error [rad], control/torque [N·m] (7 lines)
   world/robot/...   the Panda's meshes (URDF), moving;  world/paths/{demos,ds,robot}  TCP paths,
   world/triads/{ds,robot}  orientation triads along them
   solve/...         live solve monitoring (``RoundLogger``)
@@ -68,22 +68,35 @@ def close_recording(rec) -> Path | None:
     return None
 
 
-def _series(rec, path: str, t: np.ndarray, y: np.ndarray, color, width: float = 1.5, name: str | None = None):
+def _series(rec, path: str, t: np.ndarray, y: np.ndarray, color, width: float = 1.5, name: str | list[str] = ""):
+    """One entity's line series in one ``send_columns``: y (T,) one line, or (T, k) k lines named ``name``."""
     import rerun as rr
-    rec.log(path, rr.SeriesLines(colors=[color], widths=[width], names=[name or path.rsplit("/", 1)[-1]]), static=True)
+    k = 1 if y.ndim == 1 else y.shape[1]
+    names = name if isinstance(name, list) else [name or path.rsplit("/", 1)[-1]] * k
+    rec.log(path, rr.SeriesLines(colors=[color] * k, widths=[width] * k, names=names), static=True)
     rec.send_columns(path, indexes=[rr.TimeColumn(TIMELINE, duration=t)], columns=rr.Scalars.columns(scalars=y))
 
 
+def _same_clock(demos) -> bool:
+    t0 = demos.t[0] - demos.t[0][0]
+    return all(len(t) == len(t0) and np.allclose(t - t[0], t0) for t in demos.t)
+
+
 def log_joint_series(rec, demos, result) -> None:
-    """Demonstrations (red), DS rollout (blue), executed (black); tracking error and torques."""
+    """Demonstrations (red; one entity ``demos`` per joint when they share a clock, else ``demo{d}``),
+    DS rollout (blue), executed (black); tracking error and torques (one entity, 7 lines)."""
     n = result.q.shape[1]
+    shared = demos is not None and _same_clock(demos)
     for k in range(n):
-        for d, (x, t) in enumerate(zip(demos.x, demos.t)) if demos is not None else []:
+        if shared:
+            _series(rec, f"joints/j{k}/demos", demos.t[0] - demos.t[0][0], np.stack([x[:, k] for x in demos.x], axis=1),
+                    RED, 1.0, [f"demonstration {d}" for d in range(demos.n_demos)])
+        for d, (x, t) in enumerate(zip(demos.x, demos.t)) if demos is not None and not shared else []:
             _series(rec, f"joints/j{k}/demo{d}", t - t[0], x[:, k], RED, 1.0, "demonstration")
         if len(result.plan):
             _series(rec, f"joints/j{k}/ds", result.plan_t, result.plan[:, k], BLUE, 2.0, "DS rollout")
         _series(rec, f"joints/j{k}/robot", result.t, result.q[:, k], BLACK, 2.0, "robot")
-        _series(rec, f"control/torque/j{k}", result.t, result.tau[:, k], GREY, 1.0, f"τ{k + 1}")
+    _series(rec, "control/torque", result.t, result.tau, GREY, 1.0, [f"τ{k + 1}" for k in range(n)])
     if len(result.plan):
         ref = np.array([np.interp(result.t, result.plan_t, result.plan[:, k]) for k in range(n)]).T
         _series(rec, "control/tracking_error", result.t, np.linalg.norm(ref - result.q, axis=1), BLACK, 1.5,

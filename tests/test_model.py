@@ -52,6 +52,36 @@ def test_shapes(model, states):
     np.testing.assert_allclose(model.f(states[3]), model.f(states)[3], rtol=1e-12)
 
 
+def _random_model(layout, rng) -> Model:
+    """Random subsystems (K from 1 to 4, full covariances) on ``layout``: no solver involved."""
+    from lpvds.mixture import Mixture
+    from lpvds.model import SubsystemModel
+    from lpvds.preprocessing import Scaling
+    parts = []
+    for s in layout.subsystems:
+        K = int(rng.integers(1, 5))
+        U = np.tril(rng.normal(size=(K, s.n, s.n))) + 2 * np.eye(s.n)
+        mix = Mixture(rng.dirichlet(np.ones(K)), rng.normal(size=(K, s.n)), U)
+        parts.append(SubsystemModel(mix, rng.normal(size=(K, s.n, s.n)), rng.normal(size=(K, s.n, s.p)),
+                                    np.eye(s.n), np.zeros((s.n + s.p,) * 2)))
+    scaling = Scaling(rng.normal(size=layout.n), rng.uniform(0.5, 2.0, layout.n))
+    return Model(scaling, layout, parts, np.ones(len(parts)), 0.05)
+
+
+@pytest.mark.parametrize("spec", ["per-joint", "monolithic", "groups=[[0,3],[1],[2,4,5]];reads=[[1],[],[0,1,3]]",
+                                  "groups=[[5,0,2],[4,1,3]]"])
+def test_padded_field_equals_subsystem_by_subsystem(spec):
+    """The padded all-subsystems-at-once path (few states) agrees with the per-subsystem path."""
+    from lpvds.field import PaddedField
+    from lpvds.layout import parse_layout
+    rng = np.random.default_rng(3)
+    model = _random_model(parse_layout(spec, 6), rng)
+    x = rng.normal(size=(300, 6))
+    np.testing.assert_allclose(PaddedField(model.layout, model.parts)(x), model.f_scaled(x), rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(model.f(model.scaling.from_scaled(x[:1]))[0], model.f(model.scaling.from_scaled(x))[0],
+                               rtol=1e-12, atol=1e-12)
+
+
 def test_target_is_an_equilibrium(model):
     assert np.all(model.f(model.target) == 0)
     assert model.V(model.target) == 0

@@ -13,6 +13,7 @@ import pytest
 
 pin = pytest.importorskip("pinocchio")
 
+from lpvds.data import load_demos  # noqa: E402
 from lpvds.examples import OPENBOX  # noqa: E402
 from runtime.robot import load_panda  # noqa: E402
 from runtime.serve import rerun_cli  # noqa: E402
@@ -88,10 +89,9 @@ def test_simulate_cli_writes_a_recording_rerun_can_read(model_file, tmp_path):
     n_steps = 3001
     for k in range(7):
         assert rows[f"/joints/j{k}/robot"] == n_steps
-        assert rows[f"/control/torque/j{k}"] == n_steps
-        assert rows[f"/joints/j{k}/ds"] > 0 and rows[f"/joints/j{k}/demo0"] > 0
+        assert rows[f"/joints/j{k}/ds"] > 0 and rows[f"/joints/j{k}/demos"] == len(load_demos(OPENBOX).t[0])
         assert rows[f"/world/robot/joints/panda_joint{k + 1}"] >= 90  # 30 Hz for 3 s
-    assert rows["/control/tracking_error"] == n_steps
+    assert rows["/control/tracking_error"] == rows["/control/torque"] == n_steps
     for path in ("/world/paths/demos", "/world/paths/ds", "/world/paths/robot", "/world/triads/robot"):
         assert rows[path] >= 1
     assert any("/visual_geometries/panda_link7" in p for p in rows)  # the robot's meshes

@@ -255,3 +255,25 @@ def test_solve_refined_is_monotone(problems):
     assert refined.fit <= plain.fit + 1e-9 * (1 + plain.fit)
     _assert_lmis(refined)
     _assert_below(refined.D, cap)
+
+
+def test_terminal_decay_rate_holds_on_the_terminal_components(problems, slices):
+    """With xi_terminal, the component nearest the target (and any within terminal_radius) meets
+    L_k(ξ_terminal) ≺ 0 by numpy eigenvalues; the others still meet L_k(ξ) ≺ 0."""
+    lay, _, budgets = problems["groups=[[0,1],[2]]"]
+    settings = SolverSettings(n_components=2, xi_terminal=3.0, terminal_radius=0.0)
+    for data, cap in zip(slices[lay.name], budgets):
+        sv = SubsystemSolver(data, settings)
+        xis = sv.decay_rates()
+        nearest = int(np.argmin(np.linalg.norm(sv.mixture.means, axis=1)))
+        assert xis[nearest] == 3.0 and np.all(np.delete(xis, nearest) == settings.xi)
+        sol = sv.solve(cap, P=None, cap=cap)
+        p = sol.D.shape[0] - sol.P.shape[0]
+        for k, xi_k in enumerate(xis):
+            L = dissipativity_lmi(sol.A[k], sol.B[k], sol.P, sol.D, xi_k, p)
+            assert np.linalg.eigvalsh(L).max() <= -settings.eps * (1 - 1e-6)
+        _assert_lmis(sol, settings)  # ξ_k ≥ ξ: the certified rate holds everywhere
+        assert abs(sol.lmi_max - lmi_max_eig(sol.A, sol.B, sol.P, sol.D, xis)) <= 1e-12
+    everywhere = SubsystemSolver(slices[lay.name][0], SolverSettings(n_components=2, xi_terminal=3.0,
+                                                                     terminal_radius=1e9))
+    assert np.all(everywhere.decay_rates() == 3.0)
