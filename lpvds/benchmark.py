@@ -1,7 +1,9 @@
 """Side-by-side benchmark rows: compositional vs monolithic vs the least-squares floor, by n.
 
 Data sets: n = 7 is the openbox example; n = 7·a stacks a arms (``lpvds.stacking``) doing the
-given tasks. Layouts: per-joint at n = 7, per-arm above (each arm a subsystem). makespan_s is the
+given tasks, in twice as many sessions as a task has demos, each arm starting each session up to
+2 s late (arms that do not move in step). Layouts: per-joint at n = 7; above, per-arm (each arm a
+subsystem) and whatever else ``layouts`` names (e.g. auto). makespan_s is the
 critical path with one worker per subsystem: data + the slowest subsystem set-up + Σ over rounds
 of the slowest subsystem solve + composition + check (for monolithic, makespan = wall).
 """
@@ -24,14 +26,26 @@ COLUMNS = ("data", "n", "layout", "method", "K", "fit_rel_error", "rmse", "dtw",
            "makespan_s", "workers")
 
 
+OFFSET_S = 2.0
+
+
 def dataset(tasks: list[Demos], n: int) -> Demos:
     if n % 7:
         raise ValueError(f"n must be a multiple of 7 (arms of a Panda), got {n}")
-    return tasks[0] if n == 7 else stack_arms(tasks, n // 7)
+    if n == 7:
+        return tasks[0]
+    return stack_arms(tasks, n // 7, offset_s=OFFSET_S, n_demos=2 * min(t.n_demos for t in tasks))
 
 
-def layout_for(n: int) -> Layout | str:
-    return "per-joint" if n == 7 else per_arm(n)
+def layouts_for(n: int, extra: tuple[str, ...] = ("auto",)) -> list[Layout | str]:
+    """Compositional layouts at n: per-joint for one arm; per-arm and ``extra`` for several."""
+    return ["per-joint"] if n == 7 else [per_arm(n), *extra]
+
+
+def series(row: dict) -> str:
+    """The curve a row belongs to: its method, with the layout when it is not the method's default."""
+    default = row["layout"] in ("per-joint", "per-arm", "monolithic")
+    return row["method"] if default else f"{row['method']} ({row['layout']})"
 
 
 def run_row(demos: Demos, name: str, layout, method: str, *, workers: int = 1) -> dict:
@@ -54,10 +68,10 @@ def run_row(demos: Demos, name: str, layout, method: str, *, workers: int = 1) -
 
 
 def fitted_exponents(rows: list[dict]) -> dict:
-    """Slope of log(time) against log(n) per method (makespan for compositional, wall otherwise)."""
+    """Slope of log(time) against log(n) per series (makespan for compositional, wall otherwise)."""
     out = {}
-    for method in sorted({r["method"] for r in rows}):
-        pts = [(r["n"], r["makespan_s"]) for r in rows if r["method"] == method and r["makespan_s"] > 0]
+    for method in sorted({series(r) for r in rows}):
+        pts = [(r["n"], r["makespan_s"]) for r in rows if series(r) == method and r["makespan_s"] > 0]
         if len({n for n, _ in pts}) >= 2:
             n, t = np.array(pts, dtype=float).T
             out[method] = float(np.polyfit(np.log(n), np.log(t), 1)[0])
@@ -101,8 +115,10 @@ def plot(rows: list[dict], path: Path) -> Path:
     import matplotlib.pyplot as plt
     fig, ax = plt.subplots(figsize=(6, 4.2))
     exps = fitted_exponents(rows)
-    for method, style in (("compositional", "o-"), ("monolithic", "s--"), ("lstsq", "^:")):
-        pts = sorted((r["n"], r["makespan_s"]) for r in rows if r["method"] == method)
+    styles = {"compositional": "o-", "monolithic": "s--", "lstsq": "^:"}
+    for method in sorted({series(r) for r in rows}, key=lambda m: (m not in styles, m)):
+        style = styles.get(method, "d-.")
+        pts = sorted((r["n"], r["makespan_s"]) for r in rows if series(r) == method)
         if pts:
             n, t = zip(*pts)
             label = method + (f" (∝ n^{exps[method]:.2f})" if method in exps else "")

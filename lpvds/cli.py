@@ -36,6 +36,12 @@ def _say(args, *lines):
 
 
 # -- learn ----------------------------------------------------------------------------------------
+def _write_atomic(path: Path, text: str) -> None:
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(text)
+    tmp.replace(path)
+
+
 def cmd_learn(args) -> int:
     from lpvds.data import load_demos
     from lpvds.learner import LPVDS
@@ -49,6 +55,8 @@ def cmd_learn(args) -> int:
             kw["target"] = [float(v) for v in args.target.split(",")]
         except ValueError:
             raise LPVDSError(f"--target takes comma-separated joint values [rad], not {args.target!r}") from None
+    if args.save_layout is not None and not Path(args.save_layout).parent.is_dir():
+        raise LPVDSError(f"--save-layout {args.save_layout}: folder {Path(args.save_layout).parent} does not exist")
     demos = load_demos(args.data, **kw)
     for note in demos.notes:
         _say(args, f"data: {note}")
@@ -85,6 +93,11 @@ def cmd_learn(args) -> int:
     else:
         learner.fit_demos(demos)
     model, cert, tm = learner.model_, learner.certificate_, learner.timings_
+    if learner.auto_layout_ is not None:
+        _say(args, learner.auto_layout_.describe(tuple(demos.names)))
+    if args.save_layout is not None:
+        _write_atomic(Path(args.save_layout), json.dumps(learner.layout_.to_dict(), indent=1) + "\n")
+        _say(args, f"layout written to {args.save_layout} (use it with --layout {args.save_layout})")
     model.provenance["box"] = [np.min(np.concatenate(demos.x), 0).tolist(), np.max(np.concatenate(demos.x), 0).tolist()]
     model.provenance["starts"] = [x[0].tolist() for x in demos.x]
     model.save(args.out)
@@ -342,7 +355,7 @@ def cmd_demo(args) -> int:
                                out=model_path, components="auto", xi=0.05, xi_terminal=2.0, terminal_radius=0.7,
                                rounds=6, max_points=4000, seed=0,
                                workers=os.cpu_count() or 1, connect=None, zenoh_config=None, worker_timeout=10.0,
-                               rerun=False, rrd=None, serve=False, refine_p=False, target=None)
+                               rerun=False, rrd=None, serve=False, refine_p=False, target=None, save_layout=None)
     rc = cmd_learn(learn)
     print()
     rc = max(rc, cmd_check(argparse.Namespace(**vars(base), model=model_path, data=OPENBOX, samples=100_000)))
@@ -357,6 +370,29 @@ def cmd_demo(args) -> int:
 
 
 # -- ik-demos -------------------------------------------------------------------------------------
+def cmd_stack(args) -> int:
+    """Several arms' demonstrations side by side as one (7·arms)-D data set (``lpvds.stacking``)."""
+    from lpvds.data import load_demos
+    from lpvds.stacking import stack_arms
+    if args.arms < 1 or (args.sessions is not None and args.sessions < 1) or args.offset < 0:
+        raise LPVDSError("--arms and --sessions must be ≥ 1 and --offset ≥ 0")
+    if not Path(args.out).parent.is_dir():
+        raise LPVDSError(f"--out {args.out}: folder {Path(args.out).parent} does not exist")
+    tasks = [load_demos(p) for p in args.tasks]
+    try:
+        d = stack_arms(tasks, args.arms, offset_s=args.offset, n_demos=args.sessions, seed=args.seed)
+    except ValueError as e:
+        raise LPVDSError(str(e)) from None
+    out = Path(args.out)
+    tmp = out.with_name(f".{out.name}.tmp.npz")
+    np.savez(tmp, q=np.stack(d.x), dq=np.stack(d.x_dot), t=np.stack(d.t), q_target=d.target,
+             names=np.array(d.names))
+    tmp.replace(out)
+    _say(args, f"{d.n_demos} sessions of {args.arms} arms (n = {len(d.target)}), delays up to {args.offset} s, "
+               f"written to {out}")
+    return EXIT_OK
+
+
 def cmd_ik_demos(args) -> int:
     """Task-space recordings (npz: ee_pos (D, T, 3) [m], ee_quat (D, T, 4) (w, x, y, z), t or dt)
     → Panda joint demonstrations (npz: q, dq, t, q_target, ee_pos, ee_quat), written atomically."""
@@ -425,10 +461,12 @@ def cmd_bench(args) -> int:
                 _say(args, f"n = {n}: monolithic skipped (above --max-monolithic-n {args.max_monolithic_n}; "
                            f"it grows like n^3.7)")
                 continue
-            layout = benchmark.layout_for(n) if method == "compositional" else "monolithic"
-            _say(args, f"n = {n}: {method} ...")
-            rows.append(benchmark.run_row(demos, name, layout, method))
-            print(benchmark.table(rows[-1:]).splitlines()[-1] if len(rows) > 1 else benchmark.table(rows), flush=True)
+            extra = tuple(v for v in args.layouts.split(",") if v and v != "per-arm")
+            for layout in benchmark.layouts_for(n, extra) if method == "compositional" else ["monolithic"]:
+                _say(args, f"n = {n}: {method} {getattr(layout, 'name', layout)} ...")
+                rows.append(benchmark.run_row(demos, name, layout, method))
+                print(benchmark.table(rows[-1:]).splitlines()[-1] if len(rows) > 1 else benchmark.table(rows),
+                      flush=True)
     exps = benchmark.fitted_exponents(rows)
     print("\n" + benchmark.table(rows))
     if exps:
@@ -450,7 +488,10 @@ def build_parser() -> argparse.ArgumentParser:
     lp = sub.add_parser("learn", help="learn a certified DS from demonstrations")
     lp.add_argument("data", type=Path, help="demonstrations: .npz, LASA .mat, libfranka .csv or a folder of .csv")
     lp.add_argument("--layout", default="per-joint",
-                    help='per-joint | monolithic | "groups=[[0,1,2],[3,4],[5,6]]" | a .json/.toml layout file')
+                    help='per-joint | per-arm | monolithic | auto (proposed from the demos) | '
+                         '"groups=[[0,1,2],[3,4],[5,6]]" | a .json/.toml layout file')
+    lp.add_argument("--save-layout", type=Path, metavar="FILE",
+                    help="write the layout used (e.g. the one --layout auto chose) as a JSON layout file")
     lp.add_argument("--method", default="compositional", choices=["compositional", "monolithic", "coupled", "lstsq"])
     lp.add_argument("--out", type=Path, required=True, help="model file to write (.npz)")
     lp.add_argument("--json", action="store_true", help="print one JSON object on stdout (tables go to stderr)")
@@ -537,6 +578,8 @@ def build_parser() -> argparse.ArgumentParser:
     bp.add_argument("--n", default="7,14,28", help="dimensions, multiples of 7 (arms stacked), e.g. 7,14,28,56")
     bp.add_argument("--data", type=Path, action="append", help="tasks the arms perform (default: the built-in example)")
     bp.add_argument("--methods", default="compositional,monolithic,lstsq")
+    bp.add_argument("--layouts", default="per-arm,auto",
+                    help="compositional layouts above n = 7 (per-arm always; e.g. per-arm,auto,per-joint)")
     bp.add_argument("--max-monolithic-n", type=int, default=28, help="skip the monolithic method above this n")
     bp.add_argument("--json", type=Path, help="save the rows ({\"rows\": [...]})")
     bp.add_argument("--png", type=Path, help="log-log plot of time vs n with fitted exponents")
@@ -550,6 +593,16 @@ def build_parser() -> argparse.ArgumentParser:
     ip.add_argument("--json", action="store_true")
     ip.add_argument("--quiet", action="store_true")
     ip.set_defaults(run=cmd_ik_demos)
+
+    kp = sub.add_parser("stack", help="several arms side by side: one (7·arms)-D data set from task demos")
+    kp.add_argument("tasks", type=Path, nargs="+", help="demonstrations of each task (arm a does task a mod T)")
+    kp.add_argument("--arms", type=int, required=True)
+    kp.add_argument("--offset", type=float, default=2.0, metavar="S", help="each arm starts up to S s late")
+    kp.add_argument("--sessions", type=int, help="number of demos of the stacked set (default: as many as a task has)")
+    kp.add_argument("--seed", type=int, default=0)
+    kp.add_argument("--out", type=Path, required=True, help="stacked demonstrations (.npz)")
+    kp.add_argument("--quiet", action="store_true")
+    kp.set_defaults(run=cmd_stack, json=False)
 
     dp = sub.add_parser("demo", help="learn, check, plot and simulate the built-in openbox example")
     dp.add_argument("--out", type=Path, default=Path("lpvds-demo"), help="folder for the outputs")

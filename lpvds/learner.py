@@ -21,6 +21,7 @@ from lpvds.composition import solve_mu
 from lpvds.coupled import solve_coupled
 from lpvds.data import Demos, from_arrays
 from lpvds.errors import DataError, NotFittedError
+from lpvds.autolayout import propose_layout
 from lpvds.layout import Layout, monolithic, parse_layout
 from lpvds.metrics import mse, relative_error
 from lpvds.model import Model, SubsystemModel
@@ -115,7 +116,8 @@ class Timings:
 class LPVDS:
     """Certified LPV-DS learner.
 
-    layout: "per-joint", "monolithic", "groups=[[0,1,2],[3,4],[5,6]]", a layout file, or a Layout.
+    layout: "per-joint", "per-arm", "monolithic", "groups=[[0,1,2],[3,4],[5,6]]", a layout file, a Layout,
+    or "auto" (proposed from the demos by :mod:`lpvds.autolayout`; the proposal is kept in auto_layout_).
     method: "compositional" (negotiated supply rates, the default), "coupled" (all subsystems in one
     SDP, the reference), "monolithic" (one LPV-DS on the full state) or "lstsq" (unconstrained floor:
     no stability constraint; the check decides, and it usually fails). n_components: K per subsystem, or "auto" (BIC). xi: decay rate ξ [1/s].
@@ -173,7 +175,12 @@ class LPVDS:
         t_start += t_imports
         ts = training_set(demos, max_points=self.max_points)
         n = ts.x.shape[1]
-        layout = self.layout if isinstance(self.layout, Layout) else parse_layout(self.layout, n)
+        self.auto_layout_ = None
+        if isinstance(self.layout, str) and self.layout.strip() == "auto":
+            self.auto_layout_ = propose_layout(demos)
+            layout = self.auto_layout_.layout
+        else:
+            layout = self.layout if isinstance(self.layout, Layout) else parse_layout(self.layout, n)
         if layout.n != n:
             raise DataError(f"layout is for {layout.n} coordinates, the data has {n}")
         if self.method in ("monolithic", "lstsq"):

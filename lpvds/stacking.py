@@ -7,21 +7,37 @@ import numpy as np
 from lpvds.data import Demos, from_arrays
 
 
-def stack_arms(tasks: list[Demos], arms: int, *, offset_s: float = 0.0, seed: int = 0) -> Demos:
-    """A (7·arms)-D data set: arm a performs task a mod len(tasks), its demos in a shuffled order
-    (so that arms are not copies of each other), each demo of each arm starting a random delay in
-    [0, offset_s] seconds late (it waits at its start before, and at its target after: arms that
+def stack_arms(tasks: list[Demos], arms: int, *, offset_s: float = 0.0, n_demos: int | None = None,
+               seed: int = 0) -> Demos:
+    """A (7·arms)-D data set of ``n_demos`` sessions (default: as many as the smallest task has).
+
+    Arm a performs task a mod len(tasks). In session s, the c-th arm doing a task replays that
+    task's demo order[(s + c) mod N] for one random order: arms doing the same task never replay
+    the same demo in the same session (they are not copies of each other), and with more sessions
+    than demos each demo comes back with another delay. Each arm starts each session a random
+    delay in [0, offset_s] s late (it waits at its start before, and at its target after: arms that
     do not move in step). Demos are cut to the shortest length."""
+    if arms < 1:
+        raise ValueError(f"arms must be ≥ 1, got {arms}")
     rng = np.random.default_rng(seed)
-    n_demos = min(t.n_demos for t in tasks)
+    base = min(t.n_demos for t in tasks)
+    n_demos = base if n_demos is None else int(n_demos)
+    copies = -(-arms // len(tasks))
+    if copies > base:
+        raise ValueError(f"{arms} arms on {len(tasks)} task(s) replay {copies} copies of a task, more than its "
+                         f"{base} demos: arms would be copies of each other")
     length = min(len(x) for t in tasks for x in t.x)
     dt = float(np.median(np.diff(tasks[0].t[0])))
     shift = int(round(offset_s / dt))
     total = length + shift
+    rounds = -(-n_demos // base)
+    orders = [[rng.permutation(base) for _ in range(rounds)] for _ in tasks]     # [task][round]
+    session = np.arange(n_demos)
     xs, vs, names = [], [], []
     for a in range(arms):
-        task = tasks[a % len(tasks)]
-        order = rng.permutation(n_demos) if a >= len(tasks) else np.arange(n_demos)
+        task_i, copy = a % len(tasks), a // len(tasks)
+        task = tasks[task_i]
+        order = np.array([orders[task_i][r][(i + copy) % base] for r, i in zip(session // base, session % base)])
         delays = rng.integers(0, shift + 1, size=n_demos) if shift else np.zeros(n_demos, dtype=int)
         x = np.stack([np.pad(task.x[d][:length], ((k, shift - k), (0, 0)), mode="edge") for d, k in zip(order, delays)])
         v = np.stack([np.pad(task.x_dot[d][:length], ((k, shift - k), (0, 0))) for d, k in zip(order, delays)])

@@ -1,0 +1,138 @@
+"""A decomposition proposed from the demonstrations (``--layout auto``).
+
+Coordinates of one mechanism vary together from demonstration to demonstration: when a demo of
+an arm runs early, late, wide or slow, all its joints do. Coordinates of independent mechanisms
+(two arms doing their own tasks) vary independently. So:
+
+1. each demo's velocities are resampled on its own normalised time (T samples), and the mean over
+   demos is removed: what remains, R (D, T, n), is how each demo deviates;
+2. the affinity of coordinates i, j is how much of their deviations co-vary across demos at the
+   same moment: Σ_t (Σ_d R_i R_j)² / Σ_t (Σ_d R_i²)(Σ_d R_j²), a time-weighted r² (the sign of
+   the relation may change along the motion); its null distribution comes from pairing the demos
+   at random (a permutation test: the demos of j reassigned to other demos of i);
+3. clusters are merged greedily, always the pair with the largest z-score of their mean affinity
+   against its null (the demos of one cluster permuted as a block), while z ≥ ``z_merge``;
+4. a subsystem reads a coordinate of another when their z-score is ≥ ``z_read`` (the sparsity
+   threshold for who reads whom).
+
+The math is numpy on the demos only; no model is fitted.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from itertools import permutations
+
+import numpy as np
+
+from lpvds.data import Demos
+from lpvds.errors import LayoutError
+from lpvds.layout import Layout, Subsystem
+
+
+@dataclass(frozen=True)
+class AutoLayout:
+    """layout: the proposal; merges: (z, owns after the merge) in order; z: (n, n) coordinate z-scores."""
+
+    layout: Layout
+    merges: tuple[tuple[float, tuple[int, ...]], ...]
+    z: np.ndarray
+
+    def describe(self, names: tuple[str, ...] = ()) -> str:
+        """One line per subsystem: the coordinates it owns and reads, as index ranges with names."""
+        def coords(cs):
+            if not cs:
+                return "nothing"
+            runs, start = [], cs[0]
+            for a, b in zip(cs, cs[1:] + (None,)):
+                if b != a + 1:
+                    runs.append(f"{start}" if start == a else f"{start}–{a}")
+                    start = b
+            if len(names) <= max(cs):
+                return ", ".join(runs)
+            return ", ".join(runs) + " (" + (", ".join(names[c] for c in cs) if len(cs) <= 3
+                                             else f"{names[cs[0]]}, …, {names[cs[-1]]}") + ")"
+        lines = [f"auto layout: {len(self.layout.subsystems)} subsystems (merged while z ≥ threshold; last merge "
+                 f"z = {self.merges[-1][0]:.1f})" if self.merges else "auto layout: no coordinates vary together"]
+        lines += [f"  {i}: owns {coords(s.owns)}; reads {coords(s.reads)}" for i, s in enumerate(self.layout.subsystems)]
+        return "\n".join(lines)
+
+
+def deviations(demos: Demos, samples: int = 200) -> np.ndarray:
+    """R (D, samples, n): each demo's velocities on its own normalised time, minus the mean over
+    demos, each coordinate scaled to unit RMS (a coordinate that never deviates stays 0)."""
+    grid = np.linspace(0.0, 1.0, samples)
+    rows = []
+    for v, t in zip(demos.x_dot, demos.t):
+        s = (t - t[0]) / (t[-1] - t[0])
+        rows.append(np.stack([np.interp(grid, s, v[:, j]) for j in range(v.shape[1])], axis=1))
+    R = np.stack(rows)
+    R -= R.mean(axis=0, keepdims=True)
+    rms = np.sqrt(np.mean(R ** 2, axis=(0, 1)))
+    return np.divide(R, rms, out=np.zeros_like(R), where=rms > 1e-12 * max(1.0, rms.max()))
+
+
+def _demo_pairings(D: int, count: int, seed: int) -> np.ndarray:
+    """(P, D) permutations of the demos other than the identity: all of them when D! − 1 ≤ count."""
+    if D <= 6:
+        perms = np.array([p for p in permutations(range(D))][1:])
+        if len(perms) <= count:
+            return perms
+    rng = np.random.default_rng(seed)
+    perms = np.array([rng.permutation(D) for _ in range(count)])
+    return perms[~np.all(perms == np.arange(D), axis=1)]
+
+
+def propose_layout(demos: Demos, *, z_merge: float = 4.0, z_read: float = 4.0, pairings: int = 200,
+                   samples: int = 50, seed: int = 0) -> AutoLayout:
+    """The decomposition of the module docstring. z_merge, z_read: thresholds (null standard
+    deviations); pairings: random demo pairings for the null."""
+    D, n = demos.n_demos, demos.x[0].shape[1]
+    if D < 4:
+        raise LayoutError(f"--layout auto compares how demonstrations differ: it needs at least 4, got {D}")
+    R = deviations(demos, samples)                                   # (D, T, n)
+    perms = _demo_pairings(D, pairings, seed)
+    pairing = np.concatenate([np.arange(D)[None, :], perms])         # row 0: the demos as recorded
+    R_paired = R[pairing]                                            # (1 + P, D, T, n)
+    var_t = np.sum(R ** 2, axis=0)                                   # (T, n): Σ_d R²
+    denom = np.einsum("ti,tj->ij", var_t, var_t)                     # Σ_t var_i(t) var_j(t)
+    stats = np.empty((n, n, 1 + len(perms)))                         # weighted r² over time, per pairing
+    for i in range(n):
+        cov_t = np.einsum("dt,pdtj->ptj", R[:, :, i], R_paired)      # Σ_d R_i(d, t) R_j(π(d), t)
+        stats[i] = (np.sum(cov_t ** 2, axis=1) / np.maximum(denom[i], 1e-300)).T
+
+    def zscore(s: np.ndarray) -> float:
+        null = s[1:]
+        return float((s[0] - null.mean()) / max(null.std(), 1e-12))
+
+    z = np.array([[zscore(stats[i, j]) if i != j else np.inf for j in range(n)] for i in range(n)])
+    clusters = [[i] for i in range(n)]
+    sums = {(a, b): stats[a, b] for a in range(n) for b in range(a + 1, n)}   # cluster-pair sums
+    merges = []
+    while len(clusters) > 1:
+        best = max(((zscore(s / (len(clusters[a]) * len(clusters[b]))), a, b) for (a, b), s in sums.items()),
+                   key=lambda r: r[0])
+        zb, a, b = best
+        if zb < z_merge:
+            break
+        # merge b into a; cluster-pair sums add up
+        for c in range(len(clusters)):
+            if c in (a, b):
+                continue
+            sums[min(a, c), max(a, c)] = sums[min(a, c), max(a, c)] + sums.pop((min(b, c), max(b, c)))
+        del sums[a, b]
+        clusters[a] = sorted(clusters[a] + clusters[b])
+        merges.append((zb, tuple(clusters[a])))
+        clusters[b] = None
+        # renumber without b
+        keep = [i for i, c in enumerate(clusters) if c is not None]
+        new_index = {old: new for new, old in enumerate(keep)}
+        clusters = [clusters[i] for i in keep]
+        sums = {(new_index[p], new_index[q]): s for (p, q), s in sums.items()}
+    clusters.sort(key=min)
+    subs = []
+    for owns in clusters:
+        reads = [j for j in range(n) if j not in owns
+                 and zscore(stats[owns, j].sum(axis=0) / len(owns)) >= z_read]
+        subs.append(Subsystem(tuple(owns), tuple(reads)))
+    return AutoLayout(Layout(n, tuple(subs), "auto"), tuple(merges), z)

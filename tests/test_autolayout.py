@@ -1,0 +1,132 @@
+"""Tests of lpvds.autolayout (``--layout auto``) and lpvds.stacking: independent mechanisms are
+found as subsystems, one mechanism stays whole, and the CLI prints and saves what it chose."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from conftest import make_demos
+from lpvds.autolayout import deviations, propose_layout
+from lpvds.data import from_arrays, load_demos
+from lpvds.errors import LayoutError
+from lpvds.examples import OPENBOX
+from lpvds.layout import parse_layout
+from lpvds.stacking import stack_arms
+
+
+def mechanism_demos(k: int, seed: int, demos: int = 16):
+    """Demos of one k-coordinate mechanism: all coordinates follow one path g(s) (a random cubic
+    ending at the origin), each demo with its own timing s(t) (delay, duration) and width: what
+    its coordinates share from demo to demo, as the joints of one arm do."""
+    rng = np.random.default_rng(seed)
+    t = np.arange(0.0, 8.0, 0.02)
+    c = rng.normal(size=(3, k))                                      # g(s) = Σ_m c_m (1 − s)^(m+1)
+    xs, vs = [], []
+    for _ in range(demos):
+        delay, duration, width = rng.uniform(0, 1.5), rng.uniform(3, 5), rng.uniform(0.8, 1.2)
+        u = np.clip((t - delay) / duration, 0, 1)
+        s, ds = u * u * (3 - 2 * u), 6 * u * (1 - u) / duration     # smoothstep and its rate [1/s]
+        r = 1 - s
+        x = width * sum(np.outer(r ** (m + 1), c[m]) for m in range(3))
+        v = -width * sum(np.outer((m + 1) * r ** m * ds, c[m]) for m in range(3))
+        xs.append(x)
+        vs.append(v)
+    return from_arrays(np.array(xs), np.array(vs), t=t, target=np.zeros(k))
+
+
+def side_by_side(systems, order):
+    """Demos of independent systems as one data set, coordinates permuted by ``order``."""
+    x = np.concatenate([np.stack(s.x) for s in systems], axis=2)[:, :, order]
+    v = np.concatenate([np.stack(s.x_dot) for s in systems], axis=2)[:, :, order]
+    return from_arrays(x, v, t=systems[0].t[0], target=np.zeros(x.shape[2]))
+
+
+def owners(layout) -> list[set[int]]:
+    return sorted((set(s.owns) for s in layout.subsystems), key=min)
+
+
+def test_independent_systems_become_subsystems():
+    """A 3-D and a 2-D mechanism with their own timing, coordinates interleaved."""
+    a, b = mechanism_demos(3, seed=1), mechanism_demos(2, seed=2)
+    order = [0, 3, 1, 4, 2]  # new coordinate c is old coordinate order[c]: a=0,1,2 → 0,2,4; b → 1,3
+    auto = propose_layout(side_by_side([a, b], order))
+    assert owners(auto.layout) == [{0, 2, 4}, {1, 3}]
+    assert all(s.p == 0 for s in auto.layout.subsystems)  # independent: nobody reads anybody
+    assert auto.layout.name == "auto" and auto.merges and min(z for z, _ in auto.merges) >= 4.0
+
+
+def test_one_arm_stays_whole():
+    """The 7 joints of one Panda demonstration move as one: a single subsystem."""
+    auto = propose_layout(load_demos(OPENBOX))
+    assert owners(auto.layout) == [set(range(7))]
+
+
+def test_stacked_arms_are_recovered():
+    """Three arms replaying openbox demos with their own delays: the arms, and no reads."""
+    demos = stack_arms([load_demos(OPENBOX)], 3, offset_s=2.0, n_demos=18, seed=0)
+    auto = propose_layout(demos)
+    assert owners(auto.layout) == [set(range(0, 7)), set(range(7, 14)), set(range(14, 21))]
+    assert "3 subsystems" in auto.describe(tuple(demos.names))
+
+
+def test_unrelated_coordinates_are_not_merged():
+    """Six 1-D mechanisms with their own timing: no coordinate pair passes the permutation test."""
+    systems = [mechanism_demos(1, seed=10 + k) for k in range(6)]
+    auto = propose_layout(side_by_side(systems, list(range(6))))
+    assert len(auto.layout.subsystems) == 6
+
+
+def test_deviations_have_unit_rms_and_zero_mean_over_demos():
+    R = deviations(make_demos(3, seed=1, starts=8), samples=50)
+    assert R.shape == (8, 50, 3)
+    np.testing.assert_allclose(R.mean(axis=0), 0.0, atol=1e-12)
+    np.testing.assert_allclose(np.sqrt(np.mean(R ** 2, axis=(0, 1))), 1.0, rtol=1e-12)
+
+
+def test_too_few_demos_is_a_clear_error():
+    with pytest.raises(LayoutError, match="at least 4"):
+        propose_layout(make_demos(3, seed=1, starts=3))
+
+
+def test_stack_arms_sessions_delays_and_copies():
+    task = load_demos(OPENBOX)
+    d = stack_arms([task], 3, offset_s=1.0, n_demos=18, seed=4)
+    assert d.n_demos == 18 and d.x[0].shape == (len(task.x[0]) + 100, 21)
+    first = np.stack([x[0] for x in d.x])  # each arm waits at its demo's start: which demo it replays
+    starts = np.stack([x[0] for x in task.x])
+    replayed = np.array([[int(np.argmin(np.linalg.norm(starts - s[7 * a:7 * a + 7], axis=1))) for a in range(3)]
+                         for s in first])
+    assert all(len(set(row)) == 3 for row in replayed)  # never the same demo in the same session
+    assert all(np.bincount(replayed[:, a], minlength=9).tolist() == [2] * 9 for a in range(3))  # each twice
+    with pytest.raises(ValueError, match="copies"):
+        stack_arms([task], 10)
+
+
+def test_cli_learn_auto_prints_and_saves_the_layout(tmp_path):
+    data = tmp_path / "arms.npz"
+    r = subprocess.run([sys.executable, "-m", "lpvds.cli", "stack", str(OPENBOX), "--arms", "2", "--sessions", "18",
+                        "--out", str(data)], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    saved = tmp_path / "layout.json"
+    r = subprocess.run([sys.executable, "-m", "lpvds.cli", "learn", str(data), "--layout", "auto", "--save-layout",
+                        str(saved), "--out", str(tmp_path / "m.npz"), "--workers", "0", "--json"],
+                       capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    assert "auto layout: 2 subsystems" in r.stderr + r.stdout
+    out = json.loads(r.stdout)
+    assert out["layout"] == "auto" and out["certified"]
+    layout = parse_layout(str(saved), 14)
+    assert owners(layout) == [set(range(7)), set(range(7, 14))]
+    assert [s["owns"] for s in out["subsystems"]] == [list(s.owns) for s in layout.subsystems]
+
+
+def test_cli_save_layout_into_a_missing_folder_changes_nothing(tmp_path):
+    r = subprocess.run([sys.executable, "-m", "lpvds.cli", "learn", str(OPENBOX), "--save-layout",
+                        str(tmp_path / "no" / "l.json"), "--out", str(tmp_path / "m.npz")], capture_output=True, text=True)
+    assert r.returncode != 0 and "does not exist" in r.stderr and "Traceback" not in r.stderr
+    assert not (tmp_path / "m.npz").exists()
