@@ -380,7 +380,8 @@ def cmd_stack(args) -> int:
         raise LPVDSError(f"--out {args.out}: folder {Path(args.out).parent} does not exist")
     tasks = [load_demos(p) for p in args.tasks]
     try:
-        d = stack_arms(tasks, args.arms, offset_s=args.offset, n_demos=args.sessions, seed=args.seed)
+        d = stack_arms(tasks, args.arms, offset_s=args.offset, n_demos=args.sessions, coupling=args.coupling,
+                       seed=args.seed)
     except ValueError as e:
         raise LPVDSError(str(e)) from None
     out = Path(args.out)
@@ -599,6 +600,8 @@ def build_parser() -> argparse.ArgumentParser:
     kp.add_argument("--arms", type=int, required=True)
     kp.add_argument("--offset", type=float, default=2.0, metavar="S", help="each arm starts up to S s late")
     kp.add_argument("--sessions", type=int, help="number of demos of the stacked set (default: as many as a task has)")
+    kp.add_argument("--coupling", type=float, default=0.0, metavar="C",
+                    help="weak chain coupling: arm a follows C × arm a−1's distance to its target")
     kp.add_argument("--seed", type=int, default=0)
     kp.add_argument("--out", type=Path, required=True, help="stacked demonstrations (.npz)")
     kp.add_argument("--quiet", action="store_true")

@@ -8,7 +8,7 @@ from lpvds.data import Demos, from_arrays
 
 
 def stack_arms(tasks: list[Demos], arms: int, *, offset_s: float = 0.0, n_demos: int | None = None,
-               seed: int = 0) -> Demos:
+               coupling: float = 0.0, seed: int = 0) -> Demos:
     """A (7·arms)-D data set of ``n_demos`` sessions (default: as many as the smallest task has).
 
     Arm a performs task a mod len(tasks). In session s, the c-th arm doing a task replays that
@@ -16,7 +16,11 @@ def stack_arms(tasks: list[Demos], arms: int, *, offset_s: float = 0.0, n_demos:
     the same demo in the same session (they are not copies of each other), and with more sessions
     than demos each demo comes back with another delay. Each arm starts each session a random
     delay in [0, offset_s] s late (it waits at its start before, and at its target after: arms that
-    do not move in step). Demos are cut to the shortest length."""
+    do not move in step). Demos are cut to the shortest length.
+
+    coupling c: a weak coupling in a chain, arm a > 0 displaced by c times arm a − 1's distance to
+    its target, q_a + c (q_{a−1} − q*_{a−1}) and q̇_a + c q̇_{a−1} (arm a − 1 pulls arm a along; both
+    still end at their targets)."""
     if arms < 1:
         raise ValueError(f"arms must be ≥ 1, got {arms}")
     rng = np.random.default_rng(seed)
@@ -44,6 +48,9 @@ def stack_arms(tasks: list[Demos], arms: int, *, offset_s: float = 0.0, n_demos:
         xs.append(x)
         vs.append(v)
         names += [f"arm{a}.{nm}" for nm in task.names]
+    for a in range(arms - 1, 0, -1):   # from the last arm back: every arm is pulled by the raw previous one
+        xs[a] = xs[a] + coupling * (xs[a - 1] - xs[a - 1][:, -1:].mean(axis=0))
+        vs[a] = vs[a] + coupling * vs[a - 1]
     x, v = np.concatenate(xs, axis=2), np.concatenate(vs, axis=2)
     return from_arrays(x, v, t=np.arange(total) * dt, target=x[:, -1].mean(axis=0), names=names,
                        source=f"{arms} arms stacked from " + ", ".join(t.source for t in tasks))

@@ -26,7 +26,9 @@ BASE_FRAME = "panda_link0"  # the URDF's root link: Pinocchio's forward kinemati
 
 def blueprint(n_joints: int = 7):
     import rerun.blueprint as rrb
-    joints = rrb.Grid(*[rrb.TimeSeriesView(origin=f"joints/j{k}", name=f"joint {k + 1} [rad]") for k in range(n_joints)],
+    # no legends on the joint plots (9 demos would cover them): red demos, blue DS, black robot
+    joints = rrb.Grid(*[rrb.TimeSeriesView(origin=f"joints/j{k}", name=f"joint {k + 1} [rad]",
+                                           plot_legend=rrb.PlotLegend(visible=False)) for k in range(n_joints)],
                       grid_columns=2)
     return rrb.Blueprint(rrb.Horizontal(
         rrb.Vertical(rrb.Spatial3DView(origin="world", name="task space"),

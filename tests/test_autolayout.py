@@ -130,3 +130,17 @@ def test_cli_save_layout_into_a_missing_folder_changes_nothing(tmp_path):
                         str(tmp_path / "no" / "l.json"), "--out", str(tmp_path / "m.npz")], capture_output=True, text=True)
     assert r.returncode != 0 and "does not exist" in r.stderr and "Traceback" not in r.stderr
     assert not (tmp_path / "m.npz").exists()
+
+
+def test_stack_arms_weak_coupling_is_consistent():
+    """Arm a follows c × arm a−1's distance to its target: positions and velocities agree, the
+    targets do not move, and the coupled arm's deviations now co-vary with its neighbour's."""
+    task = load_demos(OPENBOX)
+    free = stack_arms([task], 2, offset_s=1.0, n_demos=18, seed=1)
+    coupled = stack_arms([task], 2, offset_s=1.0, n_demos=18, coupling=0.3, seed=1)
+    np.testing.assert_allclose(coupled.target, free.target, atol=1e-9)
+    d = 3
+    dt = coupled.t[d][1] - coupled.t[d][0]
+    fd = np.gradient(coupled.x[d][:, 7:], dt, axis=0) - np.gradient(free.x[d][:, 7:], dt, axis=0)
+    np.testing.assert_allclose(coupled.x_dot[d][:, 7:] - free.x_dot[d][:, 7:], fd, atol=0.05)
+    np.testing.assert_array_equal(coupled.x[d][:, :7], free.x[d][:, :7])
