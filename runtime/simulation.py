@@ -110,6 +110,7 @@ def simulate(robot: Panda, f, q0: np.ndarray, target: np.ndarray, *, mode: str =
         VD = _interpolate(plan_t, np.gradient(plan, plan_dt, axis=0) if len(plan) > 1 else 0 * plan, T)
         VD[T > plan_t[-1]] = 0.0
         plan_inside = np.sum((QD - target) ** 2, axis=1) <= tol ** 2
+        feedforward = K * QD + Dg * VD                                 # τ = K q_d + D q̇_d − (K q + D q̇)
     else:
         QD, VD = Q, np.empty((n_steps + 1, len(q0)))
     push_steps = (int(round(push.t_start / dt)), int(round((push.t_start + push.duration) / dt))) if push else (-1, -1)
@@ -121,7 +122,7 @@ def simulate(robot: Panda, f, q0: np.ndarray, target: np.ndarray, *, mode: str =
     vd = zeros
     for k in range(n_steps + 1):
         if mode == "plan":
-            tau = K * (QD[k] - q) + Dg * (VD[k] - v)
+            tau = feedforward[k] - (K * q + Dg * v)
         else:
             if k % ds_every == 0:
                 vd = np.minimum(np.maximum(f(q), -v_max), v_max)
@@ -129,13 +130,14 @@ def simulate(robot: Panda, f, q0: np.ndarray, target: np.ndarray, *, mode: str =
             tau = 2.0 * Dg * (vd - v)
         tau = np.minimum(np.maximum(tau + pin.rnea(model, data, q, v, zeros), lo), hi)
         Q[k], V[k], TAU[k] = q, v, tau
-        e = q - target
-        if e @ e <= tol2 and (mode == "reactive" or plan_inside[k]):
-            inside_since = k if inside_since < 0 else inside_since
-            if k - inside_since >= settle_steps:
-                break
-        else:
-            inside_since = -1
+        if k % 10 == 0:   # convergence is checked every 10 ms
+            e = q - target
+            if e @ e <= tol2 and (mode == "reactive" or plan_inside[k]):
+                inside_since = k if inside_since < 0 else inside_since
+                if k - inside_since >= settle_steps:
+                    break
+            else:
+                inside_since = -1
         acc = pin.aba(model, data, q, v, tau + push.tau if push_steps[0] <= k < push_steps[1] else tau)
         v = v + dt * acc
         q = q + dt * v
