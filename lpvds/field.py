@@ -51,5 +51,5 @@ class PaddedField:
         z = np.einsum("mia,iakj->mikj", xe[:, self.inputs], self.W)             # A_k x_i + B_k w_i
         f = np.einsum("mik,mikj->mij", gamma, z)                                # (M, N, n_max)
         out = np.zeros((len(x), self.n + 1))
-        np.put_along_axis(out, self.own.reshape(1, -1).repeat(len(x), 0), f.reshape(len(x), -1), axis=1)
+        out[:, self.own.ravel()] = f.reshape(len(x), -1)   # padded outputs land in the dump slot n
         return out[:, :self.n]
