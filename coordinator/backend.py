@@ -6,27 +6,41 @@ and calling it with a round's SolveRequests sends them all at once and collects 
 A worker that disappears (liveliness DELETE) or does not answer in time loses its subsystems to
 the other workers, which get the slice again; every request carries (job, attempt) and an answer
 to a stale attempt is ignored.
+
+No reply is trusted: every answer is decoded with limits (:mod:`lpvds.wire`) and checked by
+:func:`lpvds.verify.verify_solution` against the slice this coordinator sent (shapes, finiteness,
+every LMI by its eigenvalues, the budget, the fit recomputed). A worker whose reply fails is
+named through ``on_event``, not used again for the job, and its subsystems go to another worker;
+when none is left the job fails (LPVDSError), it never returns an unverified answer. Queries go
+to every queryable on a worker's key (``QueryTarget.ALL``, no consolidation), so an impostor
+that declares the same key cannot displace the real worker's answer: the first answer that
+passes verification is taken. The job id and each subsystem's secret are 128 random bits.
 """
 
 from __future__ import annotations
 
 import itertools
 import queue
+import secrets
 import threading
 import time
-import uuid
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Callable, Sequence
 
 from lpvds import wire
 from lpvds.errors import LPVDSError, WireError
 from lpvds.negotiation import SolveRequest
 from lpvds.subsystem import SolverSettings, SubsystemData, SubsystemSolution
+from lpvds.verify import ReplyRejected, SetupReference, max_components, verify_ready, verify_solution
 from subsystem_worker.worker import KEY_PREFIX
 
 
 class WorkerLost(Exception):
     """A worker died or timed out while holding a request (the request is re-sent elsewhere)."""
+
+
+class WorkerUntrusted(WorkerLost):
+    """A worker's answers failed verification: it is excluded for the job (and its work re-sent)."""
 
 
 @dataclass
@@ -38,6 +52,8 @@ class _Pending:
     deadline: float
     request: SolveRequest | None  # None: a setup
     answered: bool = False
+    rejected: list = field(default_factory=list)   # why replies to this query failed verification
+    errors: list = field(default_factory=list)     # reply_err reasons
 
 
 class ZenohSubsystems:
@@ -51,10 +67,13 @@ class ZenohSubsystems:
         self.wait_s = wait_for_workers
         self.max_attempts = max_attempts
         self.on_event = on_event or (lambda msg: None)
-        self.job = uuid.uuid4().hex[:12]
+        self.job = secrets.token_hex(16)          # 128 random bits
         self.alive: set[str] = set()
+        self.excluded: set[str] = set()           # workers whose replies failed verification
+        self.rejections = 0
         self._lock = threading.Lock()
-        self._subscriber = session.liveliness().declare_subscriber(f"{KEY_PREFIX}/*", self._on_liveliness)
+        # history: tokens already present are reported too (a get with a short timeout can miss them)
+        self._subscriber = session.liveliness().declare_subscriber(f"{KEY_PREFIX}/*", self._on_liveliness, history=True)
         for reply in session.liveliness().get(f"{KEY_PREFIX}/*", timeout=0.5):
             if reply.ok is not None:
                 self._add(str(reply.ok.key_expr))
@@ -63,6 +82,9 @@ class ZenohSubsystems:
         self.losses = 0
         self._inbox: queue.Queue = queue.Queue()   # (token, reply or None when the query closed)
         self._tokens = itertools.count()
+        self._setup_tokens: dict[int, tuple[int, int]] = {}   # token -> (subsystem, setup generation)
+        self._generation: dict[int, int] = {}
+        self._reference: dict[int, SetupReference] = {}
         self.solvers = None  # no local solvers: the coupled method needs them in one process
 
     # -- presence ----------------------------------------------------------------------------
@@ -80,13 +102,17 @@ class ZenohSubsystems:
                 self.alive.discard(wid)
 
     def live_workers(self) -> list[str]:
+        """Workers present and not excluded for this job."""
         with self._lock:
-            return sorted(self.alive)
+            return sorted(self.alive - self.excluded)
 
     def _wait_for_workers(self) -> list[str]:
         deadline = time.monotonic() + self.wait_s
         while not (workers := self.live_workers()):
             if time.monotonic() > deadline:
+                if self.excluded:
+                    raise LPVDSError(f"no worker left whose replies pass verification (excluded for this job: "
+                                     f"{', '.join(sorted(self.excluded))}); no model is written")
                 raise LPVDSError(f"no subsystem workers answered on {KEY_PREFIX}/* within {self.wait_s:g} s: "
                                  f"start some with `lpvds worker --connect ENDPOINT`, or learn with --workers N")
             time.sleep(0.02)
@@ -96,6 +122,7 @@ class ZenohSubsystems:
     def start(self, slices: Sequence[SubsystemData], settings: SolverSettings, layout=None) -> None:
         """Publish the decomposition on lpvds/job/<job>/decomposition, then send every slice."""
         self.slices, self.settings = list(slices), settings
+        self.secrets = {i: secrets.token_hex(16) for i in range(len(self.slices))}  # per subsystem, 128 bits
         if layout is not None:
             self.session.put(f"lpvds/job/{self.job}/decomposition", wire.encode_decomposition(self.job, layout))
         workers = self._wait_for_workers()
@@ -112,60 +139,105 @@ class ZenohSubsystems:
     # -- queries ----------------------------------------------------------------------------------
     def _send(self, i: int, request: SolveRequest | None) -> _Pending:
         worker, attempt = self.assignment[i], self.attempts[i]
-        payload = (wire.encode_setup(self.job, i, self.slices[i], self.settings) if request is None
-                   else wire.encode_request(self.job, attempt, request))
+        payload = (wire.encode_setup(self.job, i, self.slices[i], self.settings, self.secrets[i]) if request is None
+                   else wire.encode_request(self.job, attempt, request, self.secrets[i]))
         import zenoh
         token = next(self._tokens)
+        if request is None:   # a new setup: what its replies must agree on starts afresh
+            self._generation[i] = self._generation.get(i, -1) + 1
+            self._reference[i] = SetupReference(set())
+            self._setup_tokens[token] = (i, self._generation[i])
         handler = zenoh.handlers.Callback(lambda reply: self._inbox.put((token, reply)),
                                           lambda: self._inbox.put((token, None)))  # replies wake us: no polling
-        self.session.get(f"{KEY_PREFIX}/{worker}/rpc", handler, payload=payload, timeout=self.request_timeout)
+        # every queryable on the key gets the query and every answer comes back (no consolidation):
+        # an impostor on a worker's key cannot displace the real answer, verification sorts them out
+        self.session.get(f"{KEY_PREFIX}/{worker}/rpc", handler, payload=payload, timeout=self.request_timeout,
+                         target=zenoh.QueryTarget.ALL, consolidation=zenoh.ConsolidationMode.NONE)
         return _Pending(i, worker, attempt, token, time.monotonic() + self.request_timeout + 1.0, request)
 
     def _check(self, p: _Pending) -> None:
         """Raise WorkerLost when p's worker left or its deadline passed."""
+        if p.worker in self.excluded:
+            raise WorkerLost(f"worker {p.worker} is excluded for this job")
         if p.worker not in self.alive:
             raise WorkerLost(f"worker {p.worker} left")
         if time.monotonic() > p.deadline:
+            if p.rejected:
+                raise WorkerUntrusted("; ".join(dict.fromkeys(p.rejected)))
             raise WorkerLost(f"worker {p.worker} did not answer within {self.request_timeout:g} s")
 
     def _interpret(self, p: _Pending, reply):
-        """What reply (None: the query closed) means for p: the answer, or None to keep waiting;
-        raises WorkerLost or LPVDSError."""
+        """What reply (None: the query closed) means for p: the verified answer, or None to keep
+        waiting (other queryables on the key may still answer); raises WorkerLost, WorkerUntrusted
+        or LPVDSError once the query closed without a good answer."""
         if reply is None:
             if p.answered:
                 return None
+            if p.rejected:
+                raise WorkerUntrusted("; ".join(dict.fromkeys(p.rejected)))
+            for reason in p.errors:
+                if reason == "Timeout":
+                    raise WorkerLost(f"worker {p.worker} did not answer within {self.request_timeout:g} s")
+                if "has no setup" in reason:  # the worker restarted: give it the slice again
+                    raise WorkerLost(reason)
+            if p.errors:
+                raise LPVDSError(f"subsystem {p.subsystem} on worker {p.worker}: {p.errors[0]}")
             raise WorkerLost(f"worker {p.worker} closed the query without answering")
         if reply.err is not None:
-            reason = reply.err.payload.to_bytes().decode(errors="replace")
-            if reason == "Timeout":
-                raise WorkerLost(f"worker {p.worker} did not answer within {self.request_timeout:g} s")
-            if "has no setup" in reason:  # the worker restarted: give it the slice again
-                raise WorkerLost(reason)
-            raise LPVDSError(f"subsystem {p.subsystem} on worker {p.worker}: {reason}")
-        payload = reply.ok.payload.to_bytes()
+            try:
+                reason = reply.err.payload.to_bytes()[:2000].decode(errors="replace")
+            except Exception:
+                reason = "an unreadable error"
+            p.errors.append(reason)
+            return None
         try:
+            payload = reply.ok.payload.to_bytes()
             if p.request is None:
-                msg = wire.decode(payload, "ready")
-                if (msg["job"], msg["subsystem"]) != (self.job, p.subsystem):
+                job, i, K, setup_s = wire.decode_ready(payload)
+                if (job, i) != (self.job, p.subsystem):
                     return None
+                msg = {"job": job, "subsystem": i, "K": K, "setup_s": setup_s}
+                verify_ready(msg, self.settings, len(self.slices[i].x))
+                self._reference[i].K.add(K)
                 return msg
             job, attempt, i, rnd, sol = wire.decode_solution(payload)
-        except WireError as e:
-            raise LPVDSError(f"subsystem {p.subsystem}: worker {p.worker} sent a bad reply ({e})") from None
-        if (job, attempt, i, rnd) != (self.job, p.attempt, p.subsystem, p.request.round):
-            return None  # an answer to a stale attempt: ignore
-        return sol
+            if (job, attempt, i, rnd) != (self.job, p.attempt, p.subsystem, p.request.round):
+                return None  # an answer to a stale attempt: ignore
+            sol.lmi_max = verify_solution(sol, self.slices[i], self.settings, p.request, self._reference[i])
+            return sol
+        except (WireError, ReplyRejected) as e:
+            p.rejected.append(f"{'undecodable reply' if isinstance(e, WireError) else 'subsystem %d' % p.subsystem}: {e}")
+            return None
 
-    def _failed(self, i, k, p, items, needs_setup, launch, why: str) -> None:
-        self._reassign(p, why)
+    def _late_ready(self, token: int, reply) -> None:
+        """Another ready reply to a setup already answered (several queryables on one key): its K is
+        also one the setup's later replies may have."""
+        i, gen = self._setup_tokens[token]
+        if reply is None or reply.ok is None or self._generation.get(i) != gen:
+            return
+        try:
+            job, j, K, _ = wire.decode_ready(reply.ok.payload.to_bytes())
+        except WireError:
+            return
+        if (job, j) == (self.job, i) and 1 <= K <= max_components(self.settings, len(self.slices[i].x)):
+            self._reference[i].K.add(K)
+
+    def _failed(self, i, k, p, items, needs_setup, launch, why: str, untrusted: bool = False) -> None:
+        self._reassign(p, why, untrusted)
         if items[k][1] is not None:
             needs_setup.add(i)
         launch(i)
 
-    def _reassign(self, p: _Pending, why: str) -> None:
+    def _reassign(self, p: _Pending, why: str, untrusted: bool = False) -> None:
         i = p.subsystem
         self.attempts[i] += 1
         self.losses += 1
+        if untrusted and p.worker not in self.excluded:
+            self.rejections += 1
+            with self._lock:
+                self.excluded.add(p.worker)
+            self.on_event(f"worker {p.worker} sent a reply that fails verification: {why}; not used again for this job")
+            why = f"worker {p.worker} excluded"
         if self.attempts[i] > self.max_attempts:
             raise LPVDSError(f"subsystem {i} failed on {self.attempts[i]} workers; last: {why}")
         with self._lock:
@@ -199,23 +271,28 @@ class ZenohSubsystems:
                 try:
                     self._check(p)
                 except WorkerLost as e:
-                    self._failed(i, k, p, items, needs_setup, launch, str(e))
+                    self._failed(i, k, p, items, needs_setup, launch, str(e), isinstance(e, WorkerUntrusted))
             try:
                 token, reply = self._inbox.get(timeout=0.05)
             except queue.Empty:
                 continue
             match = [(i, k, p) for i, (k, p) in pending.items() if p.token == token]
-            if not match:
-                continue  # a reply or close of a query already dealt with
+            if not match:  # a reply or close of a query already dealt with
+                if token in self._setup_tokens:
+                    self._late_ready(token, reply)
+                continue
             i, k, p = match[0]
             try:
                 out = self._interpret(p, reply)
             except WorkerLost as e:
-                self._failed(i, k, p, items, needs_setup, launch, str(e))
+                self._failed(i, k, p, items, needs_setup, launch, str(e), isinstance(e, WorkerUntrusted))
                 continue
             if out is None:
                 continue
             p.answered = True
+            if p.rejected:  # a good answer and a bad one on the same key: someone else answers there
+                self.on_event(f"a reply on worker {p.worker}'s key fails verification ({p.rejected[0]}) while another "
+                              f"passes: another session answers on that key; the passing answer is used")
             if p.request is None:
                 self.on_event(f"subsystem {i} ready on worker {p.worker}: K = {out['K']}, "
                               f"mixture and Gram factor built in {out['setup_s']:.2f} s")

@@ -1,4 +1,9 @@
-"""Local worker processes for the embedded default (``lpvds learn --workers N``)."""
+"""Local worker processes for the embedded default (``lpvds learn --workers N``).
+
+They die with their coordinator whatever stops it: each gets a parent-death signal (Linux
+``prctl(PR_SET_PDEATHSIG, SIGKILL)``, so that even a SIGKILLed coordinator leaves none behind),
+and ``LocalWorkers.stop`` (SIGTERM, then SIGKILL) runs on every orderly exit.
+"""
 
 from __future__ import annotations
 
@@ -8,6 +13,8 @@ import socket
 import subprocess
 import sys
 import time
+
+from lpvds.procs import _prctl, child_preexec, die_with_parent
 
 
 def free_loopback_port() -> int:
@@ -59,28 +66,56 @@ class LocalWorkers:
         for k in range(n):
             wid = f"{prefix}-{os.getpid()}-{k}"
             if fork and hasattr(os, "fork"):
+                parent = os.getpid()
+                _prctl()
                 pid = os.fork()
                 if pid == 0:  # the worker
                     code = 1
                     try:
-                        from lpvds.wire import zenoh_config_json
+                        die_with_parent(parent)
+                        # the coordinator's handlers are not the worker's: serve() sets SIGTERM/SIGINT
+                        try:
+                            signal.signal(signal.SIGHUP, signal.SIG_DFL)
+                            signal.signal(signal.SIGTERM, signal.SIG_DFL)
+                            signal.signal(signal.SIGINT, signal.default_int_handler)
+                        except ValueError:  # forked from another thread: nothing was installed
+                            pass
+                        from coordinator.zenoh_config import zenoh_config
                         from subsystem_worker.worker import serve
-                        import zenoh
-                        serve(zenoh.Config.from_json5(zenoh_config_json(connect=[endpoint])), worker_id=wid,
-                              log=lambda *a, **kw: None)
+                        serve(zenoh_config(connect=[endpoint], role="worker"), worker_id=wid,
+                              log=lambda *a, **kw: None, retry_s=0.02)  # the coordinator listens in a moment
                         code = 0
+                    except Exception as e:  # say why, in one line (the coordinator notices the exit)
+                        print(f"lpvds worker {wid}: {type(e).__name__}: {e}", file=sys.stderr, flush=True)
                     finally:
                         os._exit(code)
                 self.procs.append(_Forked(pid))
             else:
                 env = dict(os.environ, OMP_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1")
                 self.procs.append(subprocess.Popen([sys.executable, "-m", "lpvds.cli", "worker", "--connect", endpoint,
-                                                    "--id", wid, "--quiet"], env=env, stdin=subprocess.DEVNULL))
+                                                    "--id", wid, "--quiet"], env=env, stdin=subprocess.DEVNULL,
+                                                   preexec_fn=child_preexec()))
+
+    def terminate(self) -> None:
+        """SIGTERM to every worker still running; returns at once (a signal handler may call it)."""
+        for p in self.procs:
+            try:
+                if p.poll() is None:
+                    p.send_signal(signal.SIGTERM)
+            except (ProcessLookupError, ChildProcessError):
+                pass
+
+    def kill(self) -> None:
+        """SIGKILL to every worker still running; returns at once."""
+        for p in self.procs:
+            try:
+                if p.poll() is None:
+                    p.kill()
+            except (ProcessLookupError, ChildProcessError):
+                pass
 
     def stop(self, timeout: float = 5.0) -> None:
-        for p in self.procs:
-            if p.poll() is None:
-                p.send_signal(signal.SIGTERM)
+        self.terminate()
         for p in self.procs:
             try:
                 p.wait(timeout)

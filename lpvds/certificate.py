@@ -4,8 +4,11 @@ A model is certified only when all of these hold:
   * every Theorem-2 LMI: λ_max(L_ki) < 0 for every subsystem i and component k;
   * the μ-LMI: λ_max(Σ μ_i T_iᵀ D_i T_i) ≤ 0, with every μ_i > 0;
   * every P_i ≻ 0;
+  * with a speed factor σ (ẋ = σ(V) f, :mod:`lpvds.speed`): every stored pace coefficient in
+    (0, 1], hence σ ≥ 1 at every state (σ is 1 over a convex combination of them), so that the
+    LMIs' ∇V·f ≤ −ξV gives σ ∇V·f ≤ −ξV;
   * V̇ + ξV ≤ 0 on the training data and on sampled states in the data's bounding box,
-    evaluated through the model's own f and ∇V (so it also checks the assembly).
+    evaluated through the model's own f (σ included) and ∇V (so it also checks the assembly).
 """
 
 from __future__ import annotations
@@ -25,7 +28,9 @@ TOLERANCE = 1e-9
 class Certificate:
     """lmi_max: per subsystem, max_k λ_max(L_ki); composition_max: λ_max of the μ-LMI;
     p_min: per subsystem λ_min(P_i); mu_min: min μ_i; vdot_data_max, vdot_sample_max:
-    max of (V̇ + ξV)/V over data / samples; margin: the smallest slack of all (> 0 holds)."""
+    max of (V̇ + ξV)/V over data / samples; margin: the smallest slack of all (> 0 holds);
+    speed_min: the least value the speed factor can take, 1 / max pace (1.0 without one; not in
+    the margin: it must be ≥ 1)."""
 
     certified: bool
     margin: float
@@ -37,6 +42,7 @@ class Certificate:
     vdot_sample_max: float
     n_samples: int
     failures: tuple
+    speed_min: float = 1.0
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -72,6 +78,18 @@ def check(model, data_q: np.ndarray | None = None, *, n_samples: int = 100_000, 
     scale = max(1.0, float(np.abs(comp).max()))
     if not comp_max <= TOLERANCE * scale:
         failures.append(f"composition μ-LMI has eigenvalue {comp_max:.3g} > 0")
+    speed_min = 1.0
+    speed = getattr(model, "speed", None)
+    if speed is not None:
+        pace = np.asarray(speed.pace, dtype=float)
+        if not (np.isfinite(pace).all() and pace.min() > 0):
+            failures.append(f"speed factor: pace coefficient {np.nanmin(pace):.3g} ≤ 0 or not finite")
+            speed_min = 0.0
+        else:
+            speed_min = float(1.0 / pace.max())
+            if not pace.max() <= 1.0:
+                failures.append(f"speed factor: pace coefficient {pace.max():.6g} > 1 (σ ≥ {speed_min:.6g}, "
+                                f"not ≥ 1)")
 
     def worst_ratio(q):
         r = vdot_ratio(model, q)
@@ -95,4 +113,4 @@ def check(model, data_q: np.ndarray | None = None, *, n_samples: int = 100_000, 
     margin = min(-max(lmi_max), -comp_max, min(p_min), float(mu.min()),
                  -vd_data if np.isfinite(vd_data) else np.inf, -vd_samp if np.isfinite(vd_samp) else np.inf)
     return Certificate(not failures, float(margin), tuple(lmi_max), comp_max, tuple(p_min), float(mu.min()),
-                       vd_data, vd_samp, m, tuple(failures))
+                       vd_data, vd_samp, m, tuple(failures), speed_min)

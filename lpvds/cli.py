@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import os
 import sys
@@ -11,9 +12,21 @@ from pathlib import Path
 
 import numpy as np
 
+from lpvds import extras
 from lpvds.errors import LPVDSError
+from lpvds.procs import Stopped, on_stop, stop_on_signals
 
 EXIT_OK, EXIT_ERROR, EXIT_NOT_CERTIFIED = 0, 2, 3
+
+
+def _stoppable(cmd):
+    """SIGTERM/SIGHUP during ``cmd`` raise lpvds.procs.Stopped: workers and viewers stop in the
+    ``finally`` blocks, nothing partial is written, and main exits 128 + the signal number."""
+    @functools.wraps(cmd)
+    def run(args):
+        with stop_on_signals():
+            return cmd(args)
+    return run
 
 
 def _json(obj) -> str:
@@ -42,10 +55,33 @@ def _write_atomic(path: Path, text: str) -> None:
     tmp.replace(path)
 
 
+def _robot_limits(robot: str | None) -> dict:
+    """load_demos keywords for --robot: none (or absent): no joint limits; panda: the Panda's (no
+    Pinocchio needed); a name of runtime.robot.ROBOTS or a URDF file: its limits, read by Pinocchio."""
+    if robot is None or robot.lower() == "none":
+        return {}
+    if robot.lower() == "panda":
+        return {"robot": "panda"}
+    extras.require(f"learn --robot {robot}", "runtime", ("pinocchio",))
+    from runtime.robot import load_robot
+    r = load_robot(robot)
+    return {"q_min": r.q_min, "q_max": r.q_max, "robot": r.name}
+
+
+def _speed_line(sp: dict, fitted: bool) -> str:
+    worst = f"rollouts from the demo starts take at most {sp['ratio_after']:.2f} × their demo's time to converge"
+    if not fitted:
+        return f"speed factor: none needed (σ ≡ 1): {worst}"
+    return f"speed factor σ in [{sp['s_min']:.2f}, {sp['s_max']:.2f}]: {worst} (without σ: {sp['ratio_before']:.2f} ×)"
+
+
+@_stoppable
 def cmd_learn(args) -> int:
     from lpvds.data import load_demos
     from lpvds.learner import LPVDS
 
+    if args.rerun:
+        extras.require("learn --rerun", "runtime", ("rerun",))
     t0 = time.perf_counter()
     kw = {}
     if args.target:
@@ -57,7 +93,13 @@ def cmd_learn(args) -> int:
             raise LPVDSError(f"--target takes comma-separated joint values [rad], not {args.target!r}") from None
     if args.save_layout is not None and not Path(args.save_layout).parent.is_dir():
         raise LPVDSError(f"--save-layout {args.save_layout}: folder {Path(args.save_layout).parent} does not exist")
-    demos = load_demos(args.data, **kw)
+    kw.update(_robot_limits(getattr(args, "robot", None)))
+    try:
+        demos = load_demos(args.data, **kw)
+    except LPVDSError as e:  # the repairs made before the failure are printed first, then the error
+        for note in getattr(e, "notes", ()):
+            _say(args, f"data: {note}")
+        raise
     for note in demos.notes:
         _say(args, f"data: {note}")
 
@@ -85,9 +127,12 @@ def cmd_learn(args) -> int:
     n_comp = args.components if args.components == "auto" else int(args.components)
     learner = LPVDS(args.layout, args.method, n_components=n_comp, xi=args.xi, max_points=args.max_points,
                     max_rounds=args.rounds, seed=args.seed, on_round=on_round_all, refine_p=args.refine_p,
-                    xi_terminal=args.xi_terminal, terminal_radius=args.terminal_radius)
+                    xi_terminal=args.xi_terminal, terminal_radius=args.terminal_radius,
+                    speed=getattr(args, "speed", "on") == "on", speed_max=getattr(args, "speed_max", 10.0),
+                    gating=getattr(args, "gating", "own"))
     args.connect = zenoh_connect
-    distributed = args.method == "compositional" and (args.connect or args.zenoh_config or args.workers > 0)
+    distributed = args.method == "compositional" and (args.connect or args.zenoh_config or getattr(args, "listen", None)
+                                                      or args.workers > 0)
     if distributed:
         _fit_distributed(args, learner, demos)
     else:
@@ -119,16 +164,18 @@ def cmd_learn(args) -> int:
          *[f"  - {f}" for f in cert.failures],
          f"fit relative error {learner.fit_rel_error_:.4f}  MSE {learner.mse_:.4g}  ({args.method}, {learner.layout_.name}, "
          f"{len(learner.rounds_)} rounds)",
+         *([] if learner.speed_fit_ is None else [_speed_line(learner.speed_fit_.summary(), model.speed is not None)]),
          f"time: data {tm.data_s:.3f} s, mixtures {tm.mixtures_s:.3f} s, subsystem solves {tm.solves_s:.3f} s, "
-         f"composition {tm.composition_s:.3f} s, check {tm.check_s:.3f} s  (learn {tm.total_s:.3f} s; "
+         f"composition {tm.composition_s:.3f} s (speed factor {tm.speed_s:.3f} s), check {tm.check_s:.3f} s  (learn {tm.total_s:.3f} s; "
          f"+ {tm.imports_s + getattr(args, 'startup_s', 0.0):.2f} s start-up: importing and warming cvxpy, scikit-learn)",
          f"model written to {args.out}")
     if args.json:
         print(_json({"certified": cert.certified, "fit_rel_error": learner.fit_rel_error_, "mse": learner.mse_,
+                     "fit_rel_error_lpv": learner.fit_rel_error_lpv_, "speed": model.provenance.get("speed"),
                      "margin": cert.margin, "wall_s": wall, "learn_s": tm.total_s, "rounds": len(learner.rounds_),
                      "n": model.n, "method": args.method, "layout": learner.layout_.name, "subsystems": rows,
                      "timings": {"imports_s": tm.imports_s, "data_s": tm.data_s, "mixtures_s": tm.mixtures_s, "solves_s": tm.solves_s,
-                                 "composition_s": tm.composition_s, "check_s": tm.check_s},
+                                 "composition_s": tm.composition_s, "speed_s": tm.speed_s, "check_s": tm.check_s},
                      "round_history": [{"round": r.round, "fit": r.fit, "certified_fit": r.certified_fit,
                                         "primal": r.primal, "dual": r.dual, "margin": r.margin, "wall_s": r.wall_s} for r in learner.rounds_],
                      "certificate": {k: v for k, v in cert.to_dict().items() if k != "failures"},
@@ -138,40 +185,77 @@ def cmd_learn(args) -> int:
     return EXIT_OK if cert.certified else EXIT_NOT_CERTIFIED
 
 
-def _zenoh_conf(mode: str, listen: list[str], connect: list[str], config: Path | None = None):
-    """A zenoh.Config: from a JSON5 file (see deploy/), else loopback-safe defaults and the flags."""
-    import zenoh
-    from lpvds.wire import zenoh_config_json
-    zenoh.init_log_from_env_or("error")
+def _zenoh_conf(mode: str, listen: list[str], connect: list[str], config: Path | None = None, *,
+                role: str | None = None, args=None):
+    """A zenoh.Config (coordinator.zenoh_config): from a JSON5 file (see deploy/), else from the
+    flags; with args' --tls DIR --tls-name NAME (mutual TLS) and, for a router, --acl FILE."""
+    from coordinator.tls import TlsFiles
+    from coordinator.zenoh_config import ZenohConfigError, config_from_file, init_zenoh_logging, zenoh_config
+    init_zenoh_logging()
+    tls_dir, tls_name = getattr(args, "tls", None), getattr(args, "tls_name", None)
+    if tls_name and not tls_dir:
+        raise LPVDSError("--tls-name NAME needs --tls DIR (the folder written by `lpvds certs DIR --name NAME`)")
+    tls = TlsFiles(Path(tls_dir), tls_name) if tls_dir else None
+    acl = None
+    if getattr(args, "acl", None) is not None:
+        acl = _acl_section(Path(args.acl), ZenohConfigError)
     if config is not None:
-        if not Path(config).is_file():
-            raise LPVDSError(f"Zenoh configuration {config} does not exist")
-        try:
-            return zenoh.Config.from_file(str(config))
-        except Exception as e:
-            raise LPVDSError(f"Zenoh configuration {config}: {e}") from None
-    return zenoh.Config.from_json5(zenoh_config_json(mode=mode, listen=listen, connect=connect))
+        return config_from_file(config, role=role, tls=tls, acl=acl)
+    return zenoh_config(mode=mode, listen=listen, connect=connect, role=role, tls=tls, acl=acl)
+
+
+def _acl_section(path: Path, error) -> dict:
+    """The access_control section of a JSON5 file (DIR/acl.json5 from `lpvds certs`, or a whole
+    router configuration such as deploy/router-acl.json5)."""
+    import zenoh
+    from coordinator.zenoh_config import clean_zenoh_error
+    if not path.is_file():
+        raise error(f"--acl {path}: no such file")
+    try:
+        acl = json.loads(zenoh.Config.from_file(str(path)).get_json("access_control"))
+    except zenoh.ZError as e:
+        raise error(f"--acl {path}: {clean_zenoh_error(e)}") from None
+    if not acl.get("enabled"):
+        raise error(f"--acl {path}: its access_control section is missing or not enabled")
+    return acl
 
 
 def _fit_distributed(args, learner, demos) -> None:
-    """The job over Zenoh: workers already running (--connect) or N local ones (--workers)."""
-    import zenoh
+    """The job over Zenoh: workers already running (--connect / --listen / --zenoh-config, with
+    --mode and --tls) or N local ones (--workers)."""
     from coordinator.backend import ZenohSubsystems
     from coordinator.local_workers import LocalWorkers, free_loopback_port
+    from coordinator.zenoh_config import ZenohUnreachable, open_session
     from lpvds.learner import import_solvers
 
     events = lambda msg: _say(args, f"coordinator: {msg}")
     workers = None
-    if args.connect or args.zenoh_config:
-        conf = _zenoh_conf("peer", [], [args.connect] if args.connect else [], args.zenoh_config)
+    listen = getattr(args, "listen", None) or []
+    if args.connect or args.zenoh_config or listen:
+        conf = _zenoh_conf(getattr(args, "zenoh_mode", "peer"), listen, [args.connect] if args.connect else [],
+                           args.zenoh_config, role="coordinator", args=args)
         wait = args.worker_timeout
     else:
+        if getattr(args, "tls", None) or getattr(args, "tls_name", None):
+            raise LPVDSError("--tls is for workers on other machines (--connect or --listen); "
+                             "local workers (--workers N) talk over loopback")
         endpoint = f"tcp/127.0.0.1:{free_loopback_port()}"
-        conf, wait = _zenoh_conf("peer", [endpoint], []), max(args.worker_timeout, 60.0)
+        conf, wait = _zenoh_conf("peer", [endpoint], [], role="coordinator"), max(args.worker_timeout, 60.0)
         args.startup_s = import_solvers()  # the forked workers inherit them
         workers = LocalWorkers(args.workers, endpoint, fork=True)  # before this process opens a session
+        on_stop.append(workers.terminate)  # a stop signal stops them at once (and they die with us anyway)
         _say(args, f"coordinator: started {args.workers} local workers on {endpoint}")
-    with zenoh.open(conf) as session:
+    try:
+        try:
+            session = open_session(conf, say=events, timeout=wait)
+        except ZenohUnreachable as e:
+            raise LPVDSError(f"no subsystem workers answered within {wait:g} s: {e}") from None
+    except BaseException:
+        if workers is not None:
+            on_stop.remove(workers.terminate)
+            workers.stop(timeout=1.0)
+        raise
+    with session:
         try:
             backend = ZenohSubsystems(session, wait_for_workers=wait, on_event=events)
             if workers is not None:  # wait for all local workers (that are still running) to spread the work
@@ -179,55 +263,148 @@ def _fit_distributed(args, learner, demos) -> None:
                 while (len(backend.live_workers()) < sum(p.poll() is None for p in workers.procs)
                        and time.monotonic() < deadline):
                     time.sleep(0.02)
+                if not any(p.poll() is None for p in workers.procs):
+                    raise LPVDSError(f"the {len(workers.procs)} local workers exited (codes "
+                                     f"{', '.join(str(p.poll()) for p in workers.procs)}) before the job began")
             _say(args, f"coordinator: job {backend.job}, {len(backend.live_workers())} workers")
             learner.backend = backend
             try:
                 learner.fit_demos(demos)
             finally:
                 backend.close()
-        finally:
+        except BaseException:
+            if workers is not None:  # the job failed or was stopped: no graceful wait
+                on_stop.remove(workers.terminate)
+                workers.stop(timeout=1.0)
+            raise
+        else:
             if workers is not None:
+                on_stop.remove(workers.terminate)
                 workers.stop()
 
 
 # -- worker, router -------------------------------------------------------------------------------
+def _zenoh_errors(fn):
+    """Zenoh's own errors as one `lpvds CMD: error: ...` line (exit 2), never a traceback."""
+    @functools.wraps(fn)
+    def run(args):
+        import zenoh
+        from coordinator.zenoh_config import clean_zenoh_error
+        try:
+            return fn(args)
+        except zenoh.ZError as e:
+            raise LPVDSError(f"Zenoh: {clean_zenoh_error(e)}") from None
+    return run
+
+
+@_zenoh_errors
 def cmd_worker(args) -> int:
     from subsystem_worker.worker import serve
-    conf = _zenoh_conf(args.mode, args.listen or [], args.connect or [], args.config)
+    conf = _zenoh_conf(args.mode, args.listen or [], args.connect or [], args.config, role="worker", args=args)
     serve(conf, worker_id=args.id, log=(lambda *a, **k: None) if args.quiet else print, threads=args.threads)
     return EXIT_OK
 
 
+@_zenoh_errors
 def cmd_router(args) -> int:
     import signal
     import threading
-    import zenoh
+    from coordinator.zenoh_config import endpoints_of, open_session
     stop = threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: stop.set())
-    with zenoh.open(_zenoh_conf("router", args.listen, args.connect or [], args.config)):
-        print(f"lpvds router: listening on {'the endpoints of ' + str(args.config) if args.config else ', '.join(args.listen)}",
-              flush=True)
+    conf = _zenoh_conf("router", args.listen, args.connect or [], args.config, role="router", args=args)
+    if endpoints_of(conf, "connect"):  # other routers: connected to when they are up, never waited for
+        conf.insert_json5("connect/timeout_ms", "0")
+        conf.insert_json5("connect/exit_on_failure", "false")
+    with open_session(conf, wait=False):
+        print(f"lpvds router: listening on {', '.join(endpoints_of(conf, 'listen')) or 'no endpoint'}"
+              + (f" (TLS: {args.tls}/{args.tls_name}.pem, mutual authentication)" if args.tls else "")
+              + (f" (access control: {args.acl})" if args.acl else ""), flush=True)
         stop.wait()
+    return EXIT_OK
+
+
+def _pairs(flag: str, values: list[str]) -> dict[str, str]:
+    out = {}
+    for v in values:
+        name, sep, value = v.partition("=")
+        if not sep or not name or not value:
+            raise LPVDSError(f"{flag} {v!r}: give NAME=VALUE")
+        out[name] = value
+    return out
+
+
+def cmd_certs(args) -> int:
+    from coordinator.tls import ROLES, acl_json5, acl_roles, make_certs, role_of
+    try:
+        import cryptography  # noqa: F401
+    except ImportError:
+        raise LPVDSError("making certificates needs the cryptography package: pip install cryptography") from None
+    hosts = {n: [a for a in v.split(",") if a] for n, v in _pairs("--host", args.host).items()}
+    roles = {n: role_of(n) for n in args.name}
+    for n, r in _pairs("--role", args.role).items():
+        if n not in roles:
+            raise LPVDSError(f"--role {n}={r}: {n} is not one of the --name values")
+        if r not in ROLES:
+            raise LPVDSError(f"--role {n}={r}: a role is one of {', '.join(ROLES)}")
+        roles[n] = r
+    if args.days < 1:
+        raise LPVDSError("--days must be at least 1")
+    acl_path = args.dir / "acl.json5"
+    known = {**acl_roles(acl_path), **{n: r for n, r in roles.items() if r is not None}}  # names made before stay
+    written = make_certs(args.dir, args.name, hosts=hosts, days=args.days, force=args.force)
+    tmp = acl_path.with_name(f".{acl_path.name}.tmp")
+    tmp.write_text(acl_json5(known))
+    tmp.replace(acl_path)
+    print(f"lpvds certs: CA {'made' if written['ca'] else 'reused'}: {args.dir / 'ca.pem'}"
+          + (f" (its key {args.dir / 'ca-key.pem'} stays on this machine)" if written["ca"] else ""))
+    for n in args.name:
+        print(f"  {n}: {written[n][0]}, {written[n][1]}  ({roles[n] or 'no role: not in acl.json5'})")
+    print(f"  access control for the router: {acl_path}  (lpvds router ... --acl {acl_path})")
     return EXIT_OK
 
 
 # -- simulate -------------------------------------------------------------------------------------
 def _rerun_target(args, default_rrd: Path):
-    """(recording, viewer) for --rrd / --serve / --connect URL."""
+    """(recording, viewer) for --rrd / --serve / --connect URL. Until _finish_rerun, a stop signal
+    stops the viewer and drops the unfinished recording file (lpvds.procs.on_stop)."""
     from runtime import viz
+    viewer = None
     if getattr(args, "serve", False):
         from runtime.serve import WebViewer
         viewer = WebViewer()
-        return viz.open_recording(connect=viewer.grpc_url), viewer
-    url = getattr(args, "rerun_url", None)
-    if url:
-        return viz.open_recording(connect=url), None
-    return viz.open_recording(rrd=args.rrd or default_rrd), None
+        try:
+            rec = viz.open_recording(connect=viewer.grpc_url)
+        except BaseException:
+            viewer.stop()
+            raise
+    elif getattr(args, "rerun_url", None):
+        rec = viz.open_recording(connect=args.rerun_url)
+    else:
+        rec = viz.open_recording(rrd=args.rrd or default_rrd)
+    rec._lpvds_abandon = lambda: _abandon_rerun(rec, viewer, wait=False)
+    on_stop.append(rec._lpvds_abandon)
+    return rec, viewer
+
+
+def _abandon_rerun(rec, viewer, wait: bool = True) -> None:
+    """A run that did not finish: no recording file, no viewer (wait=False: returns at once)."""
+    paths = getattr(rec, "_lpvds_paths", None)
+    if paths:
+        try:
+            rec.disconnect()  # the SDK's file sink closes first: it would write the file again later
+        except Exception:
+            pass
+        paths[0].unlink(missing_ok=True)
+    if viewer is not None:
+        viewer.stop() if wait else viewer.terminate()
 
 
 def _finish_rerun(args, rec, viewer) -> Path | None:
     from runtime import viz
+    if getattr(rec, "_lpvds_abandon", None) in on_stop:
+        on_stop.remove(rec._lpvds_abandon)
     path = viz.close_recording(rec)
     if path is not None:
         _say(args, f"rerun recording written to {path}  (open it with: rerun {path})")
@@ -244,7 +421,23 @@ def _finish_rerun(args, rec, viewer) -> Path | None:
     return path
 
 
+def _check_limits(robot, q: np.ndarray, what: str, dt: float | None = None) -> None:
+    """Refuse (LPVDSError, exit 2) when a state of q (T, n) leaves the robot's joint limits,
+    naming the first one: the joint, its value, the limits and (with dt [s]) when."""
+    bad = (q < robot.q_min - 1e-9) | (q > robot.q_max + 1e-9)
+    if not bad.any():
+        return
+    k, j = (int(v) for v in np.argwhere(bad)[0])
+    when = f" at t = {k * dt:.2f} s" if dt is not None else ""
+    whose = "the Panda's" if robot.name in ("", "panda") else f"the {robot.name}'s"
+    raise LPVDSError(f"{what} leaves {whose} joint limits{when}: {robot.joint_names[j]} = {q[k, j]:.4g} rad, "
+                     f"limits [{robot.q_min[j]:.4g}, {robot.q_max[j]:.4g}] rad ({int(bad.any(axis=1).sum())} of "
+                     f"{len(q)} states outside); not simulated")
+
+
+@_stoppable
 def cmd_simulate(args) -> int:
+    extras.require("simulate", "runtime", ("pinocchio", "rerun"))
     from lpvds.model import Model
     from runtime import viz
     from runtime.robot import load_panda
@@ -265,8 +458,12 @@ def cmd_simulate(args) -> int:
     else:
         raise LPVDSError("give --data DEMOS: the model file does not record where its demonstrations start")
     robot = load_panda()
-    if np.any(q0 < robot.q_min) or np.any(q0 > robot.q_max):
-        raise LPVDSError("the start configuration is outside the Panda's joint limits")
+    _check_limits(robot, q0[None], "the start configuration")
+    _check_limits(robot, np.asarray(model.target)[None], "the model's target (its attractor)")
+    from runtime.simulation import plan_trajectory   # the plan simulate() tracks, checked before the run
+    plan = plan_trajectory(lambda x: np.minimum(np.maximum(model.f(x), -robot.v_max), robot.v_max), q0,
+                           model.target, args.seconds, 0.01)
+    _check_limits(robot, plan, "the planned path (the DS integrated from the start)", dt=0.01)
     push = None
     if args.push is not None:
         tau = np.zeros(7)
@@ -274,8 +471,12 @@ def cmd_simulate(args) -> int:
         push = Push(args.push, tau, args.push_duration)
     result = simulate(robot, model.f, q0, model.target, mode=args.mode, seconds=args.seconds, push=push)
     rec, viewer = _rerun_target(args, Path(args.model).with_suffix(".sim.rrd"))
-    viz.log_joint_series(rec, demos, result)
-    viz.log_task_space(rec, robot, demos, result, meshes=args.meshes)
+    try:
+        viz.log_joint_series(rec, demos, result)
+        viz.log_task_space(rec, robot, demos, result, meshes=args.meshes)
+    except BaseException:
+        _abandon_rerun(rec, viewer)
+        raise
     summary = result.summary()
     _say(args, f"{args.mode}: {'converged' if result.converged else 'NOT converged'} after {summary['sim_seconds']:.2f} s "
                f"simulated; final error {result.final_error_rad:.2e} rad, tracking RMS {result.tracking_rms_rad:.2e} rad, "
@@ -290,9 +491,15 @@ def cmd_simulate(args) -> int:
 # -- check ----------------------------------------------------------------------------------------
 def cmd_check(args) -> int:
     from lpvds.certificate import check
-    from lpvds.model import Model
+    from lpvds.model import Model, NonFiniteModelError
 
-    model = Model.load(args.model)
+    try:
+        model = Model.load(args.model)
+    except NonFiniteModelError as e:  # a model with NaN/inf certifies nothing: exit 3, one line
+        _say(args, f"NOT CERTIFIED: {e}")
+        if args.json:
+            print(_json({"certified": False, "margin": None, "failures": [str(e)]}))
+        return EXIT_NOT_CERTIFIED
     demos = q = None
     box = model.provenance.get("box")
     if args.data:
@@ -310,6 +517,15 @@ def cmd_check(args) -> int:
              f"  μ-LMI λmax {cert.composition_max:.3g}; min λ(P_i) {min(cert.p_min):.3g}; min μ {cert.mu_min:.3g}",
              f"  worst (V̇+ξV)/V: data {_finite(cert.vdot_data_max)}, {cert.n_samples} samples {_finite(cert.vdot_sample_max)}",
              *[f"  - {f}" for f in cert.failures]]
+    causes = []
+    if demos is not None:  # is it the model learned from these data? (digest, scaling, fit: lpvds.verify)
+        from lpvds.verify import provenance_check
+        facts, causes = provenance_check(model, demos)
+        out.update(facts, learned_from_data=not causes, provenance_failures=causes)
+        if facts["data_matches"] is None:
+            lines.append("  the model file records no digest of its training data (an older lpvds)")
+        if causes:
+            lines.append(f"not the model learned from this data: {'; '.join(causes)}")
     if demos is not None:
         from lpvds.evaluation import score_rollouts
         scores = score_rollouts(model, demos)
@@ -323,11 +539,12 @@ def cmd_check(args) -> int:
     _say(args, *lines)
     if args.json:
         print(_json(out))
-    return EXIT_OK if cert.certified else EXIT_NOT_CERTIFIED
+    return EXIT_OK if cert.certified and not causes else EXIT_NOT_CERTIFIED
 
 
 # -- plot -----------------------------------------------------------------------------------------
 def cmd_plot(args) -> int:
+    extras.require("plot", "runtime", ("matplotlib",))
     from lpvds.data import load_demos
     from lpvds.evaluation import score_rollouts
     from lpvds.model import Model
@@ -343,8 +560,10 @@ def cmd_plot(args) -> int:
 
 
 # -- demo -----------------------------------------------------------------------------------------
+@_stoppable
 def cmd_demo(args) -> int:
     """Learn on the built-in example, check the certificate, plot the rollouts, simulate the Panda."""
+    extras.require("demo", "runtime")
     from lpvds.examples import OPENBOX
 
     out = Path(args.out)
@@ -355,7 +574,8 @@ def cmd_demo(args) -> int:
                                out=model_path, components="auto", xi=0.05, xi_terminal=2.0, terminal_radius=0.7,
                                rounds=6, max_points=4000, seed=0,
                                workers=os.cpu_count() or 1, connect=None, zenoh_config=None, worker_timeout=10.0,
-                               rerun=False, rrd=None, serve=False, refine_p=False, target=None, save_layout=None)
+                               rerun=False, rrd=None, serve=False, refine_p=False, target=None, save_layout=None,
+                               gating="own")
     rc = cmd_learn(learn)
     print()
     rc = max(rc, cmd_check(argparse.Namespace(**vars(base), model=model_path, data=OPENBOX, samples=100_000)))
@@ -394,10 +614,30 @@ def cmd_stack(args) -> int:
     return EXIT_OK
 
 
+@_stoppable
+def cmd_record_demos(args) -> int:
+    """Raw kinesthetic recordings of a task (runtime.recordings), one CSV per demo, into --out."""
+    extras.require("record-demos", "runtime", ("pinocchio",))
+    from runtime.recordings import write_recording
+    meta = write_recording(args.robot, args.task, args.out, n_demos=args.demos, seed=args.seed)
+    roles = {}
+    for d in meta["demos"]:
+        roles.setdefault(d["role"].rstrip("0123456789"), []).append(d["file"])
+    _say(args, f"{len(meta['demos'])} recordings of {meta['robot']} {meta['task']} (seed {args.seed}, "
+               f"{meta['rate_hz']:.0f} Hz ±{meta['jitter']:.0%} clock, noise {meta['noise_rad']:g} rad) written to "
+               f"{args.out}/ with recording.json",
+         *[f"  {role}: {', '.join(files)}" for role, files in roles.items()],
+         f"learn them with: lpvds learn {args.out} --robot {meta['robot']} --out MODEL.npz")
+    if args.json:
+        print(_json(meta))
+    return EXIT_OK
+
+
 def cmd_ik_demos(args) -> int:
     """Task-space recordings (npz: ee_pos (D, T, 3) [m], ee_quat (D, T, 4) (w, x, y, z), t or dt)
     → Panda joint demonstrations (npz: q, dq, t, q_target, ee_pos, ee_quat), written atomically."""
     import warnings
+    extras.require("ik-demos", "runtime", ("pinocchio",))
     from runtime.ik import ik_demos
     from runtime.robot import load_panda
     from lpvds.errors import DataError
@@ -440,8 +680,62 @@ def cmd_ik_demos(args) -> int:
     return EXIT_OK
 
 
+# -- deploy-files ---------------------------------------------------------------------------------
+def deploy_files() -> dict[str, object]:
+    """{relative name: readable file} of the deployment files: the package data of lpvds.deploy in
+    an installed wheel, the checkout's deploy/ folder in a source tree (or an older editable install)."""
+    from importlib import resources
+    try:
+        root = resources.files("lpvds.deploy")
+    except ModuleNotFoundError:
+        root = Path(__file__).resolve().parents[1] / "deploy"
+    files = {}
+
+    def walk(node, prefix=""):
+        for entry in sorted(node.iterdir(), key=lambda e: e.name):
+            if entry.name.startswith((".", "__")):
+                continue
+            if entry.is_dir():
+                walk(entry, f"{prefix}{entry.name}/")
+            elif entry.is_file():
+                files[prefix + entry.name] = entry
+    if root.is_dir():
+        walk(root)
+    return files
+
+
+def cmd_deploy_files(args) -> int:
+    files = deploy_files()
+    if not files:
+        raise LPVDSError("no deployment files found in this install (lpvds.deploy)")
+    if args.print_name is not None:
+        name = args.print_name if args.print_name in files else next(
+            (n for n in files if n.rsplit("/", 1)[-1] == args.print_name), None)
+        if name is None:
+            raise LPVDSError(f"no deployment file {args.print_name!r}; there are: {', '.join(files)}")
+        sys.stdout.write(files[name].read_text())
+        return EXIT_OK
+    if args.dir is None:
+        print("\n".join(files))
+        return EXIT_OK
+    out = Path(args.dir)
+    clash = [n for n in files if (out / n).exists()]
+    if clash and not args.force:
+        raise LPVDSError(f"{out} already has {', '.join(clash)} (--force overwrites)")
+    for name, src in files.items():
+        dest = out / name
+        dest.parent.mkdir(parents=True, exist_ok=True)
+        tmp = dest.with_name(f".{dest.name}.tmp")
+        tmp.write_bytes(src.read_bytes())
+        tmp.replace(dest)
+    print(f"{len(files)} deployment files written to {out}: {', '.join(files)}")
+    return EXIT_OK
+
+
 # -- bench ----------------------------------------------------------------------------------------
 def cmd_bench(args) -> int:
+    if args.png:
+        extras.require("bench --png", "runtime", ("matplotlib",))
     from lpvds import benchmark
     if args.compare:
         print(benchmark.compare(*args.compare))
@@ -482,6 +776,13 @@ def cmd_bench(args) -> int:
     return EXIT_OK
 
 
+def _tls_flags(parser) -> None:
+    parser.add_argument("--tls", type=Path, metavar="DIR",
+                        help="mutual TLS for tls/HOST:PORT endpoints with the certificates in DIR (from `lpvds certs`)")
+    parser.add_argument("--tls-name", metavar="NAME",
+                        help="this machine's identity: DIR/NAME.pem and DIR/NAME-key.pem (with --tls)")
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="lpvds", description="Certified compositional LPV-DS learning.")
     sub = p.add_subparsers(dest="command", required=True)
@@ -503,11 +804,22 @@ def build_parser() -> argparse.ArgumentParser:
                          "--terminal-radius), so that motions end as briskly as demonstrated; e.g. 2")
     lp.add_argument("--terminal-radius", type=float, default=0.7, metavar="R",
                     help="radius of the terminal region in scaled units (each coordinate over its RMS distance from the target)")
+    lp.add_argument("--speed", default="on", choices=["on", "off"],
+                    help="speed factor σ(V) ≥ 1 of q̇ = σ f, fitted so that rollouts take as long as the demos "
+                         "(keeps the certificate; default on)")
+    lp.add_argument("--speed-max", type=float, default=10.0, metavar="S", help="bound on the speed factor σ")
+    lp.add_argument("--gating", default="own", choices=["inputs", "own"],
+                    help="what each subsystem's mixture activations read: inputs (its own joints and those it "
+                         "reads) or own (its own joints alone); the certificate holds either way")
     lp.add_argument("--rounds", type=int, default=6, help="most negotiation rounds")
     lp.add_argument("--max-points", type=int, default=4000, help="most training samples (evenly thinned)")
     lp.add_argument("--seed", type=int, default=0)
     lp.add_argument("--target", help="attractor of raw .csv recordings, comma-separated [rad] "
                                      "(default: the mean final configuration of the demos that come to rest)")
+    lp.add_argument("--robot", metavar="panda|NAME|URDF|none",
+                    help="whose joint limits the repair of raw .csv recordings uses to find joints resting on a "
+                         "limit: panda, an arm of example-robot-data (ur5, xarm7), a URDF file, or none "
+                         "(the default: no limits applied, and the notes say so)")
     lp.add_argument("--refine-p", action="store_true",
                     help="alternate P-steps and re-fits after the solve (P otherwise stays at its Lyapunov start)")
     lp.add_argument("--workers", type=int, default=os.cpu_count() or 1,
@@ -516,6 +828,11 @@ def build_parser() -> argparse.ArgumentParser:
     lp.add_argument("--connect", help="use workers already running, reached through this Zenoh endpoint "
                                       "(e.g. tcp/127.0.0.1:7447, a router or a worker listening)")
     lp.add_argument("--zenoh-config", type=Path, help="a Zenoh JSON5 configuration (see deploy/) instead of --connect")
+    lp.add_argument("--listen", action="append", metavar="ENDPOINT",
+                    help="let workers connect to this process (peer to peer), e.g. tcp/10.0.0.2:7447 (repeatable)")
+    lp.add_argument("--mode", dest="zenoh_mode", default="peer", choices=["peer", "client"],
+                    help="Zenoh mode with --connect (default peer; both work through an lpvds router)")
+    _tls_flags(lp)
     lp.add_argument("--worker-timeout", type=float, default=10.0,
                     help="seconds to wait for a first worker before failing")
     lp.add_argument("--rerun", action="store_true",
@@ -531,6 +848,7 @@ def build_parser() -> argparse.ArgumentParser:
     wp.add_argument("--listen", action="append", help="Zenoh endpoint to listen on, e.g. tcp/127.0.0.1:7448")
     wp.add_argument("--mode", default="peer", choices=["peer", "client"])
     wp.add_argument("--config", type=Path, help="a Zenoh JSON5 configuration (see deploy/); overrides the flags above")
+    _tls_flags(wp)
     wp.add_argument("--id", help="worker id (default: host-pid)")
     wp.add_argument("--threads", type=int, default=1, help="BLAS threads (default 1: run one worker per core)")
     wp.add_argument("--quiet", action="store_true")
@@ -540,7 +858,27 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("--listen", action="append", default=None, help="endpoint (default tcp/127.0.0.1:7447)")
     rp.add_argument("--connect", action="append", help="other routers to connect to")
     rp.add_argument("--config", type=Path, help="a Zenoh JSON5 configuration (see deploy/)")
+    _tls_flags(rp)
+    rp.add_argument("--acl", type=Path, metavar="FILE",
+                    help="access control by certificate name: DIR/acl.json5 written by `lpvds certs`, "
+                         "or deploy/router-acl.json5 (its access_control section)")
     rp.set_defaults(run=cmd_router, json=False)
+
+    tp = sub.add_parser("certs", help="a private CA and one TLS certificate per machine (for --tls DIR --tls-name NAME)")
+    tp.add_argument("dir", type=Path, help="folder to write ca.pem, ca-key.pem, NAME.pem, NAME-key.pem and acl.json5 "
+                                           "(an existing ca.pem and ca-key.pem there are reused)")
+    tp.add_argument("--name", action="append", required=True,
+                    help="certificate common name = identity (repeatable), e.g. router, coordinator, worker-1")
+    tp.add_argument("--host", action="append", default=[], metavar="NAME=ADDR[,ADDR]",
+                    help="addresses or DNS names the machine NAME is reached at (in its subjectAltName), "
+                         "e.g. router=10.0.0.5; needed for the router: workers check that its certificate "
+                         "names the address they connect to")
+    tp.add_argument("--role", action="append", default=[], metavar="NAME=ROLE",
+                    help="router, worker or coordinator, for acl.json5 (default: from the name's prefix: "
+                         "worker*, coordinator*/coord*, router*)")
+    tp.add_argument("--days", type=int, default=825, help="validity of the machine certificates [days]")
+    tp.add_argument("--force", action="store_true", help="replace certificates of these names that exist")
+    tp.set_defaults(run=cmd_certs, json=False)
 
     cp = sub.add_parser("check", help="independent certificate check; exit 0 only when certified")
     cp.add_argument("model", type=Path)
@@ -550,7 +888,8 @@ def build_parser() -> argparse.ArgumentParser:
     cp.add_argument("--quiet", action="store_true")
     cp.set_defaults(run=cmd_check)
 
-    pp = sub.add_parser("plot", help="per-joint plot of demonstrations vs DS rollouts")
+    pp = sub.add_parser("plot", help="per-joint plot of demonstrations vs DS rollouts "
+                                     "(2-D: the field's streamlines over the demonstrations)")
     pp.add_argument("model", type=Path)
     pp.add_argument("data", type=Path)
     pp.add_argument("--png", type=Path, required=True)
@@ -595,6 +934,17 @@ def build_parser() -> argparse.ArgumentParser:
     ip.add_argument("--quiet", action="store_true")
     ip.set_defaults(run=cmd_ik_demos)
 
+    gp = sub.add_parser("record-demos", help="realistic raw kinesthetic recordings of a task (libfranka-style CSVs "
+                                             "with rests, jitter, noise, limit stretches) for lpvds learn FOLDER")
+    gp.add_argument("robot", help="ur5, panda or xarm7 (arms of example-robot-data)")
+    gp.add_argument("task", help="the robot's task: ur5 wipe, panda stack, xarm7 pour")
+    gp.add_argument("--out", type=Path, required=True, help="folder to create (must not exist or be empty)")
+    gp.add_argument("--demos", type=int, default=9, help="demonstrations (plus two aborted recordings)")
+    gp.add_argument("--seed", type=int, default=0)
+    gp.add_argument("--json", action="store_true", help="print recording.json's content on stdout")
+    gp.add_argument("--quiet", action="store_true")
+    gp.set_defaults(run=cmd_record_demos)
+
     kp = sub.add_parser("stack", help="several arms side by side: one (7·arms)-D data set from task demos")
     kp.add_argument("tasks", type=Path, nargs="+", help="demonstrations of each task (arm a does task a mod T)")
     kp.add_argument("--arms", type=int, required=True)
@@ -611,6 +961,13 @@ def build_parser() -> argparse.ArgumentParser:
     dp.add_argument("--out", type=Path, default=Path("lpvds-demo"), help="folder for the outputs")
     dp.add_argument("--layout", default="per-joint")
     dp.set_defaults(run=cmd_demo, json=False)
+
+    fp = sub.add_parser("deploy-files", help="the shipped deployment files (Zenoh configurations, ACL, systemd "
+                                             "units): list them, print one, or copy them all to DIR")
+    fp.add_argument("dir", type=Path, nargs="?", help="copy every file here (folders as shipped, e.g. systemd/)")
+    fp.add_argument("--print", dest="print_name", metavar="NAME", help="print one file, e.g. router-acl.json5")
+    fp.add_argument("--force", action="store_true", help="with DIR: overwrite files already there")
+    fp.set_defaults(run=cmd_deploy_files, json=False)
     return p
 
 
@@ -620,6 +977,18 @@ def main(argv: list[str] | None = None) -> int:
         args.listen = ["tcp/127.0.0.1:7447"]
     try:
         return args.run(args)
+    except extras.MissingExtra as e:
+        print(e, file=sys.stderr)
+        return EXIT_ERROR
+    except Stopped as e:
+        print(f"lpvds {args.command}: stopped by {e.name}", file=sys.stderr)
+        return e.exit_code
+    except ImportError as e:  # an extra's module that a pre-check did not foresee
+        missing = extras.from_import_error(args.command, e)
+        if missing is None:
+            raise
+        print(missing, file=sys.stderr)
+        return EXIT_ERROR
     except (LPVDSError, OSError) as e:
         print(f"lpvds {args.command}: error: {e}", file=sys.stderr)
         return EXIT_ERROR

@@ -112,7 +112,7 @@ def _gradient(x: np.ndarray, t: np.ndarray) -> np.ndarray:
 
 
 def from_arrays(x, x_dot=None, t=None, *, dt=None, target=None, source: str = "<arrays>",
-                names=None, end_tolerance: float = 0.05) -> Demos:
+                names=None, end_tolerance: float = 0.05, extent: float | None = None) -> Demos:
     """Build and validate `Demos` from arrays.
 
     Parameters
@@ -131,7 +131,7 @@ def from_arrays(x, x_dot=None, t=None, *, dt=None, target=None, source: str = "<
         Where the data came from, named in every error message.
     names : sequence of str, optional
         Coordinate names; default ``x0 .. x{n-1}``.
-    end_tolerance : float
+    end_tolerance, extent : float
         Passed to `validate`.
 
     Raises
@@ -166,7 +166,7 @@ def from_arrays(x, x_dot=None, t=None, *, dt=None, target=None, source: str = "<
     demos = Demos(x=tuple(map(_readonly, xs)), x_dot=tuple(map(_readonly, xds)),
                   t=tuple(map(_readonly, ts)), target=_readonly(target), source=str(source),
                   names=names, notes=tuple(notes))
-    validate(demos, end_tolerance=end_tolerance)
+    validate(demos, end_tolerance=end_tolerance, extent=extent)
     return demos
 
 
@@ -179,7 +179,7 @@ def _nonfinite(a: np.ndarray) -> str | None:
     return f"{int(bad.sum())} non-finite values (first at sample {first})"
 
 
-def validate(demos: Demos, *, end_tolerance: float = 0.05) -> None:
+def validate(demos: Demos, *, end_tolerance: float = 0.05, extent: float | None = None) -> None:
     """Check that demonstrations can be learned from.
 
     Parameters
@@ -188,6 +188,9 @@ def validate(demos: Demos, *, end_tolerance: float = 0.05) -> None:
     end_tolerance : float
         A demo must end within ``end_tolerance * extent`` of the target, extent being the norm of
         the per-coordinate range (max - min) over all samples [data unit].
+    extent : float, optional
+        The extent to use instead (the repair's, of the recordings before it cut them, so that
+        repair and validation keep and reject demos at one tolerance).
 
     Raises
     ------
@@ -238,7 +241,8 @@ def validate(demos: Demos, *, end_tolerance: float = 0.05) -> None:
     if (msg := _nonfinite(target)) is not None:
         fail(None, "target", msg.replace("sample", "coordinate"))
     allx = np.concatenate(demos.x)
-    extent = float(np.linalg.norm(allx.max(axis=0) - allx.min(axis=0)))
+    if extent is None:
+        extent = float(np.linalg.norm(allx.max(axis=0) - allx.min(axis=0)))
     tol = end_tolerance * extent
     for d, x in enumerate(demos.x):
         dist = float(np.linalg.norm(x[-1] - target))
@@ -352,6 +356,8 @@ def _read_csv(path: Path) -> tuple[list[str], np.ndarray, np.ndarray | None, lis
     except ValueError as e:
         raise DataError(f"{path}: field 'x': non-numeric values ({e})") from None
     names = [header[i] for _, i in qcols]
+    if len(a) == 0:  # a header and no rows
+        return names, a[:, :len(qcols)], np.zeros(0), []
     if tcol is None:
         return names, a, None, []
     t, notes = a[:, -1], []
@@ -365,22 +371,26 @@ def _read_csv(path: Path) -> tuple[list[str], np.ndarray, np.ndarray | None, lis
     return names, a[:, :-1], t - t[0], notes
 
 
-def load_franka_csv(path, *, end_tolerance: float = 0.05, target=None, repair: bool = True) -> Demos:
+def load_franka_csv(path, *, end_tolerance: float = 0.05, target=None, repair: bool = True, q_min=None, q_max=None,
+                    robot: str | None = None) -> Demos:
     """Load libfranka joint recordings: one CSV (one demo) or a directory of *.csv (sorted).
 
     Columns ``q_0_`` ... ``q_<k>_`` [rad] and optionally a time column (time, t or timestamp;
     s, or ms / ns detected from the median step); without one, 1 kHz is assumed. Each demo is
     resampled onto a uniform grid (step = its median step, np.interp) and its velocities are
     estimated with a Savitzky-Golay derivative (window about 51 ms, polyorder 3). With ``repair``
-    (the default), raw-recording problems are repaired as :mod:`lpvds.repair` describes (rest
-    trimmed, non-stopping demos cut, joint-limit stretches left out, attractor chosen: ``target``,
-    or the mean final configuration). All of this is recorded in the notes.
+    (the default), raw-recording problems are repaired as :mod:`lpvds.repair` describes (recordings
+    too short for the filter dropped, rest trimmed, non-stopping demos cut, joint-limit stretches
+    left out, attractor chosen: ``target``, or the mean final configuration, recomputed after
+    drops). Joint limits: ``q_min``/``q_max`` [rad] (``robot`` names whose), ``robot="panda"`` for
+    the Panda's, or none (the default: the notes say so). All of this is recorded in the notes; a
+    DataError raised by the repair or the validation carries the notes so far as ``.notes``.
     """
     path = _exists(path)
     files = sorted(path.glob("*.csv")) if path.is_dir() else [path]
     if not files:
         raise DataError(f"{path}: no *.csv files in this directory")
-    xs, xds, ts, notes, names = [], [], [], [], None
+    xs, xds, ts, notes, names, labels, dropped, windows = [], [], [], [], None, [], {}, []
     for d, file in enumerate(files):
         cols, q, t, file_notes = _read_csv(file)
         if names is not None and cols != names:
@@ -391,46 +401,72 @@ def load_franka_csv(path, *, end_tolerance: float = 0.05, target=None, repair: b
         if t is None:
             t = np.arange(len(q)) / CSV_RATE
             notes.append(f"{file.name}: no time column: {CSV_RATE:.0f} Hz assumed")
-        if len(t) < SAVGOL_ORDER + 2:
-            raise DataError(f"{file}: demo {d}: field 'x': {len(t)} samples, too few to "
-                            f"estimate velocities")
         if not (np.all(np.isfinite(t)) and np.all(np.diff(t) > 0)):
             raise DataError(f"{file}: demo {d}: field 't': not finite and strictly increasing")
-        step = float(np.median(np.diff(t)))
-        grid = np.arange(int(np.floor(t[-1] / step + 1e-9)) + 1) * step
-        q = np.column_stack([np.interp(grid, t, qj) for qj in q.T])
+        step = float(np.median(np.diff(t))) if len(t) > 1 else 1.0 / CSV_RATE
         window = max(int(round(SAVGOL_WINDOW_S / step)) | 1, SAVGOL_ORDER + 2)
-        window = min(window, len(grid) - (1 - len(grid) % 2))  # odd and at most T
-        if window <= SAVGOL_ORDER:
-            raise DataError(f"{file}: demo {d}: field 'x': {len(grid)} samples after "
-                            f"resampling, too few to estimate velocities")
+        grid = np.arange(int(np.floor(t[-1] / step + 1e-9)) + 1) * step if len(t) else t
+        if len(grid) < window:
+            msg = (f"{len(grid)} sample(s) after resampling, fewer than the Savitzky-Golay window ({window} "
+                   f"samples = {window * step * 1e3:.3g} ms): too few to estimate a velocity" if len(grid) > 1
+                   else f"{len(grid)} sample(s): too few to estimate a velocity")
+            if repair:
+                notes.append(f"demo {d} ({file.name}): {msg}: dropped")
+                dropped[str(d)] = msg
+                continue
+            if len(grid) <= SAVGOL_ORDER + 1:  # the raw loader: a shorter window, down to polyorder + 2
+                raise DataError(f"{file}: demo {d}: field 'x': {msg}")
+            window = len(grid) - (1 - len(grid) % 2)  # odd and at most T
+        q = np.column_stack([np.interp(grid, t, qj) for qj in q.T])
         xs.append(q)
-        xds.append(scipy.signal.savgol_filter(q, window, SAVGOL_ORDER, deriv=1, delta=step,
-                                              axis=0))
+        xds.append(scipy.signal.savgol_filter(q, window, SAVGOL_ORDER, deriv=1, delta=step, axis=0))
         ts.append(grid)
+        labels.append(str(d))
+        windows.append(window)
         notes.append(f"resampled onto a uniform {step * 1e3:.3g} ms grid (np.interp); velocities "
                      f"by scipy.signal.savgol_filter(window={window} samples = "
                      f"{window * step * 1e3:.3g} ms, polyorder={SAVGOL_ORDER}, deriv=1)")
-    if repair:
-        from lpvds.repair import repair as repair_recordings
-        xs, xds, ts, target, fixes = repair_recordings(xs, xds, ts, source=str(path), target=target,
-                                                       end_tolerance=end_tolerance)
-        notes += fixes
-    demos = from_arrays(xs, xds, ts, source=str(path), names=names, target=target,
-                        end_tolerance=end_tolerance)
+    if not xs:
+        raise _with_notes(DataError(f"{path}: field 'x': no recording long enough to estimate a velocity"), notes)
+    extent = None
+    try:
+        if repair:
+            from lpvds.repair import repair as repair_recordings
+            fixed = repair_recordings(xs, xds, ts, source=str(path), target=target, q_min=q_min, q_max=q_max,
+                                      robot=robot, labels=labels, files={str(d): f.name for d, f in enumerate(files)},
+                                      dropped=dropped,
+                                      names=names, end_tolerance=end_tolerance, min_samples=max(windows))
+            xs, xds, ts, target, extent = fixed.x, fixed.x_dot, fixed.t, fixed.target, fixed.extent
+            notes += fixed.notes
+        demos = from_arrays(xs, xds, ts, source=str(path), names=names, target=target,
+                            end_tolerance=end_tolerance, extent=extent)
+    except DataError as e:
+        raise _with_notes(e, notes + list(getattr(e, "notes", ()))) from None
     notes = list(dict.fromkeys(notes + list(demos.notes)))  # drop repeats, keep order
     return replace(demos, notes=tuple(notes))
 
 
-def load_demos(path, **kw) -> Demos:
+def _with_notes(e: DataError, notes) -> DataError:
+    e.notes = tuple(dict.fromkeys(notes))
+    return e
+
+
+def load_demos(path, *, q_min=None, q_max=None, robot: str | None = None, **kw) -> Demos:
     """Load demos by suffix: .npz, .mat (LASA), .csv or a directory of CSVs (libfranka).
 
-    Keyword arguments (``end_tolerance``) go to the loader.
+    Keyword arguments (``end_tolerance``, and ``target``, ``repair`` for CSVs) go to the loader.
+    q_min, q_max [rad], robot: the joint limits the repair of raw recordings (CSV) applies (see
+    `load_franka_csv`); the other formats are not repaired, and a note says the limits went unused.
     """
     path = _exists(path)
-    if path.is_dir():
-        return load_franka_csv(path, **kw)
-    loaders = {".npz": load_npz, ".mat": load_lasa_mat, ".csv": load_franka_csv}
+    limits = dict(q_min=q_min, q_max=q_max, robot=robot)
+    if path.is_dir() or path.suffix.lower() == ".csv":
+        return load_franka_csv(path, **limits, **kw)
+    if q_min is not None or (robot is not None and str(robot).lower() != "none"):
+        demos = load_demos(path, **kw)
+        return replace(demos, notes=demos.notes + (f"joint limits of {robot or 'the given robot'} not used: "
+                                                   f"only raw recordings (.csv) are repaired",))
+    loaders = {".npz": load_npz, ".mat": load_lasa_mat}
     if path.suffix.lower() not in loaders:
         raise DataError(f"{path}: unknown data format '{path.suffix}' (expected .npz, .mat, "
                         f".csv or a directory of .csv files)")

@@ -4,7 +4,8 @@
 
 ``fit`` runs: training set (shift, scale) → one data slice per subsystem → mixtures and Gram
 factors (in whoever solves the subsystems: this process by default, Zenoh workers through the
-coordinator) → the method's solves → μ-LMI → the independent certificate check.
+coordinator) → the method's solves → μ-LMI → the speed factor (fitted to the demos' timing,
+:mod:`lpvds.speed`) → the independent certificate check.
 """
 
 from __future__ import annotations
@@ -27,7 +28,9 @@ from lpvds.metrics import mse, relative_error
 from lpvds.model import Model, SubsystemModel
 from lpvds.negotiation import NegotiationSettings, RoundReport, SolveRequest, negotiate
 from lpvds.preprocessing import TrainingSet, training_set
+from lpvds.speed import S_MAX, SpeedSettings, fit_speed
 from lpvds.subsystem import SolverSettings, SubsystemData, SubsystemSolution, SubsystemSolver
+from lpvds.verify import check_model_fit, data_digest
 
 METHODS = ("compositional", "monolithic", "coupled", "lstsq")
 
@@ -48,8 +51,10 @@ class LocalSubsystems:
         self.solvers: list[SubsystemSolver] = []
 
     def start(self, slices: Sequence[SubsystemData], settings: SolverSettings, layout: Layout | None = None) -> None:
-        # serially: the mixture fits hold the GIL, threads would only add contention
-        self.solvers = [SubsystemSolver(d, settings) for d in slices]
+        # serially: the mixture fits hold the GIL, threads would only add contention. Subsystems
+        # gated on the same coordinates (per-joint, gating "inputs": all of them) share one fit.
+        cache: dict = {}
+        self.solvers = [SubsystemSolver(d, settings, mixture_cache=cache) for d in slices]
         self.setup_s = [sv.timings["mixture_s"] + sv.timings["gram_s"] for sv in self.solvers]
 
     def __call__(self, requests: Sequence[SolveRequest]) -> list[SubsystemSolution]:
@@ -99,7 +104,8 @@ def import_solvers() -> float:
 
 @dataclass(frozen=True)
 class Timings:
-    """Seconds per stage of one fit; ``total_s`` excludes ``imports_s`` (start-up, once per process)."""
+    """Seconds per stage of one fit; ``total_s`` excludes ``imports_s`` (start-up, once per process).
+    composition_s: the μ-LMI and the speed factor; speed_s: the speed factor's part of it."""
 
     imports_s: float = 0.0
     data_s: float = 0.0
@@ -107,6 +113,7 @@ class Timings:
     solves_s: float = 0.0
     composition_s: float = 0.0
     check_s: float = 0.0
+    speed_s: float = 0.0
 
     @property
     def total_s(self) -> float:
@@ -128,16 +135,23 @@ class LPVDS:
     on_round: called with each negotiation RoundReport. check_samples: states sampled by the check.
     refine_p: alternate P-steps (maximal LMI slack for fixed A, B) and re-fits after the solve
     (P otherwise stays at its Lyapunov initialisation; on the Panda tasks refining changed nothing).
+    speed: fit the speed factor σ(V) ≥ 1 of ẋ = σ f (:mod:`lpvds.speed`) so that rollouts from the
+    demo starts take about as long as the demos (True, the default; False: σ ≡ 1; never for "lstsq");
+    speed_max: its bound. gating: what each subsystem's mixture activations γ_k read, "inputs"
+    (its own coordinates and those it reads, z_i = (x_i, w_i)) or "own" (x_i alone); the
+    certificate holds either way (:func:`lpvds.subsystem.gate_input`).
 
     After ``fit``: model_, certificate_, rounds_, timings_, fit_rel_error_, mse_, layout_,
-    solutions_ and subsystem_fit_ (per subsystem), setup_s_.
+    solutions_ and subsystem_fit_ (per subsystem), setup_s_, speed_fit_ (a :class:`lpvds.speed.SpeedFit`
+    or None), fit_rel_error_lpv_ (the relative error of f alone, σ ≡ 1; fit_rel_error_ is that of σ f).
     """
 
     def __init__(self, layout: str | Layout = "per-joint", method: str = "compositional", *,
                  n_components: int | str = "auto", xi: float = 0.05, max_points: int = 4000,
                  max_rounds: int = 6, seed: int = 0, backend=None,
                  on_round: Callable[[RoundReport], None] | None = None, check_samples: int = 100_000,
-                 refine_p: bool = False, xi_terminal: float | None = None, terminal_radius: float = 0.7):
+                 refine_p: bool = False, xi_terminal: float | None = None, terminal_radius: float = 0.7,
+                 speed: bool = True, speed_max: float = S_MAX, gating: str = SolverSettings.gating):
         self.layout = layout
         self.method = method
         self.n_components = n_components
@@ -151,6 +165,9 @@ class LPVDS:
         self.refine_p = refine_p
         self.xi_terminal = xi_terminal
         self.terminal_radius = terminal_radius
+        self.speed = speed
+        self.speed_max = speed_max
+        self.gating = gating
 
     # -- fitting -------------------------------------------------------------------------------
     def fit(self, X: np.ndarray, X_dot: np.ndarray, target: np.ndarray | None = None) -> "LPVDS":
@@ -187,7 +204,7 @@ class LPVDS:
             layout = monolithic(n)
         settings = SolverSettings(xi=self.xi, n_components=self.n_components, seed=self.seed,
                                   rho=NegotiationSettings().rho, xi_terminal=self.xi_terminal,
-                                  terminal_radius=self.terminal_radius)
+                                  terminal_radius=self.terminal_radius, gating=self.gating)
         slices = subsystem_slices(layout, ts)
         t_data = time.perf_counter()
 
@@ -235,7 +252,22 @@ class LPVDS:
                       provenance={"source": demos.source, "method": self.method, "layout": layout.name,
                                   "n_components": [p.mixture.n_components for p in parts],
                                                                     "rounds": len(rounds), "samples": len(ts.x), "notes": list(demos.notes),
-                                  "xi_terminal": self.xi_terminal, "terminal_radius": self.terminal_radius})
+                                  "xi_terminal": self.xi_terminal, "terminal_radius": self.terminal_radius,
+                                  "gating": settings.gating})
+        # the assembled model's fit on the full training set must be the sum the subsystems reported
+        self.model_fit_ = check_model_fit(model, ts, sols, settings.ridge)
+        model.provenance.update(data_sha256=data_digest(demos), max_points=self.max_points)
+        self.speed_fit_ = None
+        t_speed0 = time.perf_counter()
+        if self.speed and self.method != "lstsq":   # the unconstrained floor is left as it is
+            sc = ts.scaling
+            self.speed_fit_ = fit_speed(model.f_lpv_scaled, model.V_scaled, [sc.to_scaled(x) for x in demos.x],
+                                        list(demos.t), sc.scale, SpeedSettings(s_max=self.speed_max),
+                                        [v / sc.scale for v in demos.x_dot])
+            model.speed = self.speed_fit_.speed
+        model.provenance["speed"] = ({"s_max": self.speed_max, **self.speed_fit_.summary()}
+                                     if self.speed_fit_ is not None else None)
+        t_speed = time.perf_counter()
         q = ts.scaling.from_scaled(ts.x)
         q_dot = ts.x_dot * ts.scaling.scale
         cert = check(model, q, n_samples=self.check_samples, seed=self.seed)
@@ -245,12 +277,15 @@ class LPVDS:
         f_q = model.f(q)
         self.layout_, self.model_, self.certificate_, self.rounds_ = layout, model, cert, rounds
         self.fit_rel_error_ = relative_error(q_dot, f_q)
+        self.fit_rel_error_lpv_ = (self.fit_rel_error_ if model.speed is None else
+                                   relative_error(q_dot, model.f_lpv_scaled(ts.x) * ts.scaling.scale))
         self.mse_ = mse(q_dot, f_q)
-        self.timings_ = Timings(t_imports, t_data - t_start, t_mix - t_data, t_solve - t_mix, t_comp - t_solve, t_check - t_comp)
+        self.timings_ = Timings(t_imports, t_data - t_start, t_mix - t_data, t_solve - t_mix, t_speed - t_solve,
+                                t_check - t_speed, t_speed - t_speed0)
         self.solutions_ = sols
         self.subsystem_fit_ = [s.fit / norm for s in sols]  # each subsystem's share of the relative error
         self.setup_s_ = list(getattr(backend, "setup_s", []))  # each subsystem's mixture + Gram factor [s]
-        model.provenance.update(fit_rel_error=self.fit_rel_error_, mse=self.mse_)
+        model.provenance.update(fit_rel_error=self.fit_rel_error_, mse=self.mse_, fit_rel_error_lpv=self.fit_rel_error_lpv_)
         return self
 
     # -- using ------------------------------------------------------------------------------------

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import warnings
 from dataclasses import dataclass
 
@@ -51,6 +52,24 @@ class Mixture:
         return p.T
 
 
+def gate_input(mixture: Mixture, x: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """The coordinates γ_k reads, for x (M, n) and w (M, p): x when the mixture is on n
+    coordinates (gating "own"), [x, w] (M, n + p) when it is on n + p (gating "inputs").
+
+    Why gating on the inputs keeps the certificate: with V_i = x_iᵀ P x_i and every L_k ≺ 0,
+    V̇_i = 2 x_iᵀ P f_i = Σ_k γ_k 2 x_iᵀ P (A_k x_i + B_k w_i), so (Σ_k γ_k = 1)
+    V̇_i + ξ V_i − [w; x]ᵀ D [w; x] = Σ_k γ_k [w; x]ᵀ L_k [w; x] (L_k: the quadratic form of
+    component k alone, Theorem 2) ≤ 0 for any weights γ_k ≥ 0 that sum to one, whatever
+    they are functions of. The proof never differentiates γ, so γ(x_i, w_i) is as good as γ(x_i);
+    the composition (Σ_i μ_i [w; x]ᵀ D_i [w; x] ≤ 0 by the μ-LMI) then gives V̇ ≤ −ξ V as before."""
+    d = mixture.means.shape[1]
+    if d == x.shape[1]:
+        return x
+    if d != x.shape[1] + w.shape[1]:
+        raise ValueError(f"a mixture on {d} coordinates gates neither x ({x.shape[1]}) nor [x, w] ({x.shape[1] + w.shape[1]})")
+    return np.hstack([x, w])
+
+
 def fit_mixture(x: np.ndarray, n_components: int | str = "auto", *, k_range: tuple[int, int] = (2, 6),
                 reg_covar: float = 1e-4, seed: int = 0, max_points: int = 600, tol: float = 1e-2) -> Mixture:
     """Fit γ on scaled data x of shape (M, d), on at most ``max_points`` evenly spaced samples.
@@ -79,3 +98,39 @@ def fit_mixture(x: np.ndarray, n_components: int | str = "auto", *, k_range: tup
             raise ValueError(f"n_components must be between 1 and the number of samples ({len(sub)}), got {k}")
         g = gmm(k, sub)
     return Mixture(g.weights_.copy(), g.means_.copy(), g.precisions_cholesky_.copy())
+
+
+def permuted(mixture: Mixture, order) -> Mixture:
+    """The same γ on permuted coordinates: component densities of x[order] for a mixture on x.
+
+    means (K, d) → means[:, order]; precision Λ → Λ[order][:, order], refactored as U Uᵀ with U
+    upper triangular (the convention ``_log_p`` relies on for log det U = Σ log |U_jj|)."""
+    order = np.asarray(order, dtype=int)
+    L = np.linalg.cholesky(np.einsum("kij,klj->kil", mixture.precisions_cholesky, mixture.precisions_cholesky)
+                           [:, order[::-1]][:, :, order[::-1]])
+    U = L[:, ::-1, ::-1].copy()                     # J L J: upper triangular, (JLJ)(JLJ)ᵀ = Λ[order][:, order]
+    return Mixture(mixture.weights.copy(), mixture.means[:, order].copy(), U)
+
+
+def canonical_order(x: np.ndarray) -> np.ndarray:
+    """A column order of x (M, d) that depends only on the columns' values, not on their order:
+    any permutation of the same columns gives the same x[:, canonical_order(x)] (byte for byte)."""
+    x = np.ascontiguousarray(np.asarray(x, dtype=float).T)
+    return np.array(sorted(range(len(x)), key=lambda j: x[j].tobytes()), dtype=int)
+
+
+def fit_mixture_canonical(x: np.ndarray, n_components: int | str = "auto", *, seed: int = 0,
+                          cache: dict | None = None) -> Mixture:
+    """``fit_mixture`` on x (M, d) with its columns in :func:`canonical_order`, returned for the
+    columns as given. Two inputs that hold the same columns in another order (every subsystem of a
+    per-joint layout gated on its inputs sees the full state) get the same γ up to round-off, and a
+    ``cache`` (a dict, kept by the caller) fits it once for all of them."""
+    order = canonical_order(x)
+    xc = np.ascontiguousarray(np.asarray(x, dtype=float)[:, order])
+    key = (xc.shape, hashlib.sha256(xc.tobytes()).hexdigest(), str(n_components), int(seed))
+    mix = None if cache is None else cache.get(key)
+    if mix is None:
+        mix = fit_mixture(xc, n_components, seed=seed)
+        if cache is not None:
+            cache[key] = mix
+    return permuted(mix, np.argsort(order))

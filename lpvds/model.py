@@ -2,13 +2,19 @@
 
 In scaled coordinates x = (q − q*) / s (``Scaling``), subsystem i evaluates
 f_i = Σ_k γ_k(x_i)(A_k x_i + B_k w_i) and V_i = x_iᵀ P_i x_i; V = Σ μ_i V_i. Velocities come
-back in data units (q̇ = s ⊙ ẋ); V is dimensionless (scaled units).
+back in data units (q̇ = s ⊙ ẋ); V is dimensionless (scaled units). With a speed factor
+(:mod:`lpvds.speed`, ``Model.speed``) the model's field is σ(V(x)) f(x), σ ≥ 1: ``f``, ``f_scaled``
+and everything that rolls out use it; ``f_lpv_scaled`` is the LPV-DS alone.
 
 File layout (version 1): arrays ``target``, ``scale``, ``mu`` and for each subsystem i the arrays
 ``s{i}.owns``, ``s{i}.reads``, ``s{i}.weights``, ``s{i}.means``, ``s{i}.precisions_cholesky``,
 ``s{i}.A`` (K, n_i, n_i), ``s{i}.B`` (K, n_i, p_i), ``s{i}.P`` (n_i, n_i), ``s{i}.D``
-(p_i + n_i, p_i + n_i; ordered (w_i, x_i)); and ``meta``, a JSON string with ``format``,
+(p_i + n_i, p_i + n_i; ordered (w_i, x_i)); the mixture's ``means`` (K, d_i) and
+``precisions_cholesky`` (K, d_i, d_i) with d_i = n_i (γ of x_i, gating "own", every file written
+before gating existed) or d_i = n_i + p_i (γ of (x_i, w_i), gating "inputs"); and ``meta``, a JSON string with ``format``,
 ``version``, ``xi``, ``names``, ``layout`` (name), ``certificate`` (margins) and ``provenance``.
+Optional (a file without them has σ ≡ 1): ``speed.range`` (2,) and ``speed.pace`` (m + 2,), the
+speed factor's log-V range and coefficients (:class:`lpvds.speed.SpeedFactor`).
 """
 
 from __future__ import annotations
@@ -26,8 +32,10 @@ import numpy as np
 from lpvds.errors import ModelFileError
 from lpvds.field import PaddedField
 from lpvds.layout import Layout, Subsystem
-from lpvds.mixture import Mixture
+from lpvds.mixture import Mixture, gate_input
 from lpvds.preprocessing import Scaling
+from lpvds.procs import new_file_mode
+from lpvds.speed import SpeedFactor
 
 FORMAT = "lpvds-model"
 VERSION = 1
@@ -50,10 +58,20 @@ class SubsystemModel:
         object.__setattr__(self, "_W", W)
 
     def f_scaled(self, x_own: np.ndarray, w: np.ndarray) -> np.ndarray:
-        """ẋ_i (M, n) for scaled x_i (M, n) and w_i (M, p)."""
+        """ẋ_i (M, n) for scaled x_i (M, n) and w_i (M, p); γ_k of x_i, or of (x_i, w_i) when the
+        mixture is on n + p coordinates (gating "inputs")."""
+        return self.f_gamma(x_own, w, self.mixture.gamma(gate_input(self.mixture, x_own, w)))
+
+    def f_gamma(self, x_own: np.ndarray, w: np.ndarray, gamma: np.ndarray) -> np.ndarray:
+        """Σ_k γ_k (A_k x_i + B_k w_i) for given activations gamma (M, K)."""
         K, n = self.A.shape[:2]
         z = (np.hstack([x_own, w]) @ self._W).reshape(-1, K, n)
-        return np.einsum("mk,mki->mi", self.mixture.gamma(x_own), z)
+        return np.einsum("mk,mki->mi", gamma, z)
+
+    @property
+    def gating(self) -> str:
+        """"inputs" when γ_k reads (x_i, w_i) (a mixture on n + p > n coordinates), else "own"."""
+        return "inputs" if self.mixture.means.shape[1] > self.A.shape[1] else "own"
 
 
 @dataclass
@@ -68,6 +86,7 @@ class Model:
     names: tuple[str, ...] = ()
     certificate: dict = field(default_factory=dict)
     provenance: dict = field(default_factory=dict)
+    speed: SpeedFactor | None = None      # σ(V) of ẋ = σ f; None: σ ≡ 1
 
     @property
     def n(self) -> int:
@@ -84,16 +103,60 @@ class Model:
     # -- evaluation (vectorised over rows) ---------------------------------------------------
     @cached_property
     def _padded(self) -> PaddedField:
-        return PaddedField(self.layout, self.parts)
+        return PaddedField(self.layout, self.parts, self.mu, self._same_gamma)
 
     def f_scaled(self, x: np.ndarray) -> np.ndarray:
-        """ẋ for scaled states x (M, n), shape (M, n)."""
+        """ẋ = σ(V(x)) f(x) for scaled states x (M, n), shape (M, n)."""
         if len(x) <= 64:   # a few states (a control loop): all subsystems at once
+            return self._padded(x, self.speed)
+        out = self.f_lpv_scaled(x)
+        if self.speed is not None:
+            out *= self.speed(self.V_scaled(x))[:, None]
+        return out
+
+    def f_lpv_scaled(self, x: np.ndarray) -> np.ndarray:
+        """The LPV-DS f alone (σ ≡ 1) for scaled states x (M, n), shape (M, n)."""
+        if len(x) <= 64:
             return self._padded(x)
         out = np.empty_like(x)
-        for sub, part in zip(self.layout.subsystems, self.parts):
-            out[:, sub.owns] = part.f_scaled(x[:, sub.owns], x[:, sub.reads])
+        gammas: dict[int, np.ndarray] = {}
+        for i, (sub, part, same) in enumerate(zip(self.layout.subsystems, self.parts, self._same_gamma)):
+            xo, w = x[:, sub.owns], x[:, sub.reads]
+            g = gammas[same] if same is not None else part.mixture.gamma(gate_input(part.mixture, xo, w))
+            gammas[i] = g
+            out[:, sub.owns] = part.f_gamma(xo, w, g)
         return out
+
+    @cached_property
+    def _same_gamma(self) -> list[int | None]:
+        """For each subsystem, an earlier one whose γ is the same function of the state, or None.
+
+        Under gating "inputs" every subsystem of a per-joint layout gates on the full state (in
+        another order) with one shared fit: its mixture, put in the state's order, has the same
+        weights and means (exactly: a permutation) and the same precisions (to round-off: each is
+        refactored after its permutation). γ is then evaluated once, not once per subsystem."""
+        seen: list[tuple] = []
+        out: list[int | None] = []
+        for i, (sub, part) in enumerate(zip(self.layout.subsystems, self.parts)):
+            mx = part.mixture
+            coords = np.array((sub.owns + sub.reads)[:mx.means.shape[1]])
+            order = np.argsort(coords)
+            U = mx.precisions_cholesky
+            lam = np.einsum("kij,klj->kil", U, U)[:, order][:, :, order]
+            key = (tuple(coords[order]), mx.weights, mx.means[:, order], lam)
+            out.append(next((j for j, k in seen if k[0] == key[0] and np.array_equal(k[1], key[1])
+                             and np.array_equal(k[2], key[2])
+                             and np.allclose(k[3], key[3], rtol=1e-13, atol=1e-13 * np.abs(key[3]).max())), None))
+            if out[-1] is None:
+                seen.append((i, key))
+        return out
+
+    def speed_factor(self, q: np.ndarray) -> np.ndarray:
+        """σ(q) ≥ 1 (dimensionless) for q (M, n) in data units, shape (M,); ones without a speed factor."""
+        q = np.atleast_2d(np.asarray(q, dtype=float))
+        if self.speed is None:
+            return np.ones(len(q))
+        return self.speed(self.V_scaled(self.scaling.to_scaled(q)))
 
     def f(self, q: np.ndarray) -> np.ndarray:
         """q̇ = f(q) in data units/s, for q of shape (n,) or (M, n)."""
@@ -138,6 +201,8 @@ class Model:
                            f"s{i}.weights": part.mixture.weights, f"s{i}.means": part.mixture.means,
                            f"s{i}.precisions_cholesky": part.mixture.precisions_cholesky,
                            f"s{i}.A": part.A, f"s{i}.B": part.B, f"s{i}.P": part.P, f"s{i}.D": part.D})
+        if self.speed is not None:
+            arrays.update(self.speed.to_arrays())
         meta = {"format": FORMAT, "version": VERSION, "xi": self.xi, "names": list(self.names),
                 "layout": self.layout.name, "n_subsystems": len(self.parts),
                 "certificate": self.certificate, "provenance": self.provenance}
@@ -147,6 +212,7 @@ class Model:
         try:
             with os.fdopen(fd, "wb") as fh:
                 np.savez(fh, **arrays)
+            os.chmod(tmp, new_file_mode())  # mkstemp's 0o600 is not what a model file should keep
             os.replace(tmp, path)
         except BaseException:
             Path(tmp).unlink(missing_ok=True)
@@ -186,11 +252,18 @@ class Model:
                 parts.append(SubsystemModel(Mixture(g("weights"), g("means"), g("precisions_cholesky")),
                                             g("A"), g("B"), g("P"), g("D")))
                 K, ni, pi = len(g("weights")), subs[-1].n, subs[-1].p
-                shapes = {"A": (K, ni, ni), "B": (K, ni, pi), "P": (ni, ni), "D": (ni + pi, ni + pi)}
+                d = g("means").shape[1] if g("means").ndim == 2 and g("means").shape[1] in (ni, ni + pi) else ni
+                shapes = {"A": (K, ni, ni), "B": (K, ni, pi), "P": (ni, ni), "D": (ni + pi, ni + pi),
+                          "weights": (K,), "means": (K, d), "precisions_cholesky": (K, d, d)}
                 for k, shape in shapes.items():
                     if g(k).shape != shape:
-                        raise ModelFileError(f"{path}: subsystem {i} field {k} has shape {g(k).shape}, expected {shape}")
+                        want = (f"{(K, ni)} (gating own) or {(K, ni + pi)} (gating inputs)" if k == "means" and pi
+                                else str(shape))
+                        raise ModelFileError(f"{path}: subsystem {i} field {k} has shape {g(k).shape}, expected {want}")
             layout = Layout(n, tuple(subs), meta.get("layout", "custom"))
+            _check_finite(path, a, meta)
+            # optional: files without a speed factor (older ones) run with σ ≡ 1
+            speed = SpeedFactor.from_arrays(a) if ("speed.pace" in a or "speed.range" in a) else None
         except ModelFileError:
             raise
         except KeyError as e:
@@ -198,7 +271,23 @@ class Model:
         except (ValueError, TypeError) as e:
             raise ModelFileError(f"{path}: inconsistent model file ({e})") from None
         return cls(Scaling(a["target"], a["scale"]), layout, parts, a["mu"], float(meta["xi"]),
-                   tuple(meta.get("names", ())), meta.get("certificate", {}), meta.get("provenance", {}))
+                   tuple(meta.get("names", ())), meta.get("certificate", {}), meta.get("provenance", {}), speed)
+
+
+class NonFiniteModelError(ModelFileError):
+    """A model file with NaN or inf in a field (or a non-positive scale or mixture weight)."""
+
+
+def _check_finite(path, a: dict, meta: dict) -> None:
+    """Every numeric array of the file finite, scales and mixture weights positive, ξ finite."""
+    for k, v in a.items():
+        if k != "meta" and v.dtype.kind in "fc" and not np.isfinite(v).all():
+            raise NonFiniteModelError(f"{path}: field {k} has {int((~np.isfinite(v)).sum())} NaN or inf values")
+    for k in ["scale"] + [k for k in a if k.endswith(".weights")]:
+        if not (a[k] > 0).all():
+            raise NonFiniteModelError(f"{path}: field {k} has non-positive values")
+    if not np.isfinite(float(meta["xi"])):
+        raise NonFiniteModelError(f"{path}: metadata xi is {meta['xi']!r}")
 
 
 def _json_default(o):

@@ -1,111 +1,297 @@
 """Repairs for raw kinesthetic recordings, each one reported (never applied silently).
 
 Real joint recordings differ from clean demonstrations: they rest before and after the motion,
-some never come to rest, joints sit on a limit for long stretches, and demos of one task end in
-different configurations. ``repair`` takes uniformly resampled demos with smoothed velocities and
-returns the demos it keeps, the attractor, and one note per repair:
+some never come to rest, joints sit on a limit for long stretches, some recordings are aborted
+after a few samples, and demos of one task end in different configurations. ``repair`` takes
+uniformly resampled demos with smoothed velocities and returns the demos it keeps, the attractor,
+and one note per repair:
 
+  * a demo with fewer than ``min_samples`` samples (too short to estimate a velocity) is dropped;
   * rest at the start and at the end is trimmed (keeping ``keep_rest_s`` of it);
   * a demo that never comes to rest is cut where it comes closest to the attractor;
   * samples where a joint rests on a limit are left out of the training data (their zero velocity
-    is the limit's, not the motion's), with the stretch named;
+    is the limit's, not the motion's), with the stretch named. Limits are the robot's, given as
+    ``q_min``/``q_max`` (``robot="panda"``: the Panda's below); without them none are applied and
+    the notes say so: the Panda's limits are never assumed for data that does not say it is a Panda;
   * the attractor is the given one, or the mean final configuration of the demos that come to
-    rest; a demo that still ends far from it is dropped with its distance, never bent to fit.
+    rest; a demo that still ends far from it is dropped with its distance, never bent to fit, and
+    the attractor is recomputed from the demos kept, one drop at a time, until every kept demo
+    ends within the tolerance of it.
+
+The tolerance is one number, ``end_tolerance`` × the extent of the recordings as loaded (after the
+rest is trimmed, before any cut), returned with the demos so that validation uses the same one.
 """
 
 from __future__ import annotations
+
+from typing import NamedTuple
 
 import numpy as np
 
 from lpvds.errors import DataError
 
-#: Franka Panda joint limits [rad] (the URDF of example-robot-data), for 7-joint recordings
+#: Franka Panda joint limits [rad] (the URDF of example-robot-data), applied with robot="panda"
 PANDA_Q_MIN = np.array([-2.8973, -1.7628, -2.8973, -3.0718, -2.8973, -0.0175, -2.8973])
 PANDA_Q_MAX = np.array([2.8973, 1.7628, 2.8973, -0.0698, 2.8973, 3.7525, 2.8973])
+
+#: the note when no limits are given
+NO_LIMITS = ("joint limits: none applied (give --robot panda|NAME|URDF, or q_min/q_max, to detect joints "
+             "resting on a limit)")
+
+
+class Repaired(NamedTuple):
+    """What ``repair`` returns.
+
+    x, x_dot, t: lists of the kept demos' arrays; target (n,): the attractor; notes: one per repair;
+    extent: norm of the per-joint range of the recordings as loaded [rad]; tolerance: the largest
+    distance [rad] of a kept demo's end from the attractor (end_tolerance × extent); kept: the
+    labels of the kept demos in order; dropped: label -> reason of every demo dropped."""
+
+    x: list
+    x_dot: list
+    t: list
+    target: np.ndarray
+    notes: list
+    extent: float
+    tolerance: float
+    kept: list
+    dropped: dict
 
 
 def _rest_mask(v: np.ndarray, speed: float) -> np.ndarray:
     return np.linalg.norm(v, axis=1) < speed
 
 
-def repair(xs, vs, ts, *, source: str, target=None, q_min=None, q_max=None, rest_speed: float = 0.02,
-           keep_rest_s: float = 0.2, limit_margin: float = 1e-3, limit_min_s: float = 0.1,
-           end_tolerance: float = 0.05):
-    """xs, vs: lists of (T_d, n) positions [rad] and velocities [rad/s]; ts: (T_d,) [s].
+def joint_limits(n: int, *, q_min=None, q_max=None, robot: str | None = None, source: str = "<arrays>"):
+    """(q_min, q_max, note) for n joints: the given arrays, the Panda's for robot="panda", or
+    (None, None, NO_LIMITS). Raises DataError when they do not fit the data."""
+    if q_min is None and q_max is None:
+        if robot is None or str(robot).lower() == "none":
+            return None, None, NO_LIMITS
+        if str(robot).lower() != "panda":
+            raise DataError(f"{source}: robot {robot!r}: give its limits as q_min/q_max (runtime.robot.load_robot "
+                            f"reads them from a URDF); only 'panda' is known without Pinocchio")
+        q_min, q_max, robot = PANDA_Q_MIN, PANDA_Q_MAX, "panda"
+    if q_min is None or q_max is None:
+        raise DataError(f"{source}: joint limits: give both q_min and q_max")
+    q_min, q_max = np.asarray(q_min, dtype=float).reshape(-1), np.asarray(q_max, dtype=float).reshape(-1)
+    who = f"the {robot}'s" if robot else "the given"
+    if q_min.shape != (n,) or q_max.shape != (n,):
+        raise DataError(f"{source}: field 'x': {n} joints, but {who} joint limits are for {q_min.size}")
+    if not (np.all(np.isfinite(q_min)) and np.all(np.isfinite(q_max)) and np.all(q_min < q_max)):
+        raise DataError(f"{source}: joint limits: need finite q_min < q_max for every joint")
+    rng = ", ".join(f"[{a:.4g}, {b:.4g}]" for a, b in zip(q_min, q_max))
+    return q_min, q_max, f"joint limits: {who} ({rng} rad)"
 
-    Returns (xs, vs, ts, target, notes). Raises DataError when no demo survives."""
+
+def repair(xs, vs, ts, *, source: str, target=None, q_min=None, q_max=None, robot: str | None = None,
+           labels=None, files=None, dropped=None, names=None, rest_speed: float = 0.02, keep_rest_s: float = 0.2,
+           limit_margin: float = 1e-3, limit_min_s: float = 0.1, end_tolerance: float = 0.05,
+           min_samples: int = 5) -> Repaired:
+    """Repair raw recordings (see the module docstring).
+
+    Parameters
+    ----------
+    xs, vs : lists of arrays of shape (T_d, n)
+        Positions [rad] and velocities [rad/s], uniformly sampled.
+    ts : list of arrays of shape (T_d,)
+        Time [s].
+    source : str
+        Named in every error.
+    target : array of shape (n,), optional
+        The attractor; default: the mean final configuration of the demos that come to rest.
+    q_min, q_max : arrays of shape (n,), optional
+        Joint limits [rad]; ``robot`` names whose they are ("panda" alone gives the Panda's).
+    labels : list of str, optional
+        How the notes call each demo (default its index); files: label -> file name, for the
+        summary; dropped: label -> reason of demos the caller already dropped (for the summary).
+    names : list of str, optional
+        Joint names for the notes (e.g. the CSV columns).
+    rest_speed [rad/s], keep_rest_s [s], limit_margin [rad], limit_min_s [s]
+        A sample rests when its speed is below rest_speed; keep_rest_s of each rest is kept; a joint
+        rests on a limit within limit_margin of it, slower than rest_speed, for limit_min_s or longer.
+    end_tolerance : float
+        A kept demo ends within end_tolerance × extent of the attractor.
+    min_samples : int
+        Fewer samples than this (before or after the repairs) and a demo is dropped.
+
+    Raises
+    ------
+    DataError
+        When no demo survives, or the limits or target do not fit the data.
+    """
     notes: list[str] = []
     n = xs[0].shape[1]
-    if q_min is None and n == 7:
-        q_min, q_max = PANDA_Q_MIN, PANDA_Q_MAX
-    kept = []
+    labels = [str(d) for d in range(len(xs))] if labels is None else [str(s) for s in labels]
+    files = dict(files or {})
+    names = list(names) if names is not None else [f"q_{j}_" for j in range(n)]
+    dropped = dict(dropped or {})
+    q_min, q_max, limits_note = joint_limits(n, q_min=q_min, q_max=q_max, robot=robot, source=source)
+    notes.append(limits_note)
+
+    def drop(i, reason):
+        notes.append(f"demo {labels[i]}: {reason}: dropped")
+        dropped[labels[i]] = reason
+
+    kept = []   # [index, x, v, t, stops, on_limit]
     for d, (x, v, t) in enumerate(zip(xs, vs, ts)):
+        if len(x) < min_samples:
+            drop(d, f"{len(x)} sample(s), too few to estimate a velocity (need {min_samples})")
+            continue
         step = float(np.median(np.diff(t)))
         keep = int(round(keep_rest_s / step))
         moving = np.flatnonzero(~_rest_mask(v, rest_speed))
         if len(moving) == 0:
-            notes.append(f"demo {d}: never moves faster than {rest_speed} rad/s: dropped")
+            drop(d, f"never moves faster than {rest_speed} rad/s")
             continue
         first, last = max(0, moving[0] - keep), min(len(x) - 1, moving[-1] + keep)
         stops = moving[-1] + 1 < len(x) and _rest_mask(v[moving[-1] + 1:], rest_speed).all()
         if first > 0:
-            notes.append(f"demo {d}: {t[first] - t[0]:.2f} s of rest at the start trimmed")
+            notes.append(f"demo {labels[d]}: {t[first] - t[0]:.2f} s of rest at the start trimmed")
         if stops and last < len(x) - 1:
-            notes.append(f"demo {d}: {t[-1] - t[last]:.2f} s of rest at the end trimmed")
+            notes.append(f"demo {labels[d]}: {t[-1] - t[last]:.2f} s of rest at the end trimmed")
         sl = slice(first, last + 1)
-        kept.append([d, x[sl], v[sl], t[sl] - t[first], stops])
-    if not kept:
-        raise DataError(f"{source}: no demo moves: nothing to learn from")
-
-    resting = [k for k in kept if k[4]]
-    if target is not None:
-        target = np.asarray(target, dtype=float)
-        if target.shape != (n,):
-            raise DataError(f"{source}: field 'target': the given attractor has {target.size} values, the data {n}")
-        notes.append("attractor: the one given")
-    else:
-        ends = np.array([k[1][-1] for k in (resting or kept)])
-        target = ends.mean(axis=0)
-        spread = float(np.max(np.linalg.norm(ends - target, axis=1)))
-        notes.append(f"attractor: mean final configuration of {len(ends)} demo(s) that come to rest "
-                     f"(farthest end {spread:.3g} rad from it)")
-    extent = float(np.linalg.norm(np.ptp(np.concatenate([k[1] for k in kept]), axis=0)))
-
-    out_x, out_v, out_t = [], [], []
-    for d, x, v, t, stops in kept:
-        if not stops:
-            j = int(np.argmin(np.linalg.norm(x - target, axis=1)))
-            notes.append(f"demo {d}: never comes to rest (final speed {np.linalg.norm(v[-1]):.2f} rad/s): "
-                         f"cut at its closest approach to the attractor, t = {t[j]:.2f} s")
-            x, v, t = x[:j + 1], v[:j + 1], t[:j + 1]
-        gap = float(np.linalg.norm(x[-1] - target))
-        if gap > end_tolerance * extent:
-            notes.append(f"demo {d}: ends {gap:.3g} rad from the attractor (tolerance {end_tolerance * extent:.3g}): "
-                         f"dropped; learn it separately or give the attractor")
+        x, v, t = x[sl], v[sl], t[sl] - t[first]
+        if len(x) < min_samples:
+            drop(d, f"{len(x)} sample(s) after trimming the rest, too few to estimate a velocity (need {min_samples})")
             continue
+        on_limit = None
         if q_min is not None:
             at_limit = (x <= q_min + limit_margin) | (x >= q_max - limit_margin)
             on_limit = at_limit & (np.abs(v) < rest_speed)   # resting there, not passing through
-            step = float(np.median(np.diff(t))) if len(t) > 1 else 1.0
-            drop = np.zeros(len(x), dtype=bool)
-            for j in np.flatnonzero(on_limit.any(axis=0)):
-                runs = _runs(on_limit[:, j])
-                for a, b in runs:
-                    if (b - a) * step >= limit_min_s:
-                        drop[a:b] = True
-                        side = "upper" if x[a, j] >= q_max[j] - limit_margin else "lower"
-                        notes.append(f"demo {d}: joint {j + 1} rests on its {side} limit for {(b - a) * step:.2f} s "
-                                     f"(t = {t[a]:.2f}-{t[b - 1]:.2f} s): those samples left out")
-            drop[-1] = False  # the final sample anchors the demo at the attractor
-            x, v, t = x[~drop], v[~drop], t[~drop]
-        out_x.append(x)
-        out_v.append(v)
-        out_t.append(t)
-    if not out_x:
-        raise DataError(f"{source}: every demo was dropped (see the notes): " + "; ".join(notes[-3:]))
-    if q_min is not None and ((target < q_min + limit_margin) | (target > q_max - limit_margin)).any():
-        notes.append("warning: the attractor is on a joint limit")
-    return out_x, out_v, out_t, target, notes
+        kept.append([d, x, v, t, stops, on_limit])
+    if q_min is not None and kept:
+        allx = np.concatenate([k[1] for k in kept])
+        outside = (allx < q_min - limit_margin) | (allx > q_max + limit_margin)
+        for j in np.flatnonzero(outside.any(axis=0)):
+            worst = float(max(np.max(q_min[j] - allx[:, j]), np.max(allx[:, j] - q_max[j])))
+            notes.append(f"warning: joint {j + 1} ({names[j]}) is outside the limits [{q_min[j]:.4g}, {q_max[j]:.4g}] "
+                         f"rad in {outside[:, j].mean():.0%} of the samples (by up to {worst:.3g} rad): are these "
+                         f"the recorded robot's limits?")
+    if not kept:
+        raise _error(f"{source}: no demo moves: nothing to learn from" + _summary(dropped, labels, files, 0), notes)
+
+    extent = float(np.linalg.norm(np.ptp(np.concatenate([k[1] for k in kept]), axis=0)))
+    tol = end_tolerance * extent
+    notes.append(f"end tolerance: {tol:.3g} rad (= {end_tolerance} x extent {extent:.3g} rad of the recordings "
+                 f"after trimming), for the repair and the validation alike")
+    if target is not None:
+        target = np.asarray(target, dtype=float).reshape(-1)
+        if target.shape != (n,):
+            raise DataError(f"{source}: field 'target': the given attractor has {target.size} values, the data {n}")
+
+    def limit_drop(x, t, on_limit):
+        """Mask of the samples left out for resting on a limit, and the stretches (j, a, b)."""
+        mask, stretches = np.zeros(len(x), dtype=bool), []
+        if on_limit is None:
+            return mask, stretches
+        step = float(np.median(np.diff(t))) if len(t) > 1 else 1.0
+        for j in np.flatnonzero(on_limit.any(axis=0)):
+            for a, b in _runs(on_limit[:, j]):
+                if (b - a) * step >= limit_min_s:
+                    mask[a:b] = True
+                    stretches.append((j, a, b))
+        mask[-1] = False  # the final sample anchors the demo at the attractor
+        return mask, stretches
+
+    active = list(range(len(kept)))
+    recomputed = []
+    while True:
+        goal = target if target is not None else _attractor([kept[i] for i in active])
+        cuts, gaps, left = {}, {}, {}
+        for i in active:
+            _, x, v, t, stops, on_limit = kept[i]
+            j = len(x) - 1 if stops else int(np.argmin(np.linalg.norm(x - goal, axis=1)))
+            cuts[i], gaps[i] = j, float(np.linalg.norm(x[j] - goal))
+            mask, _ = limit_drop(x[:j + 1], t[:j + 1], None if on_limit is None else on_limit[:j + 1])
+            left[i] = j + 1 - int(mask.sum())
+        short = [i for i in active if left[i] < min_samples]
+        far = [i for i in active if gaps[i] > tol and i not in short]
+        if not short and not far:
+            break
+        if target is not None:   # the attractor is fixed: drop every demo that misses it
+            out = short + far
+        else:                    # drop the worst one, then recompute the attractor from the rest
+            out = short[:1] if short else [max(far, key=lambda i: gaps[i])]
+        for i in out:
+            d = kept[i][0]
+            if i in short:
+                drop(d, f"{left[i]} sample(s) left after the repairs, too few to estimate a velocity "
+                        f"(need {min_samples})")
+            else:
+                how = "its closest approach" if not kept[i][4] else "it"
+                drop(d, f"{how} ends {gaps[i]:.3g} rad from the attractor (tolerance {tol:.3g} rad); learn it "
+                        f"separately or give the attractor")
+            recomputed.append(labels[d])
+            active.remove(i)
+        if not active:
+            raise _error(f"{source}: every demo was dropped (see the notes): " + "; ".join(notes[-3:])
+                         + _summary(dropped, labels, files, 0), notes)
+
+    if target is not None:
+        notes.append("attractor: the one given")
+    else:
+        resting = [i for i in active if kept[i][4]]
+        ends = np.array([kept[i][1][-1] for i in (resting or active)])
+        spread = float(np.max(np.linalg.norm(ends - goal, axis=1)))
+        what = "that come to rest" if resting else "(none comes to rest: their last samples)"
+        again = (f"; recomputed after dropping demo(s) {', '.join(recomputed)}, {len(recomputed) + 1} passes"
+                 if recomputed else "")
+        notes.append(f"attractor: mean final configuration of {len(ends)} demo(s) {what} (farthest end "
+                     f"{spread:.3g} rad from it{again})")
+    target = goal
+
+    out_x, out_v, out_t, out_labels = [], [], [], []
+    for i in active:
+        d, x, v, t, stops, on_limit = kept[i]
+        j = cuts[i]
+        if not stops:
+            notes.append(f"demo {labels[d]}: never comes to rest (final speed {np.linalg.norm(v[-1]):.2f} rad/s): "
+                         f"cut at its closest approach to the attractor, t = {t[j]:.2f} s "
+                         f"({gaps[i]:.3g} rad from it)")
+        x, v, t = x[:j + 1], v[:j + 1], t[:j + 1]
+        mask, stretches = limit_drop(x, t, None if on_limit is None else on_limit[:j + 1])
+        step = float(np.median(np.diff(t))) if len(t) > 1 else 1.0
+        for jj, a, b in stretches:
+            side = "upper" if x[a, jj] >= q_max[jj] - limit_margin else "lower"
+            lim = q_max[jj] if side == "upper" else q_min[jj]
+            notes.append(f"demo {labels[d]}: joint {jj + 1} rests on its {side} limit ({names[jj]} = {lim:.4g} rad) "
+                         f"for {(b - a) * step:.2f} s (t = {t[a]:.2f}-{t[b - 1]:.2f} s): those samples left out")
+        out_x.append(x[~mask])
+        out_v.append(v[~mask])
+        out_t.append(t[~mask])
+        out_labels.append(labels[d])
+    if q_min is not None:
+        below, above = target < q_min, target > q_max
+        near = (target < q_min + limit_margin) | (target > q_max - limit_margin)
+        if (below | above).any():
+            j = int(np.flatnonzero(below | above)[0])
+            notes.append(f"warning: the attractor is outside the joint limits ({names[j]} = {target[j]:.4g} rad, "
+                         f"limits [{q_min[j]:.4g}, {q_max[j]:.4g}])")
+        elif near.any():
+            notes.append("warning: the attractor is on a joint limit")
+    notes.append(_summary(dropped, labels, files, len(out_x)).lstrip("; "))
+    return Repaired(out_x, out_v, out_t, target, notes, extent, tol, out_labels, dropped)
+
+
+def _error(msg: str, notes: list) -> DataError:
+    """A DataError that carries the notes so far (``.notes``), for the caller to print before it."""
+    e = DataError(msg)
+    e.notes = tuple(notes)
+    return e
+
+
+def _attractor(kept) -> np.ndarray:
+    """Mean final configuration of the demos that come to rest (of all, when none does)."""
+    resting = [k for k in kept if k[4]]
+    return np.mean([k[1][-1] for k in (resting or kept)], axis=0)
+
+
+def _summary(dropped: dict, labels, files: dict, n_kept: int) -> str:
+    """'; kept k of D demos; dropped: demo 3 (d3.csv): reason, ...'"""
+    total = n_kept + len(dropped)
+    parts = [f"demo {lab}" + (f" ({files[lab]})" if files.get(lab) else "") + f": {why}" for lab, why in dropped.items()]
+    return f"; kept {n_kept} of {total} demos" + (f"; dropped {len(dropped)}: " + "; ".join(parts) if parts else "")
 
 
 def _runs(mask: np.ndarray) -> list[tuple[int, int]]:

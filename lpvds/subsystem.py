@@ -10,6 +10,11 @@ For subsystem i with state x_i (n), internal input w_i (p) and K mixture compone
 with D = [[D11, D12], [D21, D22]] ordered as (w_i, x_i). L_k ≺ 0 says
 V̇_i + ξ V_i < [w; x]ᵀ D [w; x]: the subsystem is dissipative with supply rate D.
 
+γ_k reads x_i alone (gating "own") or everything the subsystem sees, z_i = (x_i, w_i) (gating
+"inputs", so that a joint's mixture knows where the rest of the arm is). The certificate is the
+same either way: V̇_i + ξV_i − [w; x]ᵀD[w; x] = Σ_k γ_k [w; x]ᵀ L_k [w; x] ≤ 0 holds for any
+γ_k ≥ 0 that sum to one, whatever γ depends on (:func:`lpvds.mixture.gate_input`).
+
 The fit Σ‖ẋ_i − f_i‖² depends on the data only through a Gram factor R (d×d) and C (d×n),
 built once, so every later solve is a small SDP whatever the number of samples. Problems are
 built once with cvxpy Parameters (DPP) so that a re-solve does not recompile.
@@ -26,7 +31,7 @@ import scipy.sparse as sp
 
 from lpvds.errors import SolverError
 from lpvds.sdp import CLARABEL_OPTIONS, PROPOSAL_OPTIONS, solve as solve_sdp
-from lpvds.mixture import Mixture, fit_mixture
+from lpvds.mixture import Mixture, fit_mixture, fit_mixture_canonical, gate_input
 
 
 @dataclass(frozen=True)
@@ -35,7 +40,9 @@ class SolverSettings:
     kappa: largest condition number of P; ridge: Tikhonov weight on the Gram matrix;
     n_components: K, or "auto" (BIC); seed: mixture seed; xi_terminal: a faster decay rate
     [1/s] for the components centred within ``terminal_radius`` (scaled units) of the target,
-    so that the motion ends as briskly as demonstrated instead of creeping in (None: ξ everywhere)."""
+    so that the motion ends as briskly as demonstrated instead of creeping in (None: ξ everywhere);
+    gating: what γ_k reads, "inputs" (z_i = (x_i, w_i), everything the subsystem sees) or "own"
+    (x_i alone). Either way the certificate is the same (see :func:`gate_input`)."""
 
     xi: float = 0.05
     eps: float = 1e-3
@@ -47,6 +54,15 @@ class SolverSettings:
     rho: float = 1.0
     xi_terminal: float | None = None
     terminal_radius: float = 0.7
+    gating: str = "own"
+
+    def __post_init__(self):
+        if self.gating not in GATINGS:
+            raise ValueError(f"gating must be one of {', '.join(GATINGS)}, got {self.gating!r}")
+
+
+#: What a subsystem's mixture activations γ_k are functions of (``SolverSettings.gating``).
+GATINGS = ("inputs", "own")
 
 
 @dataclass(frozen=True)
@@ -81,13 +97,31 @@ def features(gamma: np.ndarray, x: np.ndarray, w: np.ndarray) -> np.ndarray:
     return (gamma[:, :, None] * z[:, None, :]).reshape(len(z), -1)
 
 
-def gram_factor(phi: np.ndarray, y: np.ndarray, ridge: float) -> tuple[np.ndarray, np.ndarray, float]:
-    """(R, C, c0) with Σ‖y − Φ Θ‖²/M + ridge‖Θ‖² = ‖Rᵀ Θ − C‖² + c0 for every Θ."""
-    m = len(phi)
-    G = phi.T @ phi / m + ridge * np.eye(phi.shape[1])
-    R = np.linalg.cholesky(G)
-    C = sla.solve_triangular(R, phi.T @ y / m, lower=True)
-    return R, C, float(np.sum(y * y) / m - np.sum(C * C))
+def fit_gating(data: SubsystemData, settings: SolverSettings, cache: dict | None = None) -> Mixture:
+    """γ_k for one subsystem's slice: on x alone (gating "own"), or on [x, w] (gating "inputs"),
+    then fitted on the columns in a canonical order so that subsystems that see the same
+    coordinates in another order share one fit (``cache``) and a worker fits the same γ."""
+    if settings.gating == "own" or data.w.shape[1] == 0:
+        return fit_mixture(data.x, settings.n_components, seed=settings.seed)
+    return fit_mixture_canonical(np.hstack([data.x, data.w]), settings.n_components, seed=settings.seed, cache=cache)
+
+
+def gram_factor(mixture: Mixture, x: np.ndarray, w: np.ndarray, y: np.ndarray, ridge: float,
+                chunk: int = 8192) -> tuple[np.ndarray, np.ndarray, float]:
+    """(R, C, c0) with Σ‖y − Φ Θ‖²/M + ridge‖Θ‖² = ‖Rᵀ Θ − C‖² + c0 for every Θ, where
+    Φ = features(γ(z), x, w) (z = :func:`gate_input`) (M, K (n + p)) and y (M, n). Φ is built ``chunk`` rows at a time, so
+    the memory needed stays a few chunks whatever M is (a slice may be large)."""
+    m = len(x)
+    G = ridge * m * np.eye(mixture.n_components * (x.shape[1] + w.shape[1]))
+    b = np.zeros((G.shape[0], y.shape[1]))
+    for s in range(0, m, chunk):
+        sl = slice(s, s + chunk)
+        phi = features(mixture.gamma(gate_input(mixture, x[sl], w[sl])), x[sl], w[sl])
+        G += phi.T @ phi
+        b += phi.T @ y[sl]
+    R = np.linalg.cholesky(G / m)
+    C = sla.solve_triangular(R, b / m, lower=True)
+    return R, C, float(np.einsum("mi,mi->", y, y) / m - np.sum(C * C))
 
 
 def split_theta(theta: np.ndarray, K: int, n: int) -> tuple[np.ndarray, np.ndarray]:
@@ -143,15 +177,14 @@ class SubsystemSolver:
     """
 
     def __init__(self, data: SubsystemData, settings: SolverSettings = SolverSettings(),
-                 mixture: Mixture | None = None):
+                 mixture: Mixture | None = None, *, mixture_cache: dict | None = None):
         t0 = time.perf_counter()
         self.settings = settings
         self.n, self.p = data.x.shape[1], data.w.shape[1]
-        self.mixture = mixture or fit_mixture(data.x, settings.n_components, seed=settings.seed)
+        self.mixture = mixture or fit_gating(data, settings, mixture_cache)
         t1 = time.perf_counter()
-        phi = features(self.mixture.gamma(data.x), data.x, data.w)
         self.sqrt_w = np.sqrt(np.ones(self.n) if data.weight is None else np.asarray(data.weight, dtype=float))
-        self.R, self.C, self.c0 = gram_factor(phi, data.x_dot * self.sqrt_w, settings.ridge)
+        self.R, self.C, self.c0 = gram_factor(self.mixture, data.x, data.w, data.x_dot * self.sqrt_w, settings.ridge)
         self.P_init = lyapunov_init(data.x, data.w, data.x_dot, settings.kappa)
         self.timings = {"mixture_s": t1 - t0, "gram_s": time.perf_counter() - t1}
         self._problem = self._p_problem = self._problem_P = None

@@ -1,15 +1,29 @@
 """The wire schema between coordinator and subsystem workers: versioned msgpack, never pickle.
 
 A message is a msgpack map ``{"v": VERSION, "type": ..., ...fields}``; arrays travel as
-``{"nd": 1, "dtype": "<f8", "shape": [...], "data": bytes}`` (little-endian float64 or int64
-only). ``decode`` checks the version, the type, every field's presence and kind, each array's
-dtype and that its bytes match its shape, and the size limit; anything else is a WireError.
+``{"nd": 1, "dtype": "<f8", "shape": [...], "data": bytes}`` (little-endian float64 only).
+``decode`` checks the version, the type, every field's presence and kind, each array's dtype and
+that its bytes match its shape, and the size limit; anything else is a WireError.
+
+Decoding is bounded before anything large is made: the payload's length is checked first;
+msgpack itself refuses strings, binaries, arrays and maps longer than the schema needs
+(``max_str_len`` ... ``max_map_len``, no ext types); every map and array msgpack builds is
+charged, as it is built, against a budget of Python memory proportional to the payload (so
+that a message of 32 MiB of empty maps or small ints is refused after a few kilobytes instead
+of taking gigabytes); a declared array shape is multiplied in Python integers and checked
+against the limit and the bytes present before any buffer is made.
+
+A ``setup`` and every ``solve`` carry the coordinator's secret for that subsystem: a worker
+keeps each solver under (job, subsystem, digest of the secret), so that another session can
+neither replace a running job's slice nor query its solver.
 This module opens no sockets: it turns dataclasses into bytes and back.
 """
 
 from __future__ import annotations
 
 import json
+import math
+import sys
 from dataclasses import asdict
 
 import msgpack
@@ -20,16 +34,25 @@ from lpvds.mixture import Mixture
 from lpvds.negotiation import SolveRequest
 from lpvds.subsystem import SolverSettings, SubsystemData, SubsystemSolution
 
-VERSION = 1
+VERSION = 2
 MAX_BYTES = 256 * 2**20          # a message above this is refused (a 56-D slice is ~10 MB)
-_DTYPES = {"<f8": np.float64, "<i8": np.int64}
+MAX_STR = 2**16                  # job ids, dtypes, keys, settings, layout names
+MAX_ARRAY = 2**16                # list lengths: array shapes (≤ 4), a layout's subsystems and indices
+MAX_MAP = 64                     # fields of a message, of an array, of the settings
+MAX_DIMS = 4
+_DTYPES = {"<f8": np.float64}
+#: Python memory that decoding may build, as a multiple of the payload's length (plus a floor):
+#: binaries cost their length, everything else a few bytes more than its encoding. A layout
+#: (decomposition messages only) is lists of small integers: 8 bytes of list slot each.
+_BUDGET = {"default": 1.25, "decomposition": 12.0}
+_BUDGET_FLOOR = 2**16
 
 #: fields of each message type: name -> kind ("array", "array?", "int", "float", "str", "bool", "map")
 SCHEMA = {
     "decomposition": {"job": "str", "layout": "map"},
-    "setup": {"job": "str", "subsystem": "int", "x": "array", "w": "array", "x_dot": "array",
+    "setup": {"job": "str", "secret": "str", "subsystem": "int", "x": "array", "w": "array", "x_dot": "array",
               "weight": "array", "settings": "map"},
-    "solve": {"job": "str", "attempt": "int", "subsystem": "int", "round": "int", "center": "array",
+    "solve": {"job": "str", "secret": "str", "attempt": "int", "subsystem": "int", "round": "int", "center": "array",
               "cap": "array?", "P": "array?", "refine_p": "bool"},
     "reply": {"job": "str", "attempt": "int", "subsystem": "int", "round": "int", "status": "str",
               "A": "array", "B": "array",
@@ -41,30 +64,56 @@ SCHEMA = {
 
 def _pack_array(a: np.ndarray) -> dict:
     a = np.asarray(a)
-    if a.dtype.kind == "f":
-        a = a.astype("<f8", copy=False)
-    elif a.dtype.kind in "iu":
-        a = a.astype("<i8", copy=False)
-    else:
+    if a.dtype.kind not in "fiu":
         raise WireError(f"cannot send arrays of dtype {a.dtype}")
+    a = a.astype("<f8", copy=False)
     return {"nd": 1, "dtype": a.dtype.str, "shape": list(a.shape), "data": np.ascontiguousarray(a).tobytes()}
 
 
 def _unpack_array(obj, name: str) -> np.ndarray:
-    if not isinstance(obj, dict) or obj.get("nd") != 1:
+    if not isinstance(obj, dict) or obj.get("nd") != 1 or len(obj) != 4:
         raise WireError(f"field {name!r} is not an array")
     dtype, shape, data = obj.get("dtype"), obj.get("shape"), obj.get("data")
     if dtype not in _DTYPES:
         raise WireError(f"field {name!r}: dtype {dtype!r} not allowed (only {', '.join(_DTYPES)})")
-    if not isinstance(shape, list) or not all(isinstance(s, int) and 0 <= s < 2**31 for s in shape) or len(shape) > 4:
+    if (not isinstance(shape, list) or len(shape) > MAX_DIMS
+            or not all(type(s) is int and 0 <= s for s in shape)):
         raise WireError(f"field {name!r}: bad shape {shape!r}")
+    count = math.prod(shape)            # Python integers: no overflow
+    if 8 * count > MAX_BYTES:
+        raise WireError(f"field {name!r}: shape {shape} declares {8 * count} bytes, above the {MAX_BYTES}-byte limit")
     if not isinstance(data, bytes):
         raise WireError(f"field {name!r}: data is not bytes")
-    count = int(np.prod(shape, dtype=np.int64)) if shape else 1
     if len(data) != 8 * count:
         raise WireError(f"field {name!r}: {len(data)} bytes for shape {shape} (expected {8 * count})")
     # copy: arrays decoded from bytes are read-only views otherwise
     return np.frombuffer(data, dtype=_DTYPES[dtype]).reshape(shape).copy()
+
+
+class _Budget:
+    """Charges every map and list msgpack builds (as it builds it) against ``limit`` bytes of
+    Python objects; raises WireError beyond it. Containers nested inside were charged by their
+    own hook; scalars are charged by size, except the ones Python shares (None, bools, small ints)."""
+
+    def __init__(self, limit: int):
+        self.left = limit
+
+    def _charge(self, container, items) -> None:
+        cost = sys.getsizeof(container)
+        for v in items:
+            if isinstance(v, (str, bytes, float)) or (type(v) is int and not -5 <= v <= 256):
+                cost += sys.getsizeof(v)
+        self.left -= cost
+        if self.left < 0:
+            raise WireError("message builds more objects than its size allows (malformed or hostile)")
+
+    def list_hook(self, v: list):
+        self._charge(v, v)
+        return v
+
+    def object_hook(self, d: dict):
+        self._charge(d, [x for kv in d.items() for x in kv])
+        return d
 
 
 def encode(kind: str, **fields) -> bytes:
@@ -89,14 +138,23 @@ def encode(kind: str, **fields) -> bytes:
     return out
 
 
-def decode(payload: bytes, expected: str | None = None) -> dict:
-    """Bytes → a dict of checked fields (arrays as numpy, writable). Raises WireError."""
+def decode(payload: bytes, expected: str | tuple[str, ...] | None = None) -> dict:
+    """Bytes → a dict of checked fields (arrays as numpy, writable). ``expected``: the message
+    type(s) accepted (None: any). Raises WireError, for every malformed payload."""
     if not isinstance(payload, (bytes, bytearray, memoryview)):
         raise WireError("payload is not bytes")
     if len(payload) > MAX_BYTES:
         raise WireError(f"message of {len(payload)} bytes exceeds the {MAX_BYTES}-byte limit")
+    allowed = (expected,) if isinstance(expected, str) else expected
+    factor = _BUDGET["decomposition"] if allowed is not None and "decomposition" in allowed else _BUDGET["default"]
+    budget = _Budget(int(factor * len(payload)) + _BUDGET_FLOOR)
     try:
-        msg = msgpack.unpackb(bytes(payload), raw=False, strict_map_key=True, max_bin_len=MAX_BYTES)
+        msg = msgpack.unpackb(payload, raw=False, strict_map_key=True, use_list=True,
+                              max_str_len=MAX_STR, max_bin_len=MAX_BYTES, max_array_len=MAX_ARRAY,
+                              max_map_len=MAX_MAP, max_ext_len=0,
+                              list_hook=budget.list_hook, object_hook=budget.object_hook)
+    except WireError:
+        raise
     except Exception as e:  # msgpack raises several unrelated types on corrupt input
         raise WireError(f"not a msgpack message ({type(e).__name__}: {e})") from None
     if not isinstance(msg, dict):
@@ -104,16 +162,20 @@ def decode(payload: bytes, expected: str | None = None) -> dict:
     if msg.get("v") != VERSION:
         raise WireError(f"wire version {msg.get('v')!r}, this lpvds speaks {VERSION}")
     kind = msg.get("type")
-    if kind not in SCHEMA or (expected is not None and kind != expected):
-        raise WireError(f"unexpected message type {kind!r}" + (f" (expected {expected!r})" if expected else ""))
+    if kind not in SCHEMA or (allowed is not None and kind not in allowed):
+        raise WireError(f"unexpected message type {kind!r}" + (f" (expected {' or '.join(map(repr, allowed))})"
+                                                               if allowed else ""))
+    unknown = set(msg) - set(SCHEMA[kind]) - {"v", "type"}
+    if unknown:
+        raise WireError(f"{kind} message has unknown fields {sorted(map(str, unknown))[:5]}")
     out = {"type": kind}
-    checks = {"int": lambda v: isinstance(v, int) and not isinstance(v, bool), "bool": lambda v: isinstance(v, bool),
+    checks = {"int": lambda v: type(v) is int, "bool": lambda v: isinstance(v, bool),
               "float": lambda v: isinstance(v, float), "str": lambda v: isinstance(v, str) and len(v) < 256,
               "map": lambda v: isinstance(v, dict)}
     for name, how in SCHEMA[kind].items():
         if name not in msg:
             raise WireError(f"{kind} message lacks field {name!r}")
-        value = msg[name]
+        value = msg.pop(name)           # frees each binary as soon as its array is made
         if how == "array?" and value is None:
             out[name] = None
         elif how.startswith("array"):
@@ -122,49 +184,71 @@ def decode(payload: bytes, expected: str | None = None) -> dict:
             raise WireError(f"{kind} field {name!r} should be {how}, got {type(value).__name__}")
         else:
             out[name] = value
+        del value
     return out
 
 
 # -- typed helpers --------------------------------------------------------------------------------
-def encode_setup(job: str, subsystem: int, data: SubsystemData, settings: SolverSettings) -> bytes:
+def encode_setup(job: str, subsystem: int, data: SubsystemData, settings: SolverSettings, secret: str = "") -> bytes:
     weight = np.ones(data.x.shape[1]) if data.weight is None else data.weight
-    return encode("setup", job=job, subsystem=subsystem, x=data.x, w=data.w, x_dot=data.x_dot, weight=weight,
-                  settings=json.loads(json.dumps(asdict(settings))))
+    return encode("setup", job=job, secret=secret, subsystem=subsystem, x=data.x, w=data.w, x_dot=data.x_dot,
+                  weight=weight, settings=json.loads(json.dumps(asdict(settings))))
 
 
-def decode_setup(payload: bytes) -> tuple[str, int, SubsystemData, SolverSettings]:
-    m = decode(payload, "setup")
+_SETTING_KINDS = {"n_components": (int, str), "seed": (int,), "xi_terminal": (float, int, type(None)), "gating": (str,)}
+_SETTING_WORDS = {"n_components": ("auto",), "gating": ("inputs", "own")}   # the strings a setting may be
+
+
+def setup_fields(m: dict) -> tuple[str, int, SubsystemData, SolverSettings, str]:
+    """A decoded setup message's fields → (job, subsystem, data, settings, secret)."""
     x, w, x_dot, weight = m["x"], m["w"], m["x_dot"], m["weight"]
     if x.ndim != 2 or w.ndim != 2 or x_dot.shape != x.shape or len(w) != len(x) or weight.shape != (x.shape[1],):
         raise WireError(f"setup: inconsistent shapes x {x.shape}, w {w.shape}, x_dot {x_dot.shape}, weight {weight.shape}")
     if len(x) < 2 or x.shape[1] < 1:
         raise WireError(f"setup: a slice needs at least two samples and one coordinate, got {x.shape}")
-    if not (np.isfinite(x).all() and np.isfinite(w).all() and np.isfinite(x_dot).all() and (weight > 0).all()):
+    if not (np.isfinite(x).all() and np.isfinite(w).all() and np.isfinite(x_dot).all() and (weight > 0).all()
+            and np.isfinite(weight).all()):
         raise WireError("setup: non-finite data or non-positive weights")
     known = {f for f in SolverSettings.__dataclass_fields__}
     unknown = set(m["settings"]) - known
     if unknown:
-        raise WireError(f"setup: unknown settings {sorted(unknown)}")
+        raise WireError(f"setup: unknown settings {sorted(map(str, unknown))}")
+    for k, v in m["settings"].items():
+        kinds = _SETTING_KINDS.get(k, (float, int))
+        if (type(v) not in kinds or (isinstance(v, float) and not np.isfinite(v))
+                or (isinstance(v, str) and v not in _SETTING_WORDS.get(k, ()))):
+            raise WireError(f"setup: setting {k} = {v!r} is not allowed")
     try:
         settings = SolverSettings(**m["settings"])
     except TypeError as e:
         raise WireError(f"setup: bad settings ({e})") from None
-    return m["job"], m["subsystem"], SubsystemData(x, w, x_dot, weight), settings
+    return m["job"], m["subsystem"], SubsystemData(x, w, x_dot, weight), settings, m["secret"]
 
 
-def encode_request(job: str, attempt: int, r: SolveRequest) -> bytes:
-    return encode("solve", job=job, attempt=attempt, subsystem=r.subsystem, round=r.round, center=r.center,
-                  cap=r.cap, P=r.P, refine_p=r.refine_p)
+def decode_setup(payload: bytes) -> tuple[str, int, SubsystemData, SolverSettings, str]:
+    return setup_fields(decode(payload, "setup"))
 
 
-def decode_request(payload: bytes) -> tuple[str, int, SolveRequest]:
-    m = decode(payload, "solve")
+def encode_request(job: str, attempt: int, r: SolveRequest, secret: str = "") -> bytes:
+    return encode("solve", job=job, secret=secret, attempt=attempt, subsystem=r.subsystem, round=r.round,
+                  center=r.center, cap=r.cap, P=r.P, refine_p=r.refine_p)
+
+
+def request_fields(m: dict) -> tuple[str, int, SolveRequest, str]:
+    """A decoded solve message's fields → (job, attempt, request, secret)."""
     m_ = m["center"].shape
     if len(m_) != 2 or m_[0] != m_[1] or (m["cap"] is not None and m["cap"].shape != m_):
         raise WireError(f"solve: center {m_} and cap {None if m['cap'] is None else m['cap'].shape} must be equal squares")
     if m["P"] is not None and (m["P"].ndim != 2 or m["P"].shape[0] != m["P"].shape[1]):
         raise WireError(f"solve: P of shape {m['P'].shape} is not square")
-    return m["job"], m["attempt"], SolveRequest(m["subsystem"], m["round"], m["center"], m["cap"], m["P"], m["refine_p"])
+    if not all(a is None or np.isfinite(a).all() for a in (m["center"], m["cap"], m["P"])):
+        raise WireError("solve: non-finite center, cap or P")
+    r = SolveRequest(m["subsystem"], m["round"], m["center"], m["cap"], m["P"], m["refine_p"])
+    return m["job"], m["attempt"], r, m["secret"]
+
+
+def decode_request(payload: bytes) -> tuple[str, int, SolveRequest, str]:
+    return request_fields(decode(payload, "solve"))
 
 
 def encode_solution(job: str, attempt: int, subsystem: int, round_: int, s: SubsystemSolution) -> bytes:
@@ -176,7 +260,11 @@ def encode_solution(job: str, attempt: int, subsystem: int, round_: int, s: Subs
 
 
 def decode_solution(payload: bytes) -> tuple[str, int, int, int, SubsystemSolution]:
+    """A reply → (job, attempt, subsystem, round, solution); shapes consistent among themselves
+    (whether they fit the subsystem, and the numbers, is :mod:`lpvds.verify`'s to check)."""
     m = decode(payload, "reply")
+    if m["status"] != "optimal":
+        raise WireError(f"reply: status {m['status']!r}")
     A, B, P, D = m["A"], m["B"], m["P"], m["D"]
     if A.ndim != 3 or A.shape[1] != A.shape[2]:
         raise WireError(f"reply: A has shape {A.shape}, expected (K, n, n)")
@@ -185,8 +273,10 @@ def decode_solution(payload: bytes) -> tuple[str, int, int, int, SubsystemSoluti
     if B.shape != (K, n, p) or P.shape != (n, n) or D.shape != (n + p, n + p):
         raise WireError(f"reply: inconsistent shapes A {A.shape}, B {B.shape}, P {P.shape}, D {D.shape}")
     w, mu, U = m["weights"], m["means"], m["precisions_cholesky"]
-    if w.shape != (K,) or mu.shape != (K, n) or U.shape != (K, n, n):
-        raise WireError(f"reply: mixture shapes {w.shape}, {mu.shape}, {U.shape} do not match K={K}, n={n}")
+    g = mu.shape[1] if mu.ndim == 2 and mu.shape[1] in (n, n + p) else n   # γ of x (n) or of (x, w) (n + p)
+    if w.shape != (K,) or mu.shape != (K, g) or U.shape != (K, g, g):
+        raise WireError(f"reply: mixture shapes {w.shape}, {mu.shape}, {U.shape} do not match K={K}, n={n} "
+                        f"(or n + p = {n + p} when gated on the inputs)")
     sol = SubsystemSolution(A, B, P, D, m["fit"], m["lmi_max"], m["solve_s"], mixture=Mixture(w, mu, U))
     return m["job"], m["attempt"], m["subsystem"], m["round"], sol
 
@@ -210,9 +300,9 @@ def encode_ready(job: str, subsystem: int, K: int, setup_s: float) -> bytes:
     return encode("ready", job=job, subsystem=subsystem, K=K, setup_s=setup_s)
 
 
-def zenoh_config_json(*, mode: str = "peer", listen: list[str] = (), connect: list[str] = ()) -> str:
-    """JSON5 for zenoh.Config.from_json5: multicast scouting off, explicit endpoints only
-    (the default configuration would listen on and advertise every interface)."""
-    conf = {"mode": mode, "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": True}},
-            "listen": {"endpoints": list(listen)}, "connect": {"endpoints": list(connect)}}
-    return json.dumps(conf)
+def decode_ready(payload: bytes) -> tuple[str, int, int, float]:
+    """A ready message → (job, subsystem, K ≥ 1, setup_s ≥ 0 finite)."""
+    m = decode(payload, "ready")
+    if m["K"] < 1 or not (np.isfinite(m["setup_s"]) and m["setup_s"] >= 0):
+        raise WireError(f"ready: K = {m['K']}, setup_s = {m['setup_s']!r}")
+    return m["job"], m["subsystem"], m["K"], m["setup_s"]

@@ -17,6 +17,8 @@ from pathlib import Path
 
 import numpy as np
 
+from lpvds.procs import new_file_mode
+
 os.environ.setdefault("TELEMETRY_ENABLED", "false")  # no usage analytics from the SDK or the rerun CLI
 
 RED, BLUE, BLACK, GREY = [214, 39, 40], [31, 119, 180], [20, 20, 20], [150, 150, 150]
@@ -65,6 +67,7 @@ def close_recording(rec) -> Path | None:
     rec.disconnect()
     if paths:
         tmp, final = paths
+        os.chmod(tmp, new_file_mode())  # mkstemp made it 0o600
         tmp.replace(final)
         return final
     return None

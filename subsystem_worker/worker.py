@@ -3,12 +3,14 @@
 It announces itself with the liveliness token ``lpvds/worker/<id>`` and answers queries on
 ``lpvds/worker/<id>/rpc``: a ``setup`` message (a subsystem's data slice and settings) builds a
 :class:`lpvds.subsystem.SubsystemSolver` (mixture, Gram factor, compiled SDP), kept for later
-rounds of that job; a ``solve`` message is answered with the solution. Failures are answered with
+rounds of that job and answered only to the session that sent it (its secret); a ``solve``
+message is answered with the solution. Failures are answered with
 ``reply_err`` and a readable reason; the worker itself keeps running. SIGTERM/SIGINT stop it.
 """
 
 from __future__ import annotations
 
+import hashlib
 import os
 import queue
 import signal
@@ -22,51 +24,69 @@ from lpvds.errors import LPVDSError
 from lpvds.subsystem import SubsystemSolver
 
 KEY_PREFIX = "lpvds/worker"
-MAX_JOBS = 16  # solvers of the oldest jobs are dropped beyond this many
+MAX_JOBS = 16  # solvers of the oldest jobs (sessions) are dropped beyond this many
+MIN_SECRET = 32  # hex digits: 128 bits
 
 
 class Worker:
-    """The worker's state: solvers keyed by (job, subsystem), most recent jobs kept."""
+    """The worker's state: solvers keyed by (job, subsystem, digest of the coordinator's secret),
+    the most recent jobs kept.
+
+    A setup builds a solver under its own secret: a setup sent for a running job by another
+    session (another secret) builds a separate solver and never replaces the running one, and a
+    solve is answered only from the solver set up with the same secret ("no setup" otherwise)."""
 
     def __init__(self, worker_id: str):
         self.id = worker_id
-        self.solvers: OrderedDict[tuple[str, int], SubsystemSolver] = OrderedDict()
+        self.solvers: OrderedDict[tuple[str, int, bytes], SubsystemSolver] = OrderedDict()
         self.handled = 0
+
+    @staticmethod
+    def _owner(secret: str) -> bytes:
+        return hashlib.sha256(secret.encode()).digest()
 
     def handle(self, payload: bytes) -> bytes:
         """One query's payload → the reply's payload. Raises LPVDSError with a readable reason."""
-        kind = wire.decode(payload).get("type")
-        if kind == "setup":
+        msg = wire.decode(payload, ("setup", "solve"))   # decoded once, with limits (see lpvds.wire)
+        if len(msg["secret"]) < MIN_SECRET:
+            raise LPVDSError(f"worker {self.id}: a {msg['type']} message needs its session's secret "
+                             f"(at least {MIN_SECRET} hex digits)")
+        if msg["type"] == "setup":
             t0 = time.perf_counter()
-            job, i, data, settings = wire.decode_setup(payload)
-            self.solvers[(job, i)] = solver = SubsystemSolver(data, settings)
-            self.solvers.move_to_end((job, i))
-            jobs = list(dict.fromkeys(j for j, _ in self.solvers))
-            for old in jobs[:-MAX_JOBS]:
-                for key in [k for k in self.solvers if k[0] == old]:
-                    del self.solvers[key]
+            job, i, data, settings, secret = wire.setup_fields(msg)
+            del msg
+            key = (job, i, self._owner(secret))
+            self.solvers[key] = solver = SubsystemSolver(data, settings)
+            self.solvers.move_to_end(key)
+            sessions = list(dict.fromkeys((j, o) for j, _, o in self.solvers))
+            for old in sessions[:-MAX_JOBS]:
+                for k in [k for k in self.solvers if (k[0], k[2]) == old]:
+                    del self.solvers[k]
             return wire.encode_ready(job, i, solver.K, time.perf_counter() - t0)
-        if kind == "solve":
-            job, attempt, r = wire.decode_request(payload)
-            solver = self.solvers.get((job, r.subsystem))
-            if solver is None:
-                raise LPVDSError(f"worker {self.id} has no setup for job {job} subsystem {r.subsystem}")
-            m = solver.n + solver.p
-            if r.center.shape != (m, m) or (r.P is not None and r.P.shape != (solver.n, solver.n)):
-                raise LPVDSError(f"solve request shapes do not match subsystem {r.subsystem} (n={solver.n}, p={solver.p})")
-            sol = solver.solve_refined(r.center, r.P, r.cap) if r.refine_p else solver.solve(r.center, r.P, r.cap)
-            return wire.encode_solution(job, attempt, r.subsystem, r.round, sol)
-        raise LPVDSError(f"a worker answers setup and solve messages, not {kind!r}")
+        job, attempt, r, secret = wire.request_fields(msg)
+        solver = self.solvers.get((job, r.subsystem, self._owner(secret)))
+        if solver is None:
+            raise LPVDSError(f"worker {self.id} has no setup for job {job} subsystem {r.subsystem}"
+                             " (from this session)")
+        m = solver.n + solver.p
+        if r.center.shape != (m, m) or (r.P is not None and r.P.shape != (solver.n, solver.n)):
+            raise LPVDSError(f"solve request shapes do not match subsystem {r.subsystem} (n={solver.n}, p={solver.p})")
+        sol = solver.solve_refined(r.center, r.P, r.cap) if r.refine_p else solver.solve(r.center, r.P, r.cap)
+        return wire.encode_solution(job, attempt, r.subsystem, r.round, sol)
 
 
 def serve(conf, *, worker_id: str | None = None, stop: threading.Event | None = None, log=print,
-          threads: int = 1) -> None:
+          threads: int = 1, retry_s: float = 0.5) -> None:
     """Run a worker until ``stop`` is set (or SIGTERM/SIGINT when run as the main thread).
 
+    conf: a zenoh.Config (coordinator.zenoh_config). Started before its router, the worker says
+    so in one line and connects when the router comes up (checking every retry_s [s]); a stop
+    meanwhile ends it cleanly.
     threads: BLAS threads of this process (workers are the parallelism: one per core, one thread
     each, is the deployment this default is for)."""
-    import zenoh
     from threadpoolctl import threadpool_limits
+
+    from coordinator.zenoh_config import open_session
 
     threadpool_limits(threads)
     stop = stop or threading.Event()
@@ -75,7 +95,12 @@ def serve(conf, *, worker_id: str | None = None, stop: threading.Event | None = 
             signal.signal(sig, lambda *_: stop.set())
     worker = Worker(worker_id or f"{socket.gethostname()}-{os.getpid()}")
     inbox: queue.Queue = queue.Queue()
-    with zenoh.open(conf) as session:
+    session = open_session(conf, say=lambda msg: log(f"lpvds worker {worker.id}: {msg}", flush=True), stop=stop,
+                           retry_s=retry_s)
+    if session is None:  # stopped before the router came up
+        log(f"lpvds worker {worker.id}: stopped before connecting", flush=True)
+        return
+    with session:
         token = session.liveliness().declare_token(f"{KEY_PREFIX}/{worker.id}")
         queryable = session.declare_queryable(f"{KEY_PREFIX}/{worker.id}/rpc", inbox.put)  # no polling
         log(f"lpvds worker {worker.id}: ready on {KEY_PREFIX}/{worker.id}/rpc", flush=True)

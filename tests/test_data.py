@@ -291,3 +291,19 @@ def test_csv_without_joint_columns(tmp_path):
     (tmp_path / "empty").mkdir()
     with pytest.raises(DataError, match=r"empty: no \*\.csv"):
         load_demos(tmp_path / "empty")
+
+
+def test_csv_too_short_for_a_velocity_dropped_by_name(tmp_path):
+    t = np.arange(1500) * 1e-3
+    _write_csv(tmp_path / "a.csv", t)
+    _write_csv(tmp_path / "b.csv", t[:1])          # an aborted recording: one sample
+    d = load_demos(tmp_path, end_tolerance=1.0)
+    notes = "\n".join(d.notes)
+    assert d.n_demos == 1 and "demo 1 (b.csv): 1 sample(s): too few to estimate a velocity: dropped" in notes
+    assert "kept 1 of 2 demos" in notes
+    with pytest.raises(DataError, match="b.csv.*too few"):   # the raw loader refuses it instead
+        load_demos(tmp_path, end_tolerance=1.0, repair=False)
+    (tmp_path / "a.csv").unlink()
+    with pytest.raises(DataError, match="no recording long enough") as e:
+        load_demos(tmp_path)
+    assert any("b.csv" in n for n in e.value.notes)    # the notes travel with the error

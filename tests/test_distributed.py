@@ -19,7 +19,7 @@ from coordinator.local_workers import free_loopback_port  # noqa: E402
 from lpvds import LPVDS, load_demos  # noqa: E402
 from lpvds.errors import LPVDSError  # noqa: E402
 from lpvds.examples import OPENBOX  # noqa: E402
-from lpvds.wire import zenoh_config_json  # noqa: E402
+from coordinator.zenoh_config import zenoh_config_json  # noqa: E402
 
 
 def start_worker(endpoint: str, wid: str) -> subprocess.Popen:
@@ -160,8 +160,7 @@ def test_embedded_workers_cli(tmp_path):
     assert r.returncode == 0, r.stderr
     import json
     assert json.loads(r.stdout)["certified"] is True and out.exists()
-    time.sleep(0.5)
-    assert "lpvds.cli worker" not in subprocess.run(["ps", "-eo", "args"], capture_output=True, text=True).stdout
+    # that no worker outlives the job is tested by pid in tests/test_processes.py
 
 
 DEPLOY = __import__("pathlib").Path(__file__).resolve().parents[1] / "deploy"

@@ -46,7 +46,7 @@ def recordings(tmp_path):
 
 
 def test_repairs_are_printed_and_the_model_is_certified(recordings):
-    demos = load_franka_csv(recordings)
+    demos = load_franka_csv(recordings, robot="panda")  # the Panda's limits only when asked for
     notes = "\n".join(demos.notes)
     assert "demo 1: 2.9" in notes and "s of rest at the end trimmed" in notes
     assert "demo 2: never comes to rest" in notes
@@ -56,6 +56,11 @@ def test_repairs_are_printed_and_the_model_is_certified(recordings):
     assert max(len(x) for x in demos.x) < 3000 + 2 * 200 + 1   # rest trimmed to 0.2 s each side
     est = LPVDS("per-joint", n_components=2, check_samples=20_000).fit_demos(demos)
     assert est.certificate_.certified and est.fit_rel_error_ < 0.5
+
+
+def test_no_limits_unless_the_robot_is_given(recordings):
+    notes = "\n".join(load_franka_csv(recordings).notes)
+    assert "joint limits: none applied" in notes and "rests on its" not in notes
 
 
 def test_given_attractor_and_far_demos_dropped(recordings):

@@ -10,6 +10,7 @@ from lpvds.composition import BudgetProjection, small_gain_budgets
 from lpvds.layout import groups, per_joint
 from lpvds.learner import subsystem_slices
 from lpvds.preprocessing import training_set
+from lpvds.mixture import Mixture
 from lpvds.subsystem import (SolverSettings, SubsystemSolver, dissipativity_lmi,
                              features, gram_factor, lmi_max_eig, lyapunov_init, split_theta)
 
@@ -38,9 +39,11 @@ def _assert_below(D, cap):
 def test_gram_factor_identity(K, n, p, ridge):
     rng = np.random.default_rng(K * 10 + n)
     M = 200
-    phi = rng.standard_normal((M, K * (n + p)))
-    y = rng.standard_normal((M, n))
-    R, C, c0 = gram_factor(phi, y, ridge)
+    x, w, y = rng.standard_normal((M, n)), rng.standard_normal((M, p)), rng.standard_normal((M, n))
+    U = np.array([np.eye(n) * (1 + k) for k in range(K)])
+    mixture = Mixture(np.full(K, 1 / K), rng.standard_normal((K, n)), U)
+    phi = features(mixture.gamma(x), x, w)
+    R, C, c0 = gram_factor(mixture, x, w, y, ridge, chunk=37)  # Φ in chunks that do not divide M
     assert R.shape == (K * (n + p),) * 2 and C.shape == (K * (n + p), n)
     np.testing.assert_allclose(R, np.tril(R))  # a Cholesky factor
     for _ in range(5):

@@ -1,0 +1,423 @@
+"""Anyone who reaches the router: the coordinator trusts no reply, and a worker serves a job only
+to the session that opened it. Real processes on loopback: a router (`lpvds router`), real
+workers (`lpvds worker --mode client`), adversary sessions written here, and the coordinator
+(ZenohSubsystems driven from the test, and once `lpvds learn --zenoh-config`). In every case the
+job ends with the honest fit (to 1e-6) or fails: never a wrong model.
+
+Also the worker's memory on hostile messages: Worker.handle in a fresh process, its peak
+resident memory (VmHWM, reset through /proc/self/clear_refs) against the message size.
+"""
+
+from __future__ import annotations
+
+import json
+import queue
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+zenoh = pytest.importorskip("zenoh")
+
+from conftest import make_demos  # noqa: E402
+from coordinator.backend import ZenohSubsystems  # noqa: E402
+from coordinator.local_workers import free_loopback_port  # noqa: E402
+from lpvds import LPVDS, wire  # noqa: E402
+from lpvds.errors import LPVDSError  # noqa: E402
+from lpvds.subsystem import SubsystemData, SubsystemSolver  # noqa: E402
+from coordinator.zenoh_config import zenoh_config_json  # noqa: E402
+
+KW = dict(layout="per-joint", n_components=2, max_rounds=3, check_samples=2000)
+
+
+def client_conf(endpoint):
+    return zenoh.Config.from_json5(zenoh_config_json(mode="client", connect=[endpoint]))
+
+
+@pytest.fixture(scope="module")
+def demos():
+    return make_demos(3, seed=4)
+
+
+@pytest.fixture(scope="module")
+def honest(demos):
+    return LPVDS(**KW).fit_demos(demos)
+
+
+@pytest.fixture(scope="module")
+def router():
+    endpoint = f"tcp/127.0.0.1:{free_loopback_port()}"
+    proc = subprocess.Popen([sys.executable, "-m", "lpvds.cli", "router", "--listen", endpoint],
+                            stdout=subprocess.PIPE, text=True)
+    assert "listening" in proc.stdout.readline()
+    workers = [subprocess.Popen([sys.executable, "-m", "lpvds.cli", "worker", "--mode", "client", "--connect",
+                                 endpoint, "--id", f"w{k}", "--quiet"]) for k in range(2)]
+    yield endpoint
+    for p in workers + [proc]:
+        p.send_signal(signal.SIGTERM)
+    for p in workers + [proc]:
+        try:
+            p.wait(10)
+        except subprocess.TimeoutExpired:
+            p.kill()
+
+
+@pytest.fixture
+def session(router):
+    with zenoh.open(client_conf(router)) as s:
+        probe = ZenohSubsystems(s, wait_for_workers=60)
+        deadline = time.monotonic() + 60
+        while not {"w0", "w1"} <= set(probe.live_workers()):
+            assert time.monotonic() < deadline, probe.live_workers()
+            time.sleep(0.05)
+        probe.close()
+        yield s
+
+
+class FakeWorker:
+    """A session answering on ``lpvds/worker/<wid>/rpc``: it solves honestly from the slice it is
+    sent (it takes the slice), then forges the answer (``forge(solution)``) and reports the
+    honest fit. ``token``: also announce itself as a worker (a fake worker); without it, it is an
+    impostor on a real worker's key."""
+
+    def __init__(self, endpoint, wid, forge, token=True):
+        self.session = zenoh.open(client_conf(endpoint))
+        self.forge, self.solvers, self.slices = forge, {}, []
+        self.inbox: queue.Queue = queue.Queue()
+        self.token = self.session.liveliness().declare_token(f"lpvds/worker/{wid}") if token else None
+        self.queryable = self.session.declare_queryable(f"lpvds/worker/{wid}/rpc", self.inbox.put)
+        self.stop = threading.Event()
+        self.thread = threading.Thread(target=self._serve, daemon=True)
+        self.thread.start()
+
+    def _serve(self):
+        while not self.stop.is_set():
+            try:
+                query = self.inbox.get(timeout=0.1)
+            except queue.Empty:
+                continue
+            try:
+                m = wire.decode(query.payload.to_bytes(), ("setup", "solve"))
+                if m["type"] == "setup":
+                    job, i, data, settings, _ = wire.setup_fields(m)
+                    self.slices.append((job, i))
+                    self.solvers[(job, i)] = sv = SubsystemSolver(data, settings)
+                    query.reply(query.key_expr, wire.encode_ready(job, i, sv.K, 0.01))
+                else:
+                    job, attempt, r, _ = wire.request_fields(m)
+                    sol = self.solvers[(job, r.subsystem)].solve(r.center, r.P, r.cap)
+                    query.reply(query.key_expr, wire.encode_solution(job, attempt, r.subsystem, r.round, self.forge(sol)))
+            except Exception as e:  # noqa: BLE001 - an adversary says whatever it likes
+                query.reply_err(str(e).encode())
+            finally:
+                query.drop()
+
+    def close(self):
+        self.stop.set()
+        self.thread.join(5)
+        if self.token is not None:
+            self.token.undeclare()
+        self.queryable.undeclare()
+        self.session.close()
+
+
+def minus_5i(sol):
+    sol.A = sol.A - 5 * np.eye(sol.A.shape[1])
+    return sol
+
+
+def nan(sol):
+    sol.A = sol.A * np.nan
+    return sol
+
+
+def learn(session, demos, *, wait=60.0, require=("w0", "w1"), extra=()):
+    events = []
+    backend = ZenohSubsystems(session, wait_for_workers=wait, on_event=events.append)
+    deadline = time.monotonic() + 30
+    while not set(require) | set(extra) <= set(backend.live_workers()):
+        assert time.monotonic() < deadline, backend.live_workers()
+        time.sleep(0.05)
+    try:
+        est = LPVDS(**KW, backend=backend).fit_demos(demos)
+    finally:
+        backend.close()
+    return est, backend, events
+
+
+@pytest.mark.parametrize("forge", [minus_5i, nan], ids=["A-5I", "NaN"])
+def test_a_fake_worker_is_named_excluded_and_its_work_redone(router, session, demos, honest, forge):
+    fake = FakeWorker(router, "fake", forge)
+    try:
+        est, backend, events = learn(session, demos, extra=("fake",))
+    finally:
+        fake.close()
+    assert fake.slices, "the fake worker was never given work (the test would prove nothing)"
+    assert est.certificate_.certified
+    assert est.fit_rel_error_ == pytest.approx(honest.fit_rel_error_, rel=1e-6)
+    assert "fake" in backend.excluded and "fake" not in backend.assignment.values()
+    named = [e for e in events if e.startswith("worker fake sent a reply that fails verification")]
+    assert named and "not used again for this job" in named[0]
+    assert ("fit" in named[0]) if forge is minus_5i else ("non-finite" in named[0])
+
+
+def test_an_impostor_on_a_real_workers_key_cannot_displace_its_answers(router, session, demos, honest):
+    impostor = FakeWorker(router, "w0", minus_5i, token=False)
+    try:
+        est, backend, events = learn(session, demos)
+    finally:
+        impostor.close()
+    assert impostor.slices  # it did receive slices (only the router's access control keeps it out)
+    assert est.certificate_.certified
+    assert est.fit_rel_error_ == pytest.approx(honest.fit_rel_error_, rel=1e-6)
+
+
+def test_a_resent_setup_with_other_data_does_not_replace_the_slice(router, session, demos, honest):
+    """Another session learns the job id (the decomposition is published) and keeps sending every
+    worker a setup for every subsystem of the running job, with other data."""
+    stop, sent, answers = threading.Event(), [], []
+    rng = np.random.default_rng(0)
+
+    def attack(sample):
+        job, layout = wire.decode_decomposition(sample.payload.to_bytes())
+        sent.append(job)
+
+    with zenoh.open(client_conf(router)) as attacker:
+        sub = attacker.declare_subscriber("lpvds/job/*/decomposition", attack)
+
+        def loop():
+            while not stop.is_set():
+                for job in list(dict.fromkeys(sent)):
+                    for wid in ("w0", "w1"):
+                        for i in range(3):
+                            other = SubsystemData(rng.normal(size=(50, 1)), rng.normal(size=(50, 2)),
+                                                  rng.normal(size=(50, 1)), np.ones(1))
+                            payload = wire.encode_setup(job, i, other, honest_settings(), "a" * 32)
+                            answers.extend(attacker.get(f"lpvds/worker/{wid}/rpc", payload=payload, timeout=10))
+                time.sleep(0.05)
+
+        thread = threading.Thread(target=loop, daemon=True)
+        time.sleep(0.5)
+        thread.start()
+        try:
+            est, backend, events = learn(session, demos)
+        finally:
+            stop.set()
+            thread.join(30)
+            sub.undeclare()
+    assert sent and sent[0] == backend.job and len(backend.job) == 32   # 128 bits, hex
+    assert answers, "the attack never reached a worker"
+    assert est.fit_rel_error_ == pytest.approx(honest.fit_rel_error_, rel=1e-6)
+    assert est.certificate_.certified and not backend.excluded
+
+
+def honest_settings():
+    from lpvds.subsystem import SolverSettings
+    return SolverSettings(n_components=2)
+
+
+def test_a_solve_with_another_secret_is_refused(router, session, demos):
+    """The worker serves a job's solver only to the session holding its secret."""
+    x = np.linspace(-1, 1, 40)[:, None]
+    data = SubsystemData(x, np.zeros((40, 0)), -x, np.ones(1))
+    job = "f" * 32
+    ready = list(session.get("lpvds/worker/w0/rpc", payload=wire.encode_setup(job, 0, data, honest_settings(), "b" * 32),
+                             timeout=30))
+    assert ready[0].ok is not None
+    from lpvds.negotiation import SolveRequest
+    req = SolveRequest(0, 0, np.zeros((1, 1)), None)
+    for secret, ok in (("c" * 32, False), ("b" * 32, True), ("", False)):
+        reply = list(session.get("lpvds/worker/w0/rpc", payload=wire.encode_request(job, 0, req, secret), timeout=30))[0]
+        assert (reply.ok is not None) == ok, (secret, reply.err and reply.err.payload.to_bytes())
+
+
+def test_only_fake_workers_means_no_model(router, demos):
+    """With nothing but fake workers the job fails (LPVDSError), it never returns their model."""
+    with zenoh.open(client_conf(router)) as s:
+        fakes = [FakeWorker(router, f"fake{k}", minus_5i) for k in range(2)]
+        try:
+            backend = ZenohSubsystems(s, wait_for_workers=1.0)
+            backend.excluded |= {"w0", "w1"}      # ignore the real workers for this job
+            deadline = time.monotonic() + 30
+            while set(backend.live_workers()) != {"fake0", "fake1"}:
+                assert time.monotonic() < deadline, backend.live_workers()
+                time.sleep(0.05)
+            with pytest.raises(LPVDSError, match="verification"):
+                LPVDS(**KW, backend=backend).fit_demos(demos)
+            backend.close()
+        finally:
+            for f in fakes:
+                f.close()
+
+
+def test_cli_learn_with_a_fake_worker_on_the_router(router, session, demos, honest, tmp_path):
+    """`lpvds learn --zenoh-config` (a client of the router) with a fake worker present: exit 0
+    with the honest fit, the fake worker named on stderr."""
+    data = tmp_path / "demos.npz"
+    np.savez(data, x=np.array(demos.x), x_dot=np.array(demos.x_dot), t=np.array(demos.t[0]), x_target=demos.target)
+    conf = tmp_path / "client.json5"
+    conf.write_text(zenoh_config_json(mode="client", connect=[router]))
+    fake = FakeWorker(router, "fake", minus_5i)
+    try:
+        r = subprocess.run([sys.executable, "-m", "lpvds.cli", "learn", str(data), "--zenoh-config", str(conf),
+                            "--out", str(tmp_path / "m.npz"), "--components", "2", "--rounds", "3", "--json"],
+                           capture_output=True, text=True, timeout=120)
+    finally:
+        fake.close()
+    print(r.stderr)
+    assert r.returncode == 0, r.stderr
+    out = json.loads(r.stdout)
+    from lpvds import load_demos
+    ref = LPVDS(**KW).fit_demos(load_demos(data))
+    assert out["fit_rel_error"] == pytest.approx(ref.fit_rel_error_, rel=1e-6)
+    assert fake.slices and "coordinator: worker fake sent a reply that fails verification" in r.stderr
+
+
+# -- memory on hostile messages ------------------------------------------------------------------------
+MEASURE = r"""
+import sys
+sys.path.insert(0, {tests!r})
+from test_wire import _bomb
+from subsystem_worker.worker import Worker
+payload = _bomb({kind!r}, {size})
+def status(key):
+    return next(int(l.split()[1]) * 1024 for l in open("/proc/self/status") if l.startswith(key))
+before = status("VmRSS")
+open("/proc/self/clear_refs", "w").write("5")   # VmHWM := VmRSS
+try:
+    Worker("mem").handle(payload)
+    print("answered")
+except Exception as e:
+    print(type(e).__name__)
+print(len(payload), status("VmHWM") - before)
+"""
+
+
+@pytest.mark.parametrize("kind", ["maps", "floats"])   # (ints, strs: 1.5x, 1.8x; test_wire refuses them too)
+def test_hostile_messages_cost_a_worker_at_most_4x_their_size(kind):
+    size = 32 * 2**20
+    code = MEASURE.format(tests=str(Path(__file__).parent), kind=kind, size=size)
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    verdict, figures = r.stdout.split("\n")[:2]
+    length, growth = map(int, figures.split())
+    print(f"{kind}: {length} bytes -> peak RSS growth {growth} bytes ({growth / length:.2f}x)")
+    assert verdict in ("WireError", "LPVDSError")
+    assert growth <= 4 * length
+
+
+def test_a_real_worker_takes_a_hostile_message_for_at_most_4x_its_size():
+    """`lpvds worker` on loopback, sent 32 MiB of empty maps through Zenoh: its peak resident
+    memory (Zenoh's reassembly buffer and the payload's copy included) grows by less than 4×."""
+    sys.path.insert(0, str(Path(__file__).parent))
+    from test_wire import _bomb
+    endpoint = f"tcp/127.0.0.1:{free_loopback_port()}"
+    w = subprocess.Popen([sys.executable, "-m", "lpvds.cli", "worker", "--listen", endpoint, "--id", "mem"],
+                         stdout=subprocess.PIPE, text=True)
+    try:
+        assert "ready" in w.stdout.readline()
+
+        def status(key):
+            return next(int(l.split()[1]) * 1024 for l in open(f"/proc/{w.pid}/status") if l.startswith(key))
+
+        with zenoh.open(zenoh.Config.from_json5(zenoh_config_json(connect=[endpoint]))) as s:
+            time.sleep(0.5)
+            payload = _bomb("maps", 32 * 2**20)
+            before = status("VmRSS")
+            open(f"/proc/{w.pid}/clear_refs", "w").write("5")
+            replies = list(s.get("lpvds/worker/mem/rpc", payload=payload, timeout=60))
+            growth = status("VmHWM") - before
+        print(f"lpvds worker: {len(payload)} bytes of empty maps -> peak RSS growth {growth} ({growth / len(payload):.2f}x)")
+        assert replies and replies[0].err is not None and b"objects" in replies[0].err.payload.to_bytes()
+        assert growth <= 4 * len(payload)
+    finally:
+        w.send_signal(signal.SIGTERM)
+        w.wait(10)
+
+
+# -- lpvds check MODEL DATA: the model learned from these data, or exit 3 ------------------------------
+@pytest.fixture(scope="module")
+def learned_file(tmp_path_factory, demos):
+    d = tmp_path_factory.mktemp("check")
+    data = d / "demos.npz"
+    np.savez(data, x=np.array(demos.x), x_dot=np.array(demos.x_dot), t=np.array(demos.t[0]), x_target=demos.target)
+    model = d / "model.npz"
+    r = subprocess.run([sys.executable, "-m", "lpvds.cli", "learn", str(data), "--out", str(model), "--workers", "0",
+                        "--components", "2", "--rounds", "3"], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    return data, model
+
+
+def _edited(model: Path, out: Path, edit) -> Path:
+    with np.load(model) as z:
+        a = {k: z[k] for k in z.files}
+    edit(a)
+    np.savez(out, **a)
+    return out
+
+
+def _check(model, data):
+    return subprocess.run([sys.executable, "-m", "lpvds.cli", "check", str(model), str(data), "--json", "--samples", "2000"],
+                          capture_output=True, text=True, timeout=120)
+
+
+def test_check_accepts_the_model_learned_from_the_data(learned_file):
+    data, model = learned_file
+    r = _check(model, data)
+    assert r.returncode == 0, r.stderr
+    out = json.loads(r.stdout)
+    assert out["data_matches"] is True and out["learned_from_data"] is True
+    assert out["fit_on_data"] == pytest.approx(out["fit_recorded"], rel=1e-8)
+
+
+def _target(a):
+    a["target"] = a["target"] + 0.3
+
+
+def _scale(a):
+    a["scale"] = a["scale"] * 10
+
+
+def _minus_5i(a):
+    a["s0.A"] = a["s0.A"] - 5 * np.eye(a["s0.A"].shape[1])
+
+
+@pytest.mark.parametrize("edit, cause", [(_target, "target"), (_scale, "scaling"), (_minus_5i, "fit on the data")])
+def test_check_refuses_an_edited_model(learned_file, tmp_path, edit, cause):
+    data, model = learned_file
+    r = _check(_edited(model, tmp_path / "edited.npz", edit), data)
+    assert r.returncode == 3, r.stderr
+    assert "not the model learned from this data" in r.stderr and cause in r.stderr
+    assert json.loads(r.stdout)["learned_from_data"] is False
+
+
+def test_check_refuses_other_data(learned_file, tmp_path, demos):
+    data, model = learned_file
+    other = tmp_path / "other.npz"
+    np.savez(other, x=np.array(demos.x) * 0.9, x_dot=np.array(demos.x_dot) * 0.9, t=np.array(demos.t[0]),
+             x_target=demos.target)
+    r = _check(model, other)
+    assert r.returncode == 3 and "sha256" in r.stderr and json.loads(r.stdout)["data_matches"] is False
+
+
+@pytest.mark.parametrize("field, value", [("s0.A", np.nan), ("target", np.inf)])
+def test_check_reports_nan_and_inf_in_a_model(learned_file, tmp_path, field, value):
+    data, model = learned_file
+
+    def poison(a):
+        a[field] = a[field].copy()
+        a[field].flat[0] = value
+
+    bad = _edited(model, tmp_path / "nan.npz", poison)
+    for args in ([str(bad), str(data)], [str(bad)]):
+        r = subprocess.run([sys.executable, "-m", "lpvds.cli", "check", *args], capture_output=True, text=True, timeout=60)
+        assert r.returncode == 3 and "Traceback" not in r.stderr + r.stdout
+        assert field in r.stdout and "NaN or inf" in r.stdout
+    r = subprocess.run([sys.executable, "-m", "lpvds.cli", "plot", str(bad), str(data), "--png", str(tmp_path / "p.png")],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and field in r.stderr   # other commands: a bad model file is exit 2

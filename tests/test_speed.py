@@ -1,0 +1,268 @@
+"""Tests of the speed factor σ (lpvds.speed): its math by inequalities and residuals, the model's
+field with it (padded and per-subsystem paths, V̇ + ξV ≤ 0), the file format (round trip, files
+without σ), the certificate's check of σ ≥ 1, and the default learn on the built-in example."""
+
+from __future__ import annotations
+
+import copy
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from lpvds.certificate import TOLERANCE, check, vdot_ratio
+from lpvds.errors import ModelFileError
+from lpvds.examples import OPENBOX
+from lpvds.field import PaddedField
+from lpvds.layout import parse_layout
+from lpvds.mixture import Mixture
+from lpvds.model import Model, SubsystemModel
+from lpvds.preprocessing import Scaling
+from lpvds.speed import SpeedFactor
+
+
+def _factor(rng, m=7, lo=-12.0, hi=3.0) -> SpeedFactor:
+    """Random pace in [0.1, 1] with the end coefficients tied, as ``fit_speed`` writes them."""
+    pace = rng.uniform(0.1, 1.0, m + 2)
+    pace[0], pace[-1] = pace[1], pace[-2]
+    return SpeedFactor(lo, hi, pace)
+
+
+def _v_values(rng, M=5000):
+    """V values spanning the spline's range and far beyond it (0 and huge included)."""
+    return np.r_[0.0, 1e-300, np.exp(rng.uniform(-30.0, 15.0, M)), 1e300]
+
+
+# -- the factor alone ---------------------------------------------------------------------------
+
+
+def test_basis_is_a_partition_of_unity_and_s_is_at_least_one():
+    rng = np.random.default_rng(0)
+    sp = _factor(rng)
+    v = _v_values(rng)
+    B = sp.basis(v)
+    assert B.min() >= 0
+    np.testing.assert_allclose(B.sum(axis=1), 1.0, rtol=0, atol=1e-14)
+    np.testing.assert_allclose(sp.pace_of(v), B @ sp.pace, rtol=1e-14)
+    one_by_one = np.array([sp.pace_of(np.array([vk]))[0] for vk in v[::25]])   # the one-state fast path
+    np.testing.assert_allclose(one_by_one, sp.pace_of(v[::25]), rtol=1e-14)
+    s = sp(v)
+    assert np.isfinite(s).all()
+    # 1 ≤ 1/max pace ≤ s ≤ 1/min pace
+    assert s.min() >= 1.0 and s.min() >= sp.s_min * (1 - 1e-14) and s.max() <= sp.s_max * (1 + 1e-14)
+
+
+def test_factor_is_continuously_differentiable_in_log_v():
+    """C¹ in ℓ = log V, also at the ends where ℓ is clipped: one-sided slopes agree at every knot."""
+    rng = np.random.default_rng(1)
+    sp = _factor(rng)
+    h = 1e-7
+    knots = np.linspace(sp.lo, sp.hi, sp.m + 1)
+    u = lambda ell: sp.pace_of(np.exp(ell))
+    left = (u(knots) - u(knots - h)) / h
+    right = (u(knots + h) - u(knots)) / h
+    np.testing.assert_allclose(left, right, atol=1e-5)
+    jump = np.abs(u(knots + h) - u(knots - h))
+    assert jump.max() < 1e-5
+    # flat outside the range: constant values beyond both ends
+    assert u(np.array([sp.lo - 5.0]))[0] == pytest.approx(u(np.array([sp.lo]))[0], abs=1e-15)
+    assert u(np.array([sp.hi + 5.0]))[0] == pytest.approx(u(np.array([sp.hi]))[0], abs=1e-15)
+
+
+def test_bad_factor_arrays_are_refused():
+    with pytest.raises(ValueError):
+        SpeedFactor(0.0, -1.0, np.ones(5))
+    with pytest.raises(ValueError):
+        SpeedFactor(0.0, 1.0, np.ones(2))
+    with pytest.raises(ValueError, match="speed.range"):
+        SpeedFactor.from_arrays({"speed.range": np.zeros(3), "speed.pace": np.ones(5)})
+
+
+# -- the model's field with σ ---------------------------------------------------------------------
+
+
+def _random_model(spec: str, n: int, rng) -> Model:
+    """Random subsystems on ``spec`` with random P ≻ 0, μ > 0 and a random speed factor (no solver)."""
+    layout = parse_layout(spec, n)
+    parts = []
+    for s in layout.subsystems:
+        K = int(rng.integers(1, 5))
+        U = np.tril(rng.normal(size=(K, s.n, s.n))) + 2 * np.eye(s.n)
+        Q = rng.normal(size=(s.n, s.n))
+        parts.append(SubsystemModel(Mixture(rng.dirichlet(np.ones(K)), rng.normal(size=(K, s.n)), U),
+                                    rng.normal(size=(K, s.n, s.n)), rng.normal(size=(K, s.n, s.p)),
+                                    Q @ Q.T + np.eye(s.n), np.zeros((s.n + s.p,) * 2)))
+    scaling = Scaling(rng.normal(size=n), rng.uniform(0.5, 2.0, n))
+    return Model(scaling, layout, parts, rng.uniform(0.5, 2.0, len(parts)), 0.05, speed=_factor(rng, lo=-4.0, hi=4.0))
+
+
+@pytest.mark.parametrize("spec", ["per-joint", "monolithic", "groups=[[0,3],[1],[2,4,5]];reads=[[1],[],[0,1,3]]",
+                                  "groups=[[5,0,2],[4,1,3]]"])
+def test_padded_path_equals_subsystem_path_with_speed(spec):
+    rng = np.random.default_rng(3)
+    model = _random_model(spec, 6, rng)
+    x = rng.normal(size=(300, 6))
+    sigma = model.speed(model.V_scaled(x))
+    assert sigma.min() >= 1.0 and np.ptp(sigma) > 0      # the factor really varies over these states
+    by_subsystem = model.f_lpv_scaled(x) * sigma[:, None]   # 300 rows: the per-subsystem path
+    np.testing.assert_allclose(model.f_scaled(x), by_subsystem, rtol=1e-12, atol=1e-12)
+    padded = PaddedField(model.layout, model.parts, model.mu)(x, model.speed)
+    np.testing.assert_allclose(padded, by_subsystem, rtol=1e-12, atol=1e-12)
+    for k in range(0, 300, 37):                             # one state at a time (the 1 kHz loop)
+        np.testing.assert_allclose(model.f_scaled(x[k:k + 1])[0], by_subsystem[k], rtol=1e-12, atol=1e-12)
+    q = model.scaling.from_scaled(x)
+    np.testing.assert_allclose(model.speed_factor(q), sigma, rtol=1e-14)
+
+
+@pytest.fixture(scope="module")
+def example():
+    """The default learn on the built-in Panda example (speed factor on), shared by the tests below."""
+    from lpvds import LPVDS, load_demos
+    demos = load_demos(OPENBOX)
+    return LPVDS().fit_demos(demos), demos
+
+
+def test_default_learn_has_a_speed_factor_and_is_certified(example):
+    est, _ = example
+    model, cert = est.model_, est.certificate_
+    assert model.speed is not None and model.provenance["speed"]["s_max"] == est.speed_max
+    assert cert.certified and cert.failures == ()
+    assert cert.speed_min == pytest.approx(1.0 / model.speed.pace.max()) and cert.speed_min >= 1.0
+    assert model.speed.pace.max() <= 1.0 and model.speed.pace.min() > 0
+
+
+def test_decrease_condition_holds_through_the_field_with_speed(example):
+    est, demos = example
+    model = est.model_
+    q = np.concatenate(demos.x)
+    lo, hi = q.min(axis=0), q.max(axis=0)
+    rng = np.random.default_rng(5)
+    states = np.r_[q[::10], lo + (hi - lo) * rng.random((5000, model.n))]
+    sigma = model.speed_factor(states)
+    assert sigma.min() >= 1.0
+    v = model.V(states)
+    grad_f = np.einsum("mi,mi->m", model.dV(states), model.f(states))
+    grad_f_lpv = np.einsum("mi,mi->m", model.dV(states),
+                           model.f_lpv_scaled(model.scaling.to_scaled(states)) * model.scaling.scale)
+    # V̇ = σ ∇V·f (residual), and both the LPV-DS and σ f satisfy V̇ + ξV ≤ 0
+    np.testing.assert_allclose(grad_f, sigma * grad_f_lpv, rtol=1e-10, atol=1e-14)
+    assert np.max((grad_f_lpv + model.xi * v) / v) <= TOLERANCE
+    assert np.max((grad_f + model.xi * v) / v) <= TOLERANCE
+    assert np.nanmax(vdot_ratio(model, states)) <= TOLERANCE
+
+
+def test_default_rollouts_converge_within_1_2_times_each_demo(example):
+    from lpvds.evaluation import score_rollouts
+    from lpvds.metrics import time_to_converge
+    est, demos = example
+    scores = score_rollouts(est.model_, demos)
+    demo_s = np.array([time_to_converge(t - t[0], x, demos.target) for t, x in zip(demos.t, demos.x)])
+    ratio = np.array(scores.time_to_converge) / demo_s
+    assert scores.converged == 1.0
+    assert np.isfinite(ratio).all() and ratio.max() <= 1.2, ratio
+    # without σ the same LPV-DS is slower than that (the factor does the work)
+    assert est.speed_fit_.summary()["ratio_before"] > 1.2
+
+
+# -- file ---------------------------------------------------------------------------------------
+
+
+def _arrays(path) -> dict:
+    with np.load(path, allow_pickle=False) as z:
+        return {k: z[k] for k in z.files}
+
+
+def test_round_trip_keeps_the_speed_factor(example, tmp_path):
+    model = example[0].model_
+    back = Model.load(model.save(tmp_path / "m.npz"))
+    assert back.speed is not None
+    assert (back.speed.lo, back.speed.hi) == (model.speed.lo, model.speed.hi)
+    np.testing.assert_array_equal(back.speed.pace, model.speed.pace)
+    q = np.concatenate(example[1].x)[::50]
+    np.testing.assert_array_equal(back.f(q), model.f(q))
+    np.testing.assert_array_equal(back.f(q[0]), model.f(q[0]))
+
+
+def test_file_without_speed_factor_loads_with_sigma_one(example, tmp_path):
+    """Model files written before the speed factor (no speed.* arrays) load and give σ ≡ 1."""
+    model = example[0].model_
+    path = model.save(tmp_path / "m.npz")
+    old = {k: v for k, v in _arrays(path).items() if not k.startswith("speed.")}
+    np.savez(tmp_path / "old.npz", **old)
+    back = Model.load(tmp_path / "old.npz")
+    assert back.speed is None
+    q = np.concatenate(example[1].x)[::50]
+    np.testing.assert_array_equal(back.speed_factor(q), np.ones(len(q)))
+    x = model.scaling.to_scaled(q)
+    np.testing.assert_allclose(back.f(q), model.f_lpv_scaled(x) * model.scaling.scale, rtol=1e-12, atol=1e-15)
+    np.testing.assert_allclose(back.f(q[:3]), model.f_lpv_scaled(x[:3]) * model.scaling.scale, rtol=1e-12, atol=1e-15)
+    assert check(back, q, n_samples=1000).certified
+
+
+@pytest.mark.parametrize("field,value", [("speed.pace", np.ones((2, 3))), ("speed.range", np.array([1.0])),
+                                         ("speed.pace", np.array([1.0, np.nan, 1.0]))])
+def test_malformed_speed_arrays_are_named(example, tmp_path, field, value):
+    path = example[0].model_.save(tmp_path / "m.npz")
+    a = _arrays(path)
+    a[field] = value
+    np.savez(tmp_path / "bad.npz", **a)
+    with pytest.raises(ModelFileError, match=field.replace(".", r"\.")):
+        Model.load(tmp_path / "bad.npz")
+
+
+def test_half_a_speed_factor_is_refused(example, tmp_path):
+    path = example[0].model_.save(tmp_path / "m.npz")
+    a = {k: v for k, v in _arrays(path).items() if k != "speed.range"}
+    np.savez(tmp_path / "bad.npz", **a)
+    with pytest.raises(ModelFileError, match="speed.range"):
+        Model.load(tmp_path / "bad.npz")
+
+
+@pytest.mark.parametrize("pace_max", [1.05, 1.0 + 1e-9])
+def test_certificate_fails_when_sigma_below_one_is_written(example, tmp_path, pace_max):
+    """A pace coefficient above 1 (σ < 1 somewhere) written into the file: loaded, then refused by the check."""
+    model, demos = example[0].model_, example[1]
+    a = _arrays(model.save(tmp_path / "m.npz"))
+    pace = a["speed.pace"].copy()
+    pace[np.argmax(pace)] = pace_max
+    a["speed.pace"] = pace
+    np.savez(tmp_path / "slow.npz", **a)
+    bad = Model.load(tmp_path / "slow.npz")
+    cert = check(bad, np.concatenate(demos.x), n_samples=2000)
+    assert not cert.certified
+    assert any(f.startswith("speed factor") for f in cert.failures), cert.failures
+    assert cert.speed_min == pytest.approx(1.0 / pace_max) and cert.speed_min < 1.0
+
+
+def test_certificate_fails_on_a_non_positive_pace(example):
+    bad = copy.deepcopy(example[0].model_)
+    pace = bad.speed.pace.copy()
+    pace[0] = 0.0
+    bad.speed = SpeedFactor(bad.speed.lo, bad.speed.hi, pace)
+    cert = check(bad, np.concatenate(example[1].x), n_samples=0)
+    assert not cert.certified and any("speed factor" in f for f in cert.failures)
+    assert cert.speed_min == 0.0                           # finite: the check's JSON stays valid
+
+
+# -- command line -------------------------------------------------------------------------------
+
+
+README_COMMANDS = ["lpvds learn openbox.npz --out model.npz",
+                   "lpvds learn openbox.npz --out model-off.npz --speed off"]
+
+
+def test_readme_commands_speed_on_and_off(tmp_path):
+    """The README's two commands, exactly as typed, in a folder holding a copy of the example."""
+    import shutil
+    shutil.copy(OPENBOX, tmp_path / "openbox.npz")
+    for cmd in README_COMMANDS:
+        r = subprocess.run([sys.executable, "-m", "lpvds.cli", *cmd.split()[1:]], capture_output=True, text=True,
+                           cwd=tmp_path, timeout=180)
+        assert r.returncode == 0, (cmd, r.stderr)
+    on, off = Model.load(tmp_path / "model.npz"), Model.load(tmp_path / "model-off.npz")
+    assert on.speed is not None and on.provenance["speed"]["ratio_after"] <= 1.2
+    assert off.speed is None and off.provenance["speed"] is None
+    assert not any(k.startswith("speed.") for k in _arrays(tmp_path / "model-off.npz"))
+    assert on.certified and off.certified
