@@ -23,6 +23,7 @@ Columns (every learn is the library's default except where a flag says otherwise
 from __future__ import annotations
 
 import argparse
+import copy
 import json
 import sys
 from dataclasses import replace
@@ -36,24 +37,44 @@ sys.path.insert(0, str(ROOT))
 
 from lpvds import LPVDS, load_demos  # noqa: E402
 from lpvds.certificate import check  # noqa: E402
+from lpvds.errors import LPVDSError  # noqa: E402
 from lpvds.evaluation import score_rollouts  # noqa: E402
 from lpvds.examples import OPENBOX  # noqa: E402
 from lpvds.metrics import dtw_distance, relative_error, rmse, time_to_converge  # noqa: E402
 from lpvds.rollout import rollout  # noqa: E402
 
 SHARED = ROOT.parent / "shared" / "data" / "panda_joint"
-METHODS = [("per-joint", "per-joint", "compositional"), ("groups", "groups=[[0,1,2],[3,4],[5,6]]", "compositional"),
+METHODS = [("per-joint", "per-joint", "compositional"), ("groups", "groups", "compositional"),
            ("auto", "auto", "compositional"), ("monolithic", "monolithic", "monolithic")]
+
+
+def groups_layout(n: int) -> str:
+    """Three contiguous groups of joints (7-D: [[0,1,2],[3,4],[5,6]])."""
+    return "groups=" + json.dumps([a.tolist() for a in np.array_split(np.arange(n), 3)]).replace(" ", "")
+
+
+def load(path: Path):
+    """A data file, or a folder of raw recordings; a folder written by `lpvds record-demos` declares its
+    robot (recording.json), whose joint limits the repair then uses."""
+    meta = path / "recording.json"
+    if path.is_dir() and meta.is_file():
+        m = json.loads(meta.read_text())
+        return load_demos(path, q_min=np.array(m["q_min"]), q_max=np.array(m["q_max"]), robot=m["robot"])
+    return load_demos(path)
 TOL = 1e-3
 
 
 def demo_times(demos) -> np.ndarray:
-    """Each demo's own time to converge (1e-3 rad), its duration when it never gets there."""
-    out = []
-    for t, x in zip(demos.t, demos.x):
-        ttc = time_to_converge(t - t[0], x, demos.target, TOL)
-        out.append(ttc if np.isfinite(ttc) else float(t[-1] - t[0]))
-    return np.array(out)
+    """Each demo's own time to converge (1e-3 rad); inf for a demo that never gets there (a recording
+    cut while still moving), which sets no time target (its ratio is left out)."""
+    return np.array([time_to_converge(t - t[0], x, demos.target, TOL) for t, x in zip(demos.t, demos.x)])
+
+
+def worst_ratio(ratios) -> float:
+    """The largest ratio over the demos that converge (nan when none does)."""
+    r = np.asarray(ratios, float)
+    r = r[~np.isnan(r)]
+    return float(r.max()) if r.size else float("nan")
 
 
 def peak_speed(paths_t, paths_q) -> float:
@@ -75,7 +96,12 @@ def loo(demos, layout, method, args, times):
     """Leave-one-demonstration-out: mean path RMSE, mean DTW, max time ratio over folds."""
     rm, dt, ratio = [], [], []
     for k in range(demos.n_demos):
-        est = learner(layout, method, args).fit_demos(subset(demos, [i for i in range(demos.n_demos) if i != k]))
+        try:
+            est = learner(layout, method, args).fit_demos(subset(demos, [i for i in range(demos.n_demos) if i != k]))
+        except LPVDSError as e:   # a fold that cannot be learned is named, and counts as never converging
+            print(f"  leave-one-out fold {k}: {e}", flush=True)
+            rm.append(np.nan), dt.append(np.nan), ratio.append(np.inf)
+            continue
         x, t = demos.x[k], demos.t[k] - demos.t[k][0]
         run = rollout(est.model_.f, x[:1], demos.target, t_max=120.0, dt=float(np.median(np.diff(t))), tol=TOL)[0]
         q_at = np.array([np.interp(t, run.t, run.q[:, j]) for j in range(x.shape[1])]).T
@@ -83,8 +109,8 @@ def loo(demos, layout, method, args, times):
         d = np.linalg.norm(run.q - demos.target, axis=1)
         inside = np.flatnonzero(d <= TOL)
         dt.append(dtw_distance(run.q[: inside[0] + 1] if len(inside) else run.q, x))
-        ratio.append(time_to_converge(run.t, run.q, demos.target, TOL) / times[k])
-    return float(np.mean(rm)), float(np.mean(dt)), float(np.max(ratio))
+        ratio.append(time_to_converge(run.t, run.q, demos.target, TOL) / times[k] if np.isfinite(times[k]) else np.nan)
+    return float(np.nanmean(rm)), float(np.nanmean(dt)), worst_ratio(ratio)
 
 
 def main() -> int:
@@ -112,23 +138,30 @@ def main() -> int:
     print("-" * len(hdr))
     rows = []
     for path in files:
-        demos = load_demos(path)
+        demos = load(path)
         times = demo_times(demos)
         pair = float(np.median([dtw_distance(a, b) for a, b in combinations(demos.x, 2)]))
         demo_peak = peak_speed([t - t[0] for t in demos.t], demos.x)
         for name, layout, method in (m for m in METHODS if m[0] in wanted):
+            layout = groups_layout(demos.n) if layout == "groups" else layout
             est = learner(layout, method, args).fit_demos(demos)
             model = est.model_
             q, q_dot = np.concatenate(demos.x), np.concatenate(demos.x_dot)
             cert = check(model, q)
             sc = score_rollouts(model, demos)
-            ratio = np.array(sc.time_to_converge) / times
+            ratio = np.where(np.isfinite(times), np.array(sc.time_to_converge) / np.where(np.isfinite(times), times, 1.0),
+                             np.nan)
             fit_f = relative_error(q_dot, model.f_lpv_scaled(model.scaling.to_scaled(q)) * model.scaling.scale)
-            off = est.speed_fit_.summary()["ratio_before"] if est.speed_fit_ is not None else float(np.max(ratio))
+            f_alone = copy.copy(model)
+            f_alone.speed = None                                  # the LPV-DS f alone: the rollouts without σ
+            sc_off = score_rollouts(f_alone, demos) if model.speed is not None else sc
+            off = worst_ratio(np.where(np.isfinite(times), np.array(sc_off.time_to_converge)
+                                       / np.where(np.isfinite(times), times, 1.0), np.nan))
             peak = peak_speed([r.t for r in sc.rollouts], [r.q for r in sc.rollouts]) / demo_peak
             row = {"task": path.stem, "method": name, "layout": est.layout_.name, "certified": bool(cert.certified),
-                   "fit_rel_error": est.fit_rel_error_, "fit_rel_error_f": fit_f, "time_ratio_max": float(np.max(ratio)),
-                   "time_ratio_min": float(np.min(ratio)), "time_ratio_without_speed": off,
+                   "fit_rel_error": est.fit_rel_error_, "fit_rel_error_f": fit_f, "time_ratio_max": worst_ratio(ratio),
+                   "time_ratio_min": float(np.nanmin(ratio)) if np.isfinite(times).any() else None,
+                   "demos_timed": int(np.isfinite(times).sum()), "time_ratio_without_speed": off,
                    "dtw": sc.dtw, "demo_pairwise_dtw": pair, "dtw_ratio": sc.dtw / pair, "rmse": sc.rmse,
                    "peak_ratio": peak, "converged": sc.converged, "learn_s": est.timings_.total_s,
                    "speed_s": est.timings_.speed_s,
@@ -141,7 +174,10 @@ def main() -> int:
             print(f"{row['task']:<10} {name:<10} {'yes' if row['certified'] else 'NO':>4} {row['fit_rel_error']:>6.3f} "
                   f"{fit_f:>6.3f} {row['time_ratio_max']:>5.2f} {off:>5.2f} {row['dtw_ratio']:>5.2f} {peak:>5.2f} {lo} "
                   f"{row['learn_s']:>7.3f}", flush=True)
-        print(f"{'':<10} demos: time to converge {times.min():.2f}-{times.max():.2f} s, median pairwise DTW {pair:.3f} rad, "
+        timed = times[np.isfinite(times)]
+        span = f"{timed.min():.2f}-{timed.max():.2f} s" if timed.size else "never"
+        print(f"{'':<10} demos: time to converge {span} ({timed.size} of {len(times)} come within {TOL} rad), "
+              f"median pairwise DTW {pair:.3f} rad, "
               f"peak speed {demo_peak:.2f} rad/s", flush=True)
     if args.json:
         args.json.write_text(json.dumps({"rows": rows}, indent=1))

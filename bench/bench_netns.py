@@ -205,8 +205,8 @@ def run_job(lab: Lab, data: Path, out: Path, *, where: str, disrupt: str | None 
                 workers["worker-1"].send_signal(signal.SIGSTOP)
             else:
                 lab.link_down(hosts["worker-1"])
-            seen = err.wait_for(lambda line: "worker worker-1" in line and ("left" in line or "did not answer" in line),
-                                60)
+            seen = err.wait_for(lambda line: "worker worker-1" in line and any(
+                why in line for why in ("left", "did not answer", "closed the query without answering")), 60)
             notice = None if seen is None else seen[0] - t_disrupt
         stdout, _ = learn.communicate(timeout=timeout)
     finally:

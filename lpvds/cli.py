@@ -69,6 +69,10 @@ def _robot_limits(robot: str | None) -> dict:
 
 
 def _speed_line(sp: dict, fitted: bool) -> str:
+    if sp.get("limited_by_fit"):
+        return (f"speed factor {'pulled toward' if fitted else 'left at'} σ ≡ 1: the one fitted to the demos' "
+                f"timing ({sp['ratio_before']:.2f} × → {sp['ratio_after']:.2f} ×) made the velocity error "
+                f"more than 3 × that of f (or + 0.2)")
     worst = f"rollouts from the demo starts take at most {sp['ratio_after']:.2f} × their demo's time to converge"
     if not fitted:
         return f"speed factor: none needed (σ ≡ 1): {worst}"
@@ -145,6 +149,8 @@ def cmd_learn(args) -> int:
         _say(args, f"layout written to {args.save_layout} (use it with --layout {args.save_layout})")
     model.provenance["box"] = [np.min(np.concatenate(demos.x), 0).tolist(), np.max(np.concatenate(demos.x), 0).tolist()]
     model.provenance["starts"] = [x[0].tolist() for x in demos.x]
+    # how the data were loaded (attractor, joint limits): `lpvds check MODEL DATA` loads them the same way
+    model.provenance["load"] = {k: (np.asarray(v, float).tolist() if k != "robot" else v) for k, v in kw.items()}
     model.save(args.out)
     wall = time.perf_counter() - t0
     if round_logger:
@@ -162,9 +168,10 @@ def cmd_learn(args) -> int:
              f"μ-LMI λmax {cert.composition_max:.3g}, worst (V̇+ξV)/V {max(cert.vdot_data_max, cert.vdot_sample_max):.3g} "
              f"on data + {cert.n_samples} samples",
          *[f"  - {f}" for f in cert.failures],
-         f"fit relative error {learner.fit_rel_error_:.4f}  MSE {learner.mse_:.4g}  ({args.method}, {learner.layout_.name}, "
-         f"{len(learner.rounds_)} rounds)",
-         *([] if learner.speed_fit_ is None else [_speed_line(learner.speed_fit_.summary(), model.speed is not None)]),
+         f"fit relative error {learner.fit_rel_error_:.4f}"
+         + ("" if model.speed is None else f" (of σf; f alone {learner.fit_rel_error_lpv_:.4f})")
+         + f"  MSE {learner.mse_:.4g}  ({args.method}, {learner.layout_.name}, {len(learner.rounds_)} rounds)",
+         *([] if learner.speed_fit_ is None else [_speed_line(model.provenance["speed"], model.speed is not None)]),
          f"time: data {tm.data_s:.3f} s, mixtures {tm.mixtures_s:.3f} s, subsystem solves {tm.solves_s:.3f} s, "
          f"composition {tm.composition_s:.3f} s (speed factor {tm.speed_s:.3f} s), check {tm.check_s:.3f} s  (learn {tm.total_s:.3f} s; "
          f"+ {tm.imports_s + getattr(args, 'startup_s', 0.0):.2f} s start-up: importing and warming cvxpy, scikit-learn)",
@@ -337,10 +344,7 @@ def _pairs(flag: str, values: list[str]) -> dict[str, str]:
 
 def cmd_certs(args) -> int:
     from coordinator.tls import ROLES, acl_json5, acl_roles, make_certs, role_of
-    try:
-        import cryptography  # noqa: F401
-    except ImportError:
-        raise LPVDSError("making certificates needs the cryptography package: pip install cryptography") from None
+    extras.require("certs", "certs", ("cryptography",))
     hosts = {n: [a for a in v.split(",") if a] for n, v in _pairs("--host", args.host).items()}
     roles = {n: role_of(n) for n in args.name}
     for n, r in _pairs("--role", args.role).items():
@@ -504,7 +508,14 @@ def cmd_check(args) -> int:
     box = model.provenance.get("box")
     if args.data:
         from lpvds.data import load_demos
-        demos = load_demos(args.data)
+        load = dict(model.provenance.get("load") or {})   # the attractor and joint limits learn used
+        for k in ("q_min", "q_max", "target"):
+            if k in load:
+                load[k] = np.asarray(load[k], float)
+        if load:
+            _say(args, "data loaded as for learning: " + ", ".join(
+                f"{k} {v if k == 'robot' else np.round(v, 4).tolist()}" for k, v in sorted(load.items(), key=lambda kv: kv[0] != "robot")))
+        demos = load_demos(args.data, **load)
         if demos.n != model.n:
             raise LPVDSError(f"{args.data} has {demos.n} coordinates, the model {model.n}")
         q = np.concatenate(demos.x)
@@ -515,7 +526,7 @@ def cmd_check(args) -> int:
     lines = [f"{'certified' if cert.certified else 'NOT CERTIFIED'}: margin {cert.margin:.3g}",
              f"  Theorem-2 LMIs λmax per subsystem: {', '.join(f'{v:.3g}' for v in cert.lmi_max)}",
              f"  μ-LMI λmax {cert.composition_max:.3g}; min λ(P_i) {min(cert.p_min):.3g}; min μ {cert.mu_min:.3g}",
-             f"  worst (V̇+ξV)/V: data {_finite(cert.vdot_data_max)}, {cert.n_samples} samples {_finite(cert.vdot_sample_max)}",
+             f"  worst (V̇+ξV)/V: data {cert.vdot_data_max:.3g}, {cert.n_samples} samples {cert.vdot_sample_max:.3g}",
              *[f"  - {f}" for f in cert.failures]]
     causes = []
     if demos is not None:  # is it the model learned from these data? (digest, scaling, fit: lpvds.verify)
@@ -526,6 +537,9 @@ def cmd_check(args) -> int:
             lines.append("  the model file records no digest of its training data (an older lpvds)")
         if causes:
             lines.append(f"not the model learned from this data: {'; '.join(causes)}")
+        elif facts["data_matches"]:
+            lines.append(f"learned from this data: its digest, target, scaling and fit ({facts['fit_on_data']:.4g}) "
+                         f"are the ones the model file records")
     if demos is not None:
         from lpvds.evaluation import score_rollouts
         scores = score_rollouts(model, demos)

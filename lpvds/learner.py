@@ -20,7 +20,7 @@ import numpy as np
 from lpvds.certificate import check
 from lpvds.composition import solve_mu
 from lpvds.coupled import solve_coupled
-from lpvds.data import Demos, from_arrays
+from lpvds.data import Demos
 from lpvds.errors import DataError, NotFittedError
 from lpvds.autolayout import propose_layout
 from lpvds.layout import Layout, monolithic, parse_layout
@@ -245,7 +245,6 @@ class LPVDS:
         t_solve = time.perf_counter()
         Ds = [s.D for s in sols]
         mu = solve_mu(layout, Ds)[0] if self.method != "lstsq" else np.ones(len(sols))
-        t_comp = time.perf_counter()
 
         parts = [SubsystemModel(s.mixture, s.A, s.B, s.P, s.D) for s in sols]
         model = Model(ts.scaling, layout, parts, mu, self.xi, tuple(demos.names),
@@ -264,9 +263,13 @@ class LPVDS:
             self.speed_fit_ = fit_speed(model.f_lpv_scaled, model.V_scaled, [sc.to_scaled(x) for x in demos.x],
                                         list(demos.t), sc.scale, SpeedSettings(s_max=self.speed_max),
                                         [v / sc.scale for v in demos.x_dot])
-            model.speed = self.speed_fit_.speed
-        model.provenance["speed"] = ({"s_max": self.speed_max, **self.speed_fit_.summary()}
+            model.speed = limit_speed(self.speed_fit_.speed, model, ts)
+        model.provenance["speed"] = ({"s_max": self.speed_max, **self.speed_fit_.summary(),
+                                      "limited_by_fit": model.speed is not self.speed_fit_.speed}
                                      if self.speed_fit_ is not None else None)
+        if self.speed_fit_ is not None and model.speed is not self.speed_fit_.speed:   # the range σ kept
+            model.provenance["speed"].update(s_min=1.0 if model.speed is None else model.speed.s_min,
+                                             s_max=1.0 if model.speed is None else model.speed.s_max)
         t_speed = time.perf_counter()
         q = ts.scaling.from_scaled(ts.x)
         q_dot = ts.x_dot * ts.scaling.scale
@@ -294,6 +297,26 @@ class LPVDS:
         if not hasattr(self, "model_"):
             raise NotFittedError("this LPVDS is not fitted yet: call fit or fit_demos first")
         return self.model_.f(X)
+
+
+def limit_speed(speed, model: Model, ts: TrainingSet, *, ratio: float = 3.0, slack: float = 0.2):
+    """The speed factor, pulled toward σ ≡ 1 (pace 1 − α(1 − pace), α = 1, 1/2, 1/4, ..., 0) until the
+    velocity error of σf on the training set is at most max(ratio × that of f, that of f + slack),
+    and never above 1 (the zero field's). σ is fitted to the time the rollouts take; where they stray
+    from the demos it can also speed f up at the demo states, and this keeps that from making the
+    field worse than useless there. Every pace stays in (0, 1], so σ ≥ 1 still holds."""
+    if speed is None:
+        return None
+    q_dot = ts.x_dot * ts.scaling.scale
+    f = model.f_lpv_scaled(ts.x)
+    base = relative_error(q_dot, f * ts.scaling.scale)
+    bound = min(1.0, max(ratio * base, base + slack))
+    V = model.V_scaled(ts.x)
+    for alpha in (1.0, 0.5, 0.25, 0.125, 0.0625):
+        trial = speed if alpha == 1.0 else replace(speed, pace=1.0 - alpha * (1.0 - speed.pace))
+        if relative_error(q_dot, trial(V)[:, None] * f * ts.scaling.scale) <= bound:
+            return trial
+    return None
 
 
 def _check_samples(demos: Demos) -> None:

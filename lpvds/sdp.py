@@ -17,13 +17,23 @@ PROPOSAL_OPTIONS = {**CLARABEL_OPTIONS, "tol_gap_abs": 1e-5, "tol_gap_rel": 1e-5
 
 
 def solve(problem, what: str, options: dict = CLARABEL_OPTIONS) -> None:
-    """Solve a cvxpy problem with Clarabel; raise SolverError unless the status is "optimal"."""
+    """Solve a cvxpy problem with Clarabel; raise SolverError unless the status is "optimal".
+
+    When Clarabel stalls short of a tight optimality gap ("optimal_inaccurate"), the problem is
+    solved once more with the proposal gap (1e-5) and the same feasibility tolerance: the gap only
+    bounds how far the fit is from its optimum, and every LMI of the answer is re-checked in numpy."""
     import cvxpy as cp
-    try:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", UserWarning)  # "solution may be inaccurate": we raise below
-            problem.solve(solver=cp.CLARABEL, **options)
-    except cp.SolverError as e:
-        raise SolverError(f"{what}: Clarabel failed ({e})", "solver_error", problem) from None
+
+    def attempt(opts):
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", UserWarning)  # "solution may be inaccurate": we raise below
+                problem.solve(solver=cp.CLARABEL, **opts)
+        except cp.SolverError as e:
+            raise SolverError(f"{what}: Clarabel failed ({e})", "solver_error", problem) from None
+
+    attempt(options)
+    if problem.status == cp.OPTIMAL_INACCURATE and options["tol_gap_rel"] < PROPOSAL_OPTIONS["tol_gap_rel"]:
+        attempt({**options, "tol_gap_abs": PROPOSAL_OPTIONS["tol_gap_abs"], "tol_gap_rel": PROPOSAL_OPTIONS["tol_gap_rel"]})
     if problem.status != cp.OPTIMAL:
         raise SolverError(f"{what}: solver status {problem.status!r} is not a certificate", problem.status, problem)

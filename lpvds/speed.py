@@ -259,7 +259,6 @@ def fit_speed(f_scaled, V_scaled, demos_x: list[np.ndarray], demos_t: list[np.nd
             np.sqrt(st.smooth) * np.diff(np.eye(m), 2, axis=0)]
     rhs = [pw * (b * w).ravel(), np.ones(len(a)), np.zeros(m - 2)]
     rows, rhs = np.concatenate(rows), np.concatenate(rhs)
-    lo_c = 1.0 / st.s_max
     upper = np.ones(m)
     lb_theta = np.minimum(lb_theta, upper - 1e-12)
     theta = np.clip(lsq_linear(rows, rhs, bounds=(lb_theta, upper)).x, lb_theta, upper)

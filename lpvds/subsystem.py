@@ -144,11 +144,26 @@ def dissipativity_lmi(A, B, P, D, xi: float, p: int):
     return (L + L.T) / 2
 
 
+def lmi_stack(A: np.ndarray, B: np.ndarray, P: np.ndarray, D: np.ndarray, xis: np.ndarray) -> np.ndarray:
+    """Every L_k of the module docstring at once, numpy only: (K, p + n, p + n) for A (K, n, n),
+    B (K, n, p), P (n, n), D (p + n, p + n), ξ_k (K,); the same matrices as dissipativity_lmi."""
+    K, n = A.shape[:2]
+    p = D.shape[0] - n
+    PA = P @ A                                                    # (K, n, n)
+    L = np.empty((K, p + n, p + n))
+    L[:, p:, p:] = np.asarray(xis, float)[:, None, None] * P + PA.transpose(0, 2, 1) + PA - D[p:, p:]
+    if p:
+        PB = P @ B                                                # (K, n, p)
+        L[:, :p, :p] = -D[:p, :p]
+        L[:, :p, p:] = PB.transpose(0, 2, 1) - D[:p, p:]
+        L[:, p:, :p] = PB - D[p:, :p]
+    return (L + L.transpose(0, 2, 1)) / 2
+
+
 def lmi_max_eig(A, B, P, D, xi) -> float:
     """Largest eigenvalue over k of L_k (numpy, independent of any solver); xi: ξ, or ξ_k (K,)."""
-    p = D.shape[0] - P.shape[0]
     xis = np.broadcast_to(np.asarray(xi, dtype=float), (len(A),))
-    return max(float(np.linalg.eigvalsh(dissipativity_lmi(A[k], B[k], P, D, xis[k], p)).max()) for k in range(len(A)))
+    return float(np.linalg.eigvalsh(lmi_stack(A, B, P, D, xis)).max())
 
 
 def lyapunov_init(x: np.ndarray, w: np.ndarray, x_dot: np.ndarray, kappa: float) -> np.ndarray:

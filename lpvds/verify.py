@@ -28,7 +28,7 @@ import numpy as np
 
 from lpvds.errors import LPVDSError
 from lpvds.mixture import Mixture, gate_input
-from lpvds.subsystem import SolverSettings, SubsystemData, SubsystemSolution, dissipativity_lmi
+from lpvds.subsystem import SolverSettings, SubsystemData, SubsystemSolution, lmi_stack
 
 #: Relative tolerance between a reported fit and the coordinator's recomputation, relative to
 #: the slice's scale Σw‖ẋ‖²/M (the fit of f ≡ 0). Honest replies differ only by round-off between
@@ -55,6 +55,7 @@ class SetupReference:
     K: set
     mixture: Mixture | None = None
     P_init: np.ndarray | None = None
+    gamma: np.ndarray | None = None     # the mixture's activations on the slice (M, K), computed once
 
 
 def decay_rates(mixture: Mixture, settings: SolverSettings) -> np.ndarray:
@@ -72,13 +73,17 @@ def slice_scale(data: SubsystemData) -> float:
     return float(np.sum(data.x_dot ** 2 * w) / len(data.x))
 
 
-def subsystem_fit(data: SubsystemData, mixture: Mixture, A: np.ndarray, B: np.ndarray, ridge: float) -> float:
+def subsystem_fit(data: SubsystemData, mixture: Mixture, A: np.ndarray, B: np.ndarray, ridge: float,
+                  gamma: np.ndarray | None = None) -> float:
     """Σ_m Σ_j w_j (ẋ_mj − f_mj)² / M + ridge Σ_k Σ_j w_j (‖A_k[j]‖² + ‖B_k[j]‖²): the solver's
-    objective (``SubsystemSolver.fit_residual``) evaluated directly from the slice."""
+    objective (``SubsystemSolver.fit_residual``) evaluated directly from the slice. gamma (M, K):
+    the mixture's activations on the slice, when already computed."""
     w = np.ones(data.x.shape[1]) if data.weight is None else np.asarray(data.weight, float)
-    gamma = mixture.gamma(gate_input(mixture, data.x, data.w))      # (M, K)
-    f = np.einsum("mk,mki->mi", gamma, np.einsum("kij,mj->mki", A, data.x)
-                  + (np.einsum("kij,mj->mki", B, data.w) if data.w.shape[1] else 0.0))
+    if gamma is None:
+        gamma = mixture.gamma(gate_input(mixture, data.x, data.w))  # (M, K)
+    z = np.hstack([data.x, data.w])                                 # (M, n + p)
+    zk = z @ np.concatenate([A, B], axis=2).transpose(0, 2, 1)      # (K, M, n): A_k x + B_k w
+    f = np.einsum("mk,kmi->mi", gamma, zk)
     r = data.x_dot - f
     ridge_term = ridge * float(np.sum((np.sum(A ** 2, axis=2) + np.sum(B ** 2, axis=2)) * w))
     return float(np.sum(r ** 2 * w) / len(data.x)) + ridge_term
@@ -149,7 +154,7 @@ def _verify(sol, data, settings, request, reference) -> float:
         if not np.array_equal(P, reference.P_init):
             raise ReplyRejected("P differs from the initial P of earlier replies")
     xis = decay_rates(mx, settings)
-    lmi = max(float(np.linalg.eigvalsh(dissipativity_lmi(A[k], B[k], P, D, xis[k], p)).max()) for k in range(K))
+    lmi = float(np.linalg.eigvalsh(lmi_stack(A, B, P, D, xis)).max())
     if not lmi < 0:
         raise ReplyRejected(f"a Theorem-2 LMI has eigenvalue {lmi:.3g} ≥ 0")
     cap = settings.d_max * np.eye(n + p) if request.cap is None else np.asarray(request.cap, float)
@@ -157,7 +162,12 @@ def _verify(sol, data, settings, request, reference) -> float:
     if not excess <= BUDGET_TOL * max(1.0, float(np.abs(cap).max())):
         what = "the certified budget" if request.cap is not None else f"d_max = {settings.d_max:g}"
         raise ReplyRejected(f"D exceeds {what} (λ_max(D − cap) = {excess:.3g})")
-    fit = subsystem_fit(data, mx, A, B, settings.ridge)
+    if reference is not None and reference.mixture is not None:   # the same mixture (checked above)
+        if reference.gamma is None:
+            reference.gamma = mx.gamma(gate_input(mx, data.x, data.w))
+        fit = subsystem_fit(data, mx, A, B, settings.ridge, reference.gamma)
+    else:
+        fit = subsystem_fit(data, mx, A, B, settings.ridge)
     scale = slice_scale(data)
     if not abs(fit - sol.fit) <= FIT_RTOL * max(scale, abs(fit)):   # (a NaN fails too)
         raise ReplyRejected(f"reported fit {sol.fit:.6g}, but its A, B and mixture fit the slice to {fit:.6g}")

@@ -75,3 +75,21 @@ def learned(small_demos):
     only read it (copy the model before changing it)."""
     from lpvds.learner import LPVDS
     return LPVDS(layout="per-joint", n_components=2, check_samples=2000).fit_demos(small_demos)
+
+
+@pytest.fixture
+def procs():
+    """A list to append started subprocess.Popen objects to: SIGTERM (then SIGKILL) at the end."""
+    import signal
+    import subprocess
+    started: list = []
+    yield started
+    for p in started:
+        if p.poll() is None:
+            p.send_signal(signal.SIGTERM)
+    for p in started:
+        try:
+            p.wait(10)
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.wait()

@@ -180,7 +180,7 @@ def test_every_generated_recording_is_learned_and_certified(readme_runs, robot, 
     for repair_note in ("of rest at the start trimmed", "never comes to rest", "cut at its closest approach",
                         "rests on its", "attractor: mean final configuration", "recomputed after dropping",
                         "too few to estimate a velocity", f"joint limits: the {robot}'s"):
-        assert f"data: " in printed and repair_note in printed, repair_note
+        assert "data: " in printed and repair_note in printed, repair_note
     assert (cwd / f"{robot}-{task}.npz").is_file()
 
 
@@ -249,3 +249,36 @@ def test_simulate_refuses_a_target_or_a_plan_outside_the_limits(tmp_path):
     for r in refused:
         assert "the planned path" in r.stderr and "panda_joint4" in r.stderr and "at t = " in r.stderr
     assert all(r.returncode in (0, 2) for r in res)
+
+
+def test_a_certify_solve_that_stalls_at_the_tight_gap_is_solved_at_the_proposal_gap(readme_runs):
+    """ur5 wipe without demo 5: Clarabel stalls ("optimal_inaccurate") at the 1e-7 gap in one
+    subsystem's certify solve; the retry at 1e-5 (same feasibility) is optimal, and the numpy
+    check certifies the model."""
+    from dataclasses import replace
+    from lpvds import LPVDS
+    cwd, runs = readme_runs
+    assert runs["lpvds record-demos ur5 wipe --out ur5-wipe"].returncode == 0
+    meta = json.loads((cwd / "ur5-wipe" / "recording.json").read_text())
+    d = load_demos(cwd / "ur5-wipe", q_min=np.array(meta["q_min"]), q_max=np.array(meta["q_max"]), robot="ur5")
+    keep = [i for i in range(d.n_demos) if i != 5]
+    d = replace(d, x=tuple(d.x[i] for i in keep), x_dot=tuple(d.x_dot[i] for i in keep), t=tuple(d.t[i] for i in keep))
+    est = LPVDS("per-joint", check_samples=20_000).fit_demos(d)
+    assert est.certificate_.certified and max(est.certificate_.lmi_max) < 0
+
+
+def test_check_loads_the_data_as_learn_did(readme_runs, tmp_path):
+    """`lpvds check MODEL FOLDER` repairs the recordings with the limits and attractor learn used
+    (recorded in the model), so the model is recognised as the one learned from them."""
+    cwd, runs = readme_runs
+    assert runs["lpvds learn ur5-wipe --robot ur5 --out ur5-wipe.npz --json"].returncode == 0
+    r = lpvds("check", "ur5-wipe.npz", "ur5-wipe", "--samples", "2000", "--json", cwd=cwd)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert json.loads(r.stdout)["learned_from_data"] is True and "data loaded as for learning: robot ur5" in r.stderr
+    goal = json.loads((cwd / "xarm7-pour" / "recording.json").read_text())["goal"]
+    target = ",".join(f"{v:.6f}" for v in goal)
+    r = lpvds("learn", str(cwd / "xarm7-pour"), f"--target={target}", "--out", str(tmp_path / "t.npz"), "--json", cwd=cwd)
+    assert r.returncode == 0, r.stderr
+    r = lpvds("check", str(tmp_path / "t.npz"), str(cwd / "xarm7-pour"), "--samples", "2000", "--json", cwd=cwd)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert json.loads(r.stdout)["learned_from_data"] is True

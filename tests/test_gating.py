@@ -13,7 +13,6 @@ import numpy as np
 import pytest
 
 from lpvds import LPVDS, load_demos
-from lpvds.certificate import check
 from lpvds.errors import ModelFileError
 from lpvds.examples import OPENBOX
 from lpvds.field import PaddedField

@@ -6,7 +6,6 @@ then a worker whose link goes down mid-job. Runs with root and `ip`; skipped oth
 
 from __future__ import annotations
 
-import json
 import os
 import re
 import shutil
@@ -100,6 +99,8 @@ def test_worker_link_down_mid_job(tmp_path, small_demos):
         row = bench_netns.run_job(lab, data, tmp_path / "m.npz", where="netns", disrupt="link-down")
     assert row["certified"], row["stderr"][-3000:]
     assert row["notice_s"] is not None, row["stderr"][-3000:]  # the loss was noticed (figures: bench/bench_netns.py)
-    assert "worker worker-1 left" in row["stderr"] and "goes to worker worker-2" in row["stderr"]
+    # noticed by its liveliness token vanishing, or by its open query closing, whichever comes first
+    assert any(f"worker worker-1 {why}" in row["stderr"] for why in ("left", "closed the query without answering"))
+    assert "goes to worker worker-2" in row["stderr"]
     alone = LPVDS("per-joint").fit_demos(load_demos(data)).fit_rel_error_
     assert row["fit"] == pytest.approx(alone, rel=1e-6)

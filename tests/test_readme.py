@@ -27,3 +27,43 @@ def test_readme_first_lines_are_the_two_setup_commands():
     test_cmd = block[1]
     ci = (README.parent / ".ci" / "run").read_text()
     assert test_cmd.replace(".venv/bin/python -m pytest -q", "") == "" and ".venv/bin/python -m pytest -q" in ci
+
+
+def _commands_tests_run() -> list[str]:
+    """The README commands that other tests run as typed (each test keeps them in a constant)."""
+    import importlib
+    netns, packaging, speed, anyarm, lasa = (importlib.import_module(m) for m in
+                                             ("test_netns", "test_packaging", "test_speed", "test_anyarm", "test_lasa"))
+    return [*netns.README.values(), packaging.README_BUILD, packaging.README_BASE, packaging.README_ALL,
+            packaging.README_DEPLOY, *speed.README_COMMANDS, *anyarm.README,
+            lasa.MAKE_SYNTHETIC, lasa.BENCH, lasa.LEARN, lasa.PLOT, *WHAT_YOU_GET]
+
+
+def test_readme_shows_the_commands_the_tests_run_verbatim():
+    text = README.read_text()
+    missing = [c for c in _commands_tests_run() if c not in text]
+    assert not missing, f"README lacks (or reworded) these tested commands: {missing}"
+
+
+# "What you get": run as typed from a folder where lpvds/examples/openbox.npz resolves as in a clone
+WHAT_YOU_GET = ["lpvds learn lpvds/examples/openbox.npz --out model.npz",
+                "lpvds check model.npz lpvds/examples/openbox.npz",
+                "lpvds plot model.npz lpvds/examples/openbox.npz --png rollouts.png"]
+
+
+def test_what_you_get_runs_as_typed(tmp_path):
+    import os
+    import subprocess
+    import sys
+    (tmp_path / "lpvds").symlink_to(README.parent / "lpvds")
+    env = dict(os.environ, PATH=f"{Path(sys.executable).parent}{os.pathsep}{os.environ.get('PATH', '')}")
+    text = README.read_text()
+    out = {}
+    for cmd in WHAT_YOU_GET:
+        assert f"$ {cmd}" in text
+        r = subprocess.run(["bash", "-c", cmd], cwd=tmp_path, env=env, capture_output=True, text=True, timeout=600)
+        assert r.returncode == 0, (cmd, r.stdout[-2000:], r.stderr[-2000:])
+        out[cmd] = r.stdout
+    assert "\ncertified: margin" in out[WHAT_YOU_GET[0]]
+    assert "learned from this data" in out[WHAT_YOU_GET[1]] and "converged 100%" in out[WHAT_YOU_GET[1]]
+    assert (tmp_path / "rollouts.png").stat().st_size > 10_000

@@ -5,7 +5,6 @@ without σ), the certificate's check of σ ≥ 1, and the default learn on the b
 from __future__ import annotations
 
 import copy
-import json
 import subprocess
 import sys
 
@@ -266,3 +265,25 @@ def test_readme_commands_speed_on_and_off(tmp_path):
     assert off.speed is None and off.provenance["speed"] is None
     assert not any(k.startswith("speed.") for k in _arrays(tmp_path / "model-off.npz"))
     assert on.certified and off.certified
+
+
+def test_speed_factor_never_makes_the_velocity_error_useless(small_demos):
+    """limit_speed pulls σ toward 1 until σf's velocity error is within max(3×, +0.2) of f's and ≤ 1;
+    here a speed factor of 10 everywhere (pace 0.1) must be pulled back, and σ ≥ 1 kept."""
+    from lpvds.learner import LPVDS, limit_speed
+    from lpvds.metrics import relative_error
+    from lpvds.preprocessing import training_set
+    from lpvds.speed import SpeedFactor
+    est = LPVDS(layout="per-joint", n_components=2, check_samples=500, speed=False).fit_demos(small_demos)
+    model, ts = est.model_, training_set(small_demos)
+    fast = SpeedFactor(-10.0, 2.0, np.full(5, 0.1))
+    kept = limit_speed(fast, model, ts)
+    f = model.f_lpv_scaled(ts.x) * ts.scaling.scale
+    q_dot = ts.x_dot * ts.scaling.scale
+    base = relative_error(q_dot, f)
+    assert relative_error(q_dot, fast(model.V_scaled(ts.x))[:, None] * f) > 1.0   # useless as fitted
+    if kept is not None:
+        assert kept.pace.min() > 0 and kept.pace.max() <= 1.0                       # σ ≥ 1 still
+        err = relative_error(q_dot, kept(model.V_scaled(ts.x))[:, None] * f)
+        assert err <= min(1.0, max(3 * base, base + 0.2)) + 1e-12
+    assert limit_speed(SpeedFactor(-10.0, 2.0, np.ones(5)), model, ts).s_max == 1.0  # σ ≡ 1 is kept as it is

@@ -280,3 +280,18 @@ def test_terminal_decay_rate_holds_on_the_terminal_components(problems, slices):
     everywhere = SubsystemSolver(slices[lay.name][0], SolverSettings(n_components=2, xi_terminal=3.0,
                                                                      terminal_radius=1e9))
     assert np.all(everywhere.decay_rates() == 3.0)
+
+
+@pytest.mark.parametrize("K, n, p", [(1, 1, 0), (3, 2, 3), (4, 3, 1)])
+def test_lmi_stack_is_every_dissipativity_lmi(K, n, p):
+    from lpvds.subsystem import lmi_stack
+    rng = np.random.default_rng(K + 10 * n + 100 * p)
+    A, B = rng.standard_normal((K, n, n)), rng.standard_normal((K, n, p))
+    Q = rng.standard_normal((n, n))
+    P = Q @ Q.T + np.eye(n)
+    D = rng.standard_normal((n + p, n + p))
+    D = D + D.T
+    xis = rng.uniform(0.05, 2.0, K)
+    L = lmi_stack(A, B, P, D, xis)
+    for k in range(K):
+        np.testing.assert_allclose(L[k], dissipativity_lmi(A[k], B[k], P, D, xis[k], p), rtol=0, atol=1e-12)

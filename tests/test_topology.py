@@ -10,7 +10,6 @@ from __future__ import annotations
 import json
 import os
 import re
-import signal
 import socket
 import subprocess
 import sys
@@ -19,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from subprocs import wait_line
 
 pytest.importorskip("zenoh")
 
@@ -32,34 +32,6 @@ QUICK = ("--components", "2", "--rounds", "2", "--worker-timeout", "30")
 def lpvds(*args, **kw) -> subprocess.Popen:
     return subprocess.Popen([sys.executable, "-m", "lpvds.cli", *map(str, args)], stdout=subprocess.PIPE,
                             stderr=subprocess.STDOUT, text=True, **kw)
-
-
-def wait_line(proc: subprocess.Popen, needle: str, timeout: float = 60.0) -> list[str]:
-    """Lines of proc's output up to the first that contains needle."""
-    seen, deadline = [], time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        line = proc.stdout.readline()
-        if not line:
-            break
-        seen.append(line.rstrip("\n"))
-        if needle in line:
-            return seen
-    raise AssertionError(f"no {needle!r} in {seen}")
-
-
-@pytest.fixture
-def procs():
-    started: list[subprocess.Popen] = []
-    yield started
-    for p in started:
-        if p.poll() is None:
-            p.send_signal(signal.SIGTERM)
-    for p in started:
-        try:
-            p.wait(10)
-        except subprocess.TimeoutExpired:
-            p.kill()
-            p.wait()
 
 
 @pytest.fixture(scope="module")
