@@ -9,8 +9,9 @@ Columns (every learn is the library's default except where a flag says otherwise
   cert      the independent certificate check of the learned model (``lpvds check``'s);
   fit       training relative error Σ‖q̇−σf‖²/Σ‖q̇‖² of the model's field (σ the speed factor);
   fit f     the same for the LPV-DS f alone (σ ≡ 1);
-  time      max over demos of (rollout's time to reach 1e-3 rad) / (the demo's own time to converge);
-            target ≤ 1.2;
+  time      max over demos of (rollout's time to reach the demo's radius) / (the demo's own time to
+            reach it): the radius is 1e-3 rad, or where the demo ends when it never comes that close
+            (recordings cut while moving, or resting a little off the attractor); target ≤ 1.2;
   σ off     the same ratio without the speed factor (what f alone would take);
   DTW×      mean rollout DTW to its own demo / median pairwise DTW of the demos; target ≤ 1.5;
   peak×     rollouts' peak joint speed / demonstrated peak speed (‖q̇‖, rad/s);
@@ -64,17 +65,21 @@ def load(path: Path):
 TOL = 1e-3
 
 
-def demo_times(demos) -> np.ndarray:
-    """Each demo's own time to converge (1e-3 rad); inf for a demo that never gets there (a recording
-    cut while still moving), which sets no time target (its ratio is left out)."""
-    return np.array([time_to_converge(t - t[0], x, demos.target, TOL) for t, x in zip(demos.t, demos.x)])
+def radii(demos) -> np.ndarray:
+    """Each demo's convergence radius [rad]: 1e-3, or where it ends when it never comes that close
+    (a recording cut while still moving, or resting a little off the common attractor): the
+    lpvds.speed fit's definition, so that every demo sets a time target."""
+    return np.array([max(TOL, float(np.linalg.norm(x[-1] - demos.target)) * (1 + 1e-9)) for x in demos.x])
 
 
-def worst_ratio(ratios) -> float:
-    """The largest ratio over the demos that converge (nan when none does)."""
-    r = np.asarray(ratios, float)
-    r = r[~np.isnan(r)]
-    return float(r.max()) if r.size else float("nan")
+def demo_times(demos, r) -> np.ndarray:
+    """Each demo's own time to converge: to within its radius r_d and staying there [s]."""
+    return np.array([time_to_converge(t - t[0], x, demos.target, rd) for t, x, rd in zip(demos.t, demos.x, r)])
+
+
+def rollout_times(runs, target, r) -> np.ndarray:
+    """Each rollout's time to come within its demo's radius and stay [s] (inf when never)."""
+    return np.array([time_to_converge(run.t, run.q, target, rd) for run, rd in zip(runs, r)])
 
 
 def peak_speed(paths_t, paths_q) -> float:
@@ -92,7 +97,7 @@ def learner(layout, method, args):
                  n_components=k, **({} if args.gating is None else {"gating": args.gating}))
 
 
-def loo(demos, layout, method, args, times):
+def loo(demos, layout, method, args, times, r):
     """Leave-one-demonstration-out: mean path RMSE, mean DTW, max time ratio over folds."""
     rm, dt, ratio = [], [], []
     for k in range(demos.n_demos):
@@ -109,8 +114,8 @@ def loo(demos, layout, method, args, times):
         d = np.linalg.norm(run.q - demos.target, axis=1)
         inside = np.flatnonzero(d <= TOL)
         dt.append(dtw_distance(run.q[: inside[0] + 1] if len(inside) else run.q, x))
-        ratio.append(time_to_converge(run.t, run.q, demos.target, TOL) / times[k] if np.isfinite(times[k]) else np.nan)
-    return float(np.nanmean(rm)), float(np.nanmean(dt)), worst_ratio(ratio)
+        ratio.append(time_to_converge(run.t, run.q, demos.target, r[k]) / times[k])
+    return float(np.nanmean(rm)), float(np.nanmean(dt)), float(np.max(ratio))
 
 
 def main() -> int:
@@ -139,7 +144,8 @@ def main() -> int:
     rows = []
     for path in files:
         demos = load(path)
-        times = demo_times(demos)
+        r = radii(demos)
+        times = demo_times(demos, r)
         pair = float(np.median([dtw_distance(a, b) for a, b in combinations(demos.x, 2)]))
         demo_peak = peak_speed([t - t[0] for t in demos.t], demos.x)
         for name, layout, method in (m for m in METHODS if m[0] in wanted):
@@ -149,34 +155,31 @@ def main() -> int:
             q, q_dot = np.concatenate(demos.x), np.concatenate(demos.x_dot)
             cert = check(model, q)
             sc = score_rollouts(model, demos)
-            ratio = np.where(np.isfinite(times), np.array(sc.time_to_converge) / np.where(np.isfinite(times), times, 1.0),
-                             np.nan)
+            ratio = rollout_times(sc.rollouts, demos.target, r) / times
             fit_f = relative_error(q_dot, model.f_lpv_scaled(model.scaling.to_scaled(q)) * model.scaling.scale)
             f_alone = copy.copy(model)
             f_alone.speed = None                                  # the LPV-DS f alone: the rollouts without σ
             sc_off = score_rollouts(f_alone, demos) if model.speed is not None else sc
-            off = worst_ratio(np.where(np.isfinite(times), np.array(sc_off.time_to_converge)
-                                       / np.where(np.isfinite(times), times, 1.0), np.nan))
+            off = float(np.max(rollout_times(sc_off.rollouts, demos.target, r) / times))
             peak = peak_speed([r.t for r in sc.rollouts], [r.q for r in sc.rollouts]) / demo_peak
             row = {"task": path.stem, "method": name, "layout": est.layout_.name, "certified": bool(cert.certified),
-                   "fit_rel_error": est.fit_rel_error_, "fit_rel_error_f": fit_f, "time_ratio_max": worst_ratio(ratio),
-                   "time_ratio_min": float(np.nanmin(ratio)) if np.isfinite(times).any() else None,
-                   "demos_timed": int(np.isfinite(times).sum()), "time_ratio_without_speed": off,
+                   "fit_rel_error": est.fit_rel_error_, "fit_rel_error_f": fit_f, "time_ratio_max": float(np.max(ratio)),
+                   "time_ratio_min": float(np.min(ratio)), "demos_at_1e-3": int((r <= TOL).sum()),
+                   "time_ratio_without_speed": off,
                    "dtw": sc.dtw, "demo_pairwise_dtw": pair, "dtw_ratio": sc.dtw / pair, "rmse": sc.rmse,
                    "peak_ratio": peak, "converged": sc.converged, "learn_s": est.timings_.total_s,
                    "speed_s": est.timings_.speed_s,
                    "speed_range": None if model.speed is None else [model.speed.s_min, model.speed.s_max]}
             if not args.no_loo:
-                row["loo_rmse"], row["loo_dtw"], row["loo_time_ratio_max"] = loo(demos, layout, method, args, times)
+                row["loo_rmse"], row["loo_dtw"], row["loo_time_ratio_max"] = loo(demos, layout, method, args, times, r)
             rows.append(row)
             lo = (f"{row['loo_rmse']:>8.3f} {row['loo_dtw']:>7.3f} {row['loo_time_ratio_max']:>8.2f}"
                   if not args.no_loo else f"{'-':>8} {'-':>7} {'-':>8}")
             print(f"{row['task']:<10} {name:<10} {'yes' if row['certified'] else 'NO':>4} {row['fit_rel_error']:>6.3f} "
                   f"{fit_f:>6.3f} {row['time_ratio_max']:>5.2f} {off:>5.2f} {row['dtw_ratio']:>5.2f} {peak:>5.2f} {lo} "
                   f"{row['learn_s']:>7.3f}", flush=True)
-        timed = times[np.isfinite(times)]
-        span = f"{timed.min():.2f}-{timed.max():.2f} s" if timed.size else "never"
-        print(f"{'':<10} demos: time to converge {span} ({timed.size} of {len(times)} come within {TOL} rad), "
+        print(f"{'':<10} demos: time to converge {times.min():.2f}-{times.max():.2f} s ({int((r <= TOL).sum())} of "
+              f"{len(r)} come within {TOL} rad; the others are timed to where they end, {r.max():.3f} rad at most), "
               f"median pairwise DTW {pair:.3f} rad, "
               f"peak speed {demo_peak:.2f} rad/s", flush=True)
     if args.json:
