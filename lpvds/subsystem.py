@@ -107,7 +107,7 @@ def fit_gating(data: SubsystemData, settings: SolverSettings, cache: dict | None
 
 
 def gram_factor(mixture: Mixture, x: np.ndarray, w: np.ndarray, y: np.ndarray, ridge: float,
-                chunk: int = 8192) -> tuple[np.ndarray, np.ndarray, float]:
+                chunk: int = 2048) -> tuple[np.ndarray, np.ndarray, float]:
     """(R, C, c0) with Σ‖y − Φ Θ‖²/M + ridge‖Θ‖² = ‖Rᵀ Θ − C‖² + c0 for every Θ, where
     Φ = features(γ(z), x, w) (z = :func:`gate_input`) (M, K (n + p)) and y (M, n). Φ is built ``chunk`` rows at a time, so
     the memory needed stays a few chunks whatever M is (a slice may be large)."""
@@ -173,8 +173,9 @@ def lyapunov_init(x: np.ndarray, w: np.ndarray, x_dot: np.ndarray, kappa: float)
     n = x.shape[1]
     if n == 1:
         return np.ones((1, 1))
-    z = np.hstack([x, w])
-    coef = np.linalg.lstsq(z, x_dot, rcond=None)[0]
+    # the normal equations from blocks: nothing of M rows is allocated (a slice may be large)
+    G = np.block([[x.T @ x, x.T @ w], [w.T @ x, w.T @ w]])
+    coef = np.linalg.lstsq(G, np.vstack([x.T @ x_dot, w.T @ x_dot]), rcond=None)[0]
     A = coef[:n].T
     if np.linalg.eigvals(A).real.max() >= 0:
         return np.eye(n)
