@@ -70,7 +70,7 @@ def _pack_array(a: np.ndarray) -> dict:
     return {"nd": 1, "dtype": a.dtype.str, "shape": list(a.shape), "data": np.ascontiguousarray(a).tobytes()}
 
 
-def _unpack_array(obj, name: str) -> np.ndarray:
+def _unpack_array(obj, name: str, writable: bool = True) -> np.ndarray:
     if not isinstance(obj, dict) or obj.get("nd") != 1 or len(obj) != 4:
         raise WireError(f"field {name!r} is not an array")
     dtype, shape, data = obj.get("dtype"), obj.get("shape"), obj.get("data")
@@ -86,8 +86,8 @@ def _unpack_array(obj, name: str) -> np.ndarray:
         raise WireError(f"field {name!r}: data is not bytes")
     if len(data) != 8 * count:
         raise WireError(f"field {name!r}: {len(data)} bytes for shape {shape} (expected {8 * count})")
-    # copy: arrays decoded from bytes are read-only views otherwise
-    return np.frombuffer(data, dtype=_DTYPES[dtype]).reshape(shape).copy()
+    a = np.frombuffer(data, dtype=_DTYPES[dtype]).reshape(shape)   # a read-only view of the message's bytes
+    return a.copy() if writable else a
 
 
 class _Budget:
@@ -138,9 +138,11 @@ def encode(kind: str, **fields) -> bytes:
     return out
 
 
-def decode(payload: bytes, expected: str | tuple[str, ...] | None = None) -> dict:
-    """Bytes → a dict of checked fields (arrays as numpy, writable). ``expected``: the message
-    type(s) accepted (None: any). Raises WireError, for every malformed payload."""
+def decode(payload: bytes, expected: str | tuple[str, ...] | None = None, *, writable: bool = True) -> dict:
+    """Bytes → a dict of checked fields (arrays as numpy). ``expected``: the message type(s)
+    accepted (None: any). writable=False leaves arrays as read-only views of the decoded bytes (no
+    second copy of a large slice: the worker only reads them). Raises WireError, for every
+    malformed payload."""
     if not isinstance(payload, (bytes, bytearray, memoryview)):
         raise WireError("payload is not bytes")
     if len(payload) > MAX_BYTES:
@@ -179,7 +181,7 @@ def decode(payload: bytes, expected: str | tuple[str, ...] | None = None) -> dic
         if how == "array?" and value is None:
             out[name] = None
         elif how.startswith("array"):
-            out[name] = _unpack_array(value, name)
+            out[name] = _unpack_array(value, name, writable)
         elif not checks[how](value):
             raise WireError(f"{kind} field {name!r} should be {how}, got {type(value).__name__}")
         else:

@@ -47,7 +47,7 @@ class Worker:
 
     def handle(self, payload: bytes) -> bytes:
         """One query's payload → the reply's payload. Raises LPVDSError with a readable reason."""
-        msg = wire.decode(payload, ("setup", "solve"))   # decoded once, with limits (see lpvds.wire)
+        msg = wire.decode(payload, ("setup", "solve"), writable=False)   # once, with limits (see lpvds.wire)
         if len(msg["secret"]) < MIN_SECRET:
             raise LPVDSError(f"worker {self.id}: a {msg['type']} message needs its session's secret "
                              f"(at least {MIN_SECRET} hex digits)")
@@ -83,12 +83,16 @@ def serve(conf, *, worker_id: str | None = None, stop: threading.Event | None = 
     so in one line and connects when the router comes up (checking every retry_s [s]); a stop
     meanwhile ends it cleanly.
     threads: BLAS threads of this process (workers are the parallelism: one per core, one thread
-    each, is the deployment this default is for)."""
+    each, is the deployment this default is for). The solvers are imported and warmed before the
+    worker announces itself (a forked worker has them already): its first setup is then quick, and
+    costs the memory of its slice, not that of the imports."""
     from threadpoolctl import threadpool_limits
 
     from coordinator.zenoh_config import open_session
+    from lpvds.learner import import_solvers
 
     threadpool_limits(threads)
+    import_solvers()
     stop = stop or threading.Event()
     if threading.current_thread() is threading.main_thread():
         for sig in (signal.SIGTERM, signal.SIGINT):

@@ -421,3 +421,36 @@ def test_check_reports_nan_and_inf_in_a_model(learned_file, tmp_path, field, val
     r = subprocess.run([sys.executable, "-m", "lpvds.cli", "plot", str(bad), str(data), "--png", str(tmp_path / "p.png")],
                        capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and field in r.stderr   # other commands: a bad model file is exit 2
+
+
+def test_a_real_worker_takes_a_valid_large_setup_for_at_most_4x_its_size():
+    """`lpvds worker` sent a valid 56-D setup of 10 MB (20000 samples, 7 owned, 49 read): decoding,
+    the mixture, the Gram factor (in chunks of rows) and the Lyapunov start grow its peak resident
+    memory by less than 4× the message."""
+    from lpvds.subsystem import SolverSettings, SubsystemData
+    from lpvds import wire
+    rng = np.random.default_rng(0)
+    M = 20_000
+    data = SubsystemData(rng.normal(size=(M, 7)), rng.normal(size=(M, 49)), rng.normal(size=(M, 7)), np.ones(7))
+    payload = wire.encode_setup("a" * 32, 0, data, SolverSettings(n_components=2), "b" * 32)
+    endpoint = f"tcp/127.0.0.1:{free_loopback_port()}"
+    w = subprocess.Popen([sys.executable, "-m", "lpvds.cli", "worker", "--listen", endpoint, "--id", "mem"],
+                         stdout=subprocess.PIPE, text=True)
+    try:
+        assert "ready" in w.stdout.readline()
+
+        def status(key):
+            return next(int(l.split()[1]) * 1024 for l in open(f"/proc/{w.pid}/status") if l.startswith(key))
+
+        with zenoh.open(zenoh.Config.from_json5(zenoh_config_json(connect=[endpoint]))) as s:
+            before = status("VmRSS")
+            open(f"/proc/{w.pid}/clear_refs", "w").write("5")
+            replies = list(s.get("lpvds/worker/mem/rpc", payload=payload, timeout=60))
+            growth = status("VmHWM") - before
+        print(f"lpvds worker: valid {len(payload)}-byte setup -> peak RSS growth {growth} ({growth / len(payload):.2f}x)")
+        assert replies and replies[0].ok is not None, replies[0].err.payload.to_bytes() if replies else "no reply"
+        assert wire.decode(replies[0].ok.payload.to_bytes(), "ready")["K"] == 2
+        assert growth <= 4 * len(payload)
+    finally:
+        w.send_signal(signal.SIGTERM)
+        w.wait(10)
