@@ -77,7 +77,7 @@ def test_generator_is_deterministic_and_has_the_stress_features(tmp_path):
             assert np.linalg.norm(q[-1] - q[-20]) > 0.005              # still moving when the recording stops
             assert 0.5 < d["end_from_goal_rad"] <= 1.5 + 1e-9
         if d["role"] == "far":
-            assert 1.0 - 1e-9 <= d["end_from_goal_rad"] <= 1.5 + 1e-9
+            assert abs(d["end_from_goal_rad"] - 1.25) <= 0.25 + 1e-9   # 1.0-1.5 rad from the goal
         if d["role"] == "limit":
             j = d["limit_joint"]
             assert np.sum(np.abs(q[:, j] - d["limit_rad"]) < 2e-4) * 0.002 > 0.1   # resting on it for a stretch

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import re
 import subprocess
 import sys
@@ -55,9 +56,13 @@ def test_linear_ds_converges_in_both_modes_and_absorbs_a_push(robot):
     assert np.linalg.norm(pushed.q[k] - calm.q[k]) > 1e-2  # the push did move the arm
 
 
+NO_ANALYTICS = dict(os.environ, TELEMETRY_ENABLED="false")   # the rerun CLI would otherwise turn analytics on
+
+
 def rrd_rows(path) -> Counter:
     """Rows per entity path, from `rerun rrd print` (Rerun's own reader)."""
-    out = subprocess.run([rerun_cli(), "rrd", "print", str(path)], capture_output=True, text=True, check=True).stdout
+    out = subprocess.run([rerun_cli(), "rrd", "print", str(path)], capture_output=True, text=True, check=True,
+                         env=NO_ANALYTICS).stdout
     rows = Counter()
     for m in re.finditer(r"with (\d+) rows .*? - (/\S+) - data columns: \[([^\]]*)\]", out):
         if "SeriesLines" not in m.group(3):  # the static style rows of a series are not samples
@@ -83,7 +88,7 @@ def test_simulate_cli_writes_a_recording_rerun_can_read(model_file, tmp_path):
     for key in ("final_error_rad", "tracking_rms_rad", "realtime_factor", "max_torque_ratio", "converged"):
         assert key in out
     assert out["max_torque_ratio"] <= 1.0 and out["tracking_rms_rad"] < 0.01
-    verify = subprocess.run([rerun_cli(), "rrd", "verify", str(rrd)], capture_output=True, text=True)
+    verify = subprocess.run([rerun_cli(), "rrd", "verify", str(rrd)], capture_output=True, text=True, env=NO_ANALYTICS)
     assert verify.returncode == 0, verify.stderr
     rows = rrd_rows(rrd)
     n_steps = 3001
