@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import atexit
 import functools
 import json
 import os
@@ -387,8 +388,12 @@ def _rerun_target(args, default_rrd: Path):
         rec = viz.open_recording(connect=args.rerun_url)
     else:
         rec = viz.open_recording(rrd=args.rrd or default_rrd)
-    rec._lpvds_abandon = lambda: _abandon_rerun(rec, viewer, wait=False)
-    on_stop.append(rec._lpvds_abandon)
+    try:
+        rec._lpvds_abandon = lambda: _abandon_rerun(rec, viewer, wait=False)
+        on_stop.append(rec._lpvds_abandon)
+    except BaseException:   # a stop signal before the clean-up was registered
+        _abandon_rerun(rec, viewer)
+        raise
     return rec, viewer
 
 
@@ -396,11 +401,13 @@ def _abandon_rerun(rec, viewer, wait: bool = True) -> None:
     """A run that did not finish: no recording file, no viewer (wait=False: returns at once)."""
     paths = getattr(rec, "_lpvds_paths", None)
     if paths:
-        try:
-            rec.disconnect()  # the SDK's file sink closes first: it would write the file again later
+        try:  # the SDK's file sink writes from its own thread: drain it and close it before the unlink
+            rec.flush(timeout_sec=2.0)
+            rec.disconnect()
         except Exception:
             pass
         paths[0].unlink(missing_ok=True)
+        atexit.register(paths[0].unlink, missing_ok=True)   # and once more at exit, after any late write
     if viewer is not None:
         viewer.stop() if wait else viewer.terminate()
 

@@ -54,7 +54,12 @@ def open_recording(*, rrd: Path | None = None, connect: str | None = None, app_i
         rrd.parent.mkdir(parents=True, exist_ok=True)
         fd, tmp = tempfile.mkstemp(dir=rrd.parent, prefix=f".{rrd.name}.", suffix=".tmp")
         os.close(fd)
-        rec.save(tmp, default_blueprint=blueprint())
+        try:
+            rec.save(tmp, default_blueprint=blueprint())
+        except BaseException:   # e.g. a stop signal meanwhile (lpvds.procs.Stopped): leave no file
+            rec.disconnect()
+            Path(tmp).unlink(missing_ok=True)
+            raise
         rec._lpvds_paths = (Path(tmp), rrd)
     elif connect is not None:
         rec.connect_grpc(connect, default_blueprint=blueprint())
