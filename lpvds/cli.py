@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import atexit
+import io
 import functools
 import json
 import os
@@ -992,7 +993,58 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+class _ReaderMayLeave(io.TextIOBase):
+    """sys.stdout for a command whose reader may go away (`lpvds learn ... | head -3`): the rest of
+    the output is dropped (standard output becomes /dev/null) and the work, its files included, is
+    finished as if nobody had left."""
+
+    def __init__(self, stream):
+        self._stream = stream
+
+    def write(self, text: str) -> int:
+        try:
+            return self._stream.write(text)
+        except BrokenPipeError:
+            self._drop()
+            return len(text)
+
+    def flush(self) -> None:
+        try:
+            self._stream.flush()
+        except BrokenPipeError:
+            self._drop()
+
+    def _drop(self) -> None:
+        null = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(null, self._stream.fileno())
+        os.close(null)
+
+    def fileno(self) -> int:
+        return self._stream.fileno()
+
+    def isatty(self) -> bool:
+        return self._stream.isatty()
+
+    @property
+    def encoding(self):
+        return self._stream.encoding
+
+
 def main(argv: list[str] | None = None) -> int:
+    stdout = sys.stdout
+    if hasattr(stdout, "fileno") and not isinstance(stdout, _ReaderMayLeave):
+        try:
+            stdout.fileno()
+            sys.stdout = _ReaderMayLeave(stdout)
+        except (OSError, ValueError, io.UnsupportedOperation):   # a captured stream without a descriptor
+            pass
+    try:
+        return _main(argv)
+    finally:
+        sys.stdout = stdout
+
+
+def _main(argv: list[str] | None) -> int:
     args = build_parser().parse_args(argv)
     if args.command == "router" and not args.listen:
         args.listen = ["tcp/127.0.0.1:7447"]

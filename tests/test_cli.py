@@ -104,3 +104,17 @@ def test_per_arm_layout():
     assert all(not s.reads for s in lay.subsystems)
     with pytest.raises(LayoutError, match="multiple of 7"):
         parse_layout("per-arm", 10)
+
+
+def test_learn_piped_into_head_still_writes_its_model(tmp_path, small_file):
+    """`lpvds learn ... | head -3`: the reader leaves after three lines; learn finishes, writes the
+    model and exits 0 (its further output is dropped, not a "Broken pipe" error)."""
+    import os
+    out = tmp_path / "m.npz"
+    env = dict(os.environ, PATH=f"{os.path.dirname(sys.executable)}{os.pathsep}{os.environ['PATH']}")
+    r = subprocess.run(["bash", "-c", f"lpvds learn {small_file} --out {out} --workers 0 | head -3; "
+                                      "echo \"learn exit ${PIPESTATUS[0]}\""],
+                       capture_output=True, text=True, timeout=300, env=env)
+    assert r.stdout.splitlines()[-1] == "learn exit 0", r.stdout + r.stderr
+    assert len(r.stdout.splitlines()) == 4 and "Broken pipe" not in r.stderr
+    assert out.is_file()
