@@ -55,13 +55,11 @@ def groups_layout(n: int) -> str:
 
 
 def load(path: Path):
-    """A data file, or a folder of raw recordings; a folder written by `lpvds record-demos` declares its
-    robot (recording.json), whose joint limits the repair then uses."""
-    meta = path / "recording.json"
-    if path.is_dir() and meta.is_file():
-        m = json.loads(meta.read_text())
-        return load_demos(path, q_min=np.array(m["q_min"]), q_max=np.array(m["q_max"]), robot=m["robot"])
+    """A data file, or a folder of raw recordings (a folder written by `lpvds record-demos` declares its
+    robot in recording.json, whose joint limits the repair then uses)."""
     return load_demos(path)
+
+
 TOL = 1e-3
 
 

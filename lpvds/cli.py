@@ -58,10 +58,13 @@ def _write_atomic(path: Path, text: str) -> None:
 
 
 def _robot_limits(robot: str | None) -> dict:
-    """load_demos keywords for --robot: none (or absent): no joint limits; panda: the Panda's (no
+    """load_demos keywords for --robot: absent: the robot the recordings declare, else no limits; none: no
+    joint limits; panda: the Panda's (no
     Pinocchio needed); a name of runtime.robot.ROBOTS or a URDF file: its limits, read by Pinocchio."""
-    if robot is None or robot.lower() == "none":
-        return {}
+    if robot is None:
+        return {}  # the robot the recordings declare, if any (lpvds.data.DECLARATION), else no limits
+    if robot.lower() == "none":
+        return {"robot": "none"}
     if robot.lower() == "panda":
         return {"robot": "panda"}
     extras.require(f"learn --robot {robot}", "runtime", ("pinocchio",))
@@ -840,8 +843,9 @@ def build_parser() -> argparse.ArgumentParser:
                                      "(default: the mean final configuration of the demos that come to rest)")
     lp.add_argument("--robot", metavar="panda|NAME|URDF|none",
                     help="whose joint limits the repair of raw .csv recordings uses to find joints resting on a "
-                         "limit: panda, an arm of example-robot-data (ur5, xarm7), a URDF file, or none "
-                         "(the default: no limits applied, and the notes say so)")
+                         "limit: panda, an arm of example-robot-data (ur5, xarm7), a URDF file, or none (no limits). "
+                         "Default: the robot the recordings declare in recording.json beside them (lpvds "
+                         "record-demos writes one), else none; the notes say which")
     lp.add_argument("--refine-p", action="store_true",
                     help="alternate P-steps and re-fits after the solve (P otherwise stays at its Lyapunov start)")
     lp.add_argument("--workers", type=int, default=os.cpu_count() or 1,

@@ -8,6 +8,7 @@ velocities, assumed a sampling rate, chose an attractor) is recorded in `Demos.n
 from __future__ import annotations
 
 import csv
+import json
 import re
 import zipfile
 import zlib
@@ -391,6 +392,12 @@ def load_franka_csv(path, *, end_tolerance: float = 0.05, target=None, repair: b
     if not files:
         raise DataError(f"{path}: no *.csv files in this directory")
     xs, xds, ts, notes, names, labels, dropped, windows = [], [], [], [], None, [], {}, []
+    if q_min is None and robot is None:
+        declared = declared_robot(path)
+        if declared is not None:
+            q_min, q_max, robot = declared["q_min"], declared["q_max"], declared["robot"]
+            notes.append(f"robot {robot} declared by {DECLARATION}: its joint limits are used "
+                         f"(--robot none ignores them)")
     for d, file in enumerate(files):
         cols, q, t, file_notes = _read_csv(file)
         if names is not None and cols != names:
@@ -444,6 +451,32 @@ def load_franka_csv(path, *, end_tolerance: float = 0.05, target=None, repair: b
         raise _with_notes(e, notes + list(getattr(e, "notes", ()))) from None
     notes = list(dict.fromkeys(notes + list(demos.notes)))  # drop repeats, keep order
     return replace(demos, notes=tuple(notes))
+
+
+#: The file beside raw recordings (CSV) that declares the robot they come from (``lpvds record-demos``
+#: writes it): JSON with ``robot`` (a name) and ``q_min``, ``q_max`` (its joint limits [rad], one per column).
+DECLARATION = "recording.json"
+
+
+def declared_robot(path) -> dict | None:
+    """{'robot', 'q_min', 'q_max'} that ``DECLARATION`` beside the recordings at path (a folder, or a CSV
+    in one) declares, or None when there is none; a declaration that is not valid is a DataError."""
+    path = Path(path)
+    meta = (path if path.is_dir() else path.parent) / DECLARATION
+    if not meta.is_file():
+        return None
+    try:
+        d = json.loads(meta.read_text())
+        robot = d["robot"]
+        q_min, q_max = (np.asarray(d[k], dtype=float) for k in ("q_min", "q_max"))
+    except (ValueError, KeyError, TypeError) as e:
+        raise DataError(f"{meta}: not a robot declaration (JSON with 'robot', 'q_min', 'q_max'): "
+                        f"{type(e).__name__}: {e}") from None
+    if not (isinstance(robot, str) and robot and q_min.ndim == 1 and q_min.shape == q_max.shape
+            and np.all(np.isfinite(q_min)) and np.all(np.isfinite(q_max)) and np.all(q_min < q_max)):
+        raise DataError(f"{meta}: field 'robot', 'q_min' or 'q_max': a robot name and finite limits with "
+                        f"q_min < q_max, one per joint")
+    return {"robot": robot, "q_min": q_min, "q_max": q_max}
 
 
 def _with_notes(e: DataError, notes) -> DataError:

@@ -99,7 +99,7 @@ def test_limit_stretch_found_on_the_right_joint_with_the_robots_limits(xarm):
 
 def test_no_limit_cuts_without_robot_and_panda_limits_warned_on_another_arm(xarm):
     folder, _ = xarm
-    plain = load_demos(folder)
+    plain = load_demos(folder, robot="none")
     assert "joint limits: none applied" in "\n".join(plain.notes)
     assert not any("rests on its" in n for n in plain.notes)
     wrong = load_demos(folder, robot="panda")   # the Panda's limits on an xArm: false cuts, and a warning
@@ -157,7 +157,8 @@ README = [
     "lpvds learn panda-stack --robot panda --out panda-stack.npz --json",
     "lpvds record-demos xarm7 pour --out xarm7-pour",
     "lpvds learn xarm7-pour --robot xarm7 --out xarm7-pour.npz --json",
-    "lpvds learn xarm7-pour --out xarm7-pour-nolimits.npz --json",
+    "lpvds learn xarm7-pour --out xarm7-declared.npz --json",
+    "lpvds learn xarm7-pour --robot none --out xarm7-pour-nolimits.npz --json",
 ]
 
 
@@ -184,12 +185,38 @@ def test_every_generated_recording_is_learned_and_certified(readme_runs, robot, 
     assert (cwd / f"{robot}-{task}.npz").is_file()
 
 
-def test_learn_without_robot_applies_no_limits(readme_runs):
+def test_learn_with_robot_none_applies_no_limits(readme_runs):
     _, runs = readme_runs
-    r = runs["lpvds learn xarm7-pour --out xarm7-pour-nolimits.npz --json"]
+    r = runs["lpvds learn xarm7-pour --robot none --out xarm7-pour-nolimits.npz --json"]
     assert r.returncode == 0, r.stderr
     assert json.loads(r.stdout)["certified"] is True
     assert "data: joint limits: none applied" in r.stderr and "rests on its" not in r.stderr
+    assert "declared by recording.json" not in r.stderr
+
+
+def test_learn_without_robot_uses_the_robot_the_recording_declares(readme_runs, tmp_path):
+    cwd, runs = readme_runs
+    r = runs["lpvds learn xarm7-pour --out xarm7-declared.npz --json"]
+    assert r.returncode == 0, r.stderr
+    assert "data: robot xarm7 declared by recording.json" in r.stderr
+    assert "joint limits: the xarm7's" in r.stderr and "joint 4 rests on its lower limit" in r.stderr
+    explicit = runs["lpvds learn xarm7-pour --robot xarm7 --out xarm7-pour.npz --json"]
+    assert json.loads(r.stdout)["fit_rel_error"] == json.loads(explicit.stdout)["fit_rel_error"]
+    # check re-reads the data the way learn did: the declaration again
+    c = lpvds("check", cwd / "xarm7-declared.npz", cwd / "xarm7-pour", "--json", cwd=cwd)
+    assert c.returncode == 0, c.stdout + c.stderr
+
+
+def test_a_broken_declaration_is_named_and_nothing_is_written(xarm, tmp_path):
+    import shutil
+    folder = tmp_path / "rec"
+    shutil.copytree(xarm[0], folder)
+    meta = json.loads((folder / "recording.json").read_text())
+    meta["q_min"] = meta["q_min"][:3]
+    (folder / "recording.json").write_text(json.dumps(meta))
+    r = lpvds("learn", folder, "--out", tmp_path / "m.npz", "--workers", "0")
+    assert r.returncode == 2 and "recording.json" in r.stderr and "q_min" in r.stderr
+    assert not (tmp_path / "m.npz").exists()
 
 
 def test_learn_with_a_urdf_path_and_a_robot_of_the_wrong_size(xarm, tmp_path):
