@@ -13,9 +13,16 @@ an arm runs early, late, wide or slow, all its joints do. Coordinates of indepen
 3. clusters are merged greedily, always the pair with the largest z-score of their mean affinity
    against its null (the demos of one cluster permuted as a block), while z ≥ ``z_merge``;
 4. a subsystem reads a coordinate of another when their z-score is ≥ ``z_read`` (the sparsity
-   threshold for who reads whom).
+   threshold for who reads whom);
+5. a subsystem also reads what it needs to explain its own velocity: demos that do not differ
+   together can still be coupled in their shape (a joint that swings out and back while the others
+   move on is not a function of its own position). How well q̇_own is predicted from the
+   coordinates a subsystem sees is measured on held-out demos (k-nearest-neighbour regression,
+   leave demos out), and the coordinate that lowers that error most is added while it lowers it
+   by at least ``read_gain`` (relative) and 0.02 (absolute).
 
-The math is numpy on the demos only; no model is fitted.
+Steps 1-4 are numpy on the demos; step 5 uses scipy's k-d tree for the neighbours. No model of the
+DS is fitted.
 """
 
 from __future__ import annotations
@@ -83,10 +90,53 @@ def _demo_pairings(D: int, count: int, seed: int) -> np.ndarray:
     return perms[~np.all(perms == np.arange(D), axis=1)]
 
 
+def heldout_error(X: np.ndarray, Y: np.ndarray, folds: np.ndarray, cols: list[int], k: int = 10) -> float:
+    """Relative error Σ‖Ŷ − Y‖² / Σ‖Y‖² of predicting Y (S, m) from X[:, cols] (S, n) by inverse-distance
+    weighted k-nearest neighbours, each fold (folds (S,): a fold index per sample) predicted from the others."""
+    from scipy.spatial import cKDTree
+    err, Xc = 0.0, X[:, cols]
+    for f in np.unique(folds):
+        train, test = folds != f, folds == f
+        kk = min(k, int(train.sum()))
+        dist, idx = cKDTree(Xc[train]).query(Xc[test], k=kk)
+        dist, idx = dist.reshape(len(idx), kk), idx.reshape(len(idx), kk)
+        w = 1.0 / np.maximum(dist, 1e-12)
+        pred = np.einsum("sk,skm->sm", w, Y[train][idx]) / w.sum(axis=1, keepdims=True)
+        err += float(np.sum((pred - Y[test]) ** 2))
+    return err / max(float(np.sum(Y ** 2)), 1e-300)
+
+
+def explaining_reads(demos: Demos, layout: Layout, *, read_gain: float = 0.15, max_samples: int = 1000,
+                     n_folds: int = 5) -> Layout:
+    """The layout with, for each subsystem, the coordinates added to its reads that it needs to
+    predict its own velocity on held-out demos (step 5 of the module docstring; greedy forward
+    selection). Coordinates are relative to the target and scaled to unit standard deviation."""
+    stride = max(1, sum(len(x) for x in demos.x) // max_samples)
+    X = np.concatenate([x[::stride] for x in demos.x]) - demos.target
+    Y = np.concatenate([v[::stride] for v in demos.x_dot])
+    folds = np.concatenate([np.full(len(x[::stride]), d % n_folds) for d, x in enumerate(demos.x)])
+    scale = X.std(axis=0)
+    scale[scale < 1e-12 * max(1.0, scale.max())] = 1.0
+    X, Y = X / scale, Y / scale
+    subs = []
+    for sub in layout.subsystems:
+        seen, own = list(sub.owns) + list(sub.reads), list(sub.owns)
+        error = heldout_error(X, Y[:, own], folds, seen)
+        while len(seen) < layout.n:
+            trial = {j: heldout_error(X, Y[:, own], folds, seen + [j]) for j in range(layout.n) if j not in seen}
+            j, e = min(trial.items(), key=lambda kv: kv[1])
+            if e > error * (1 - read_gain) or error - e < 0.02:
+                break
+            seen, error = seen + [j], e
+        subs.append(Subsystem(sub.owns, tuple(sorted(seen[len(own):]))))
+    return Layout(layout.n, tuple(subs), layout.name)
+
+
 def propose_layout(demos: Demos, *, z_merge: float = 4.0, z_read: float = 4.0, pairings: int = 200,
-                   samples: int = 50, seed: int = 0) -> AutoLayout:
+                   samples: int = 50, seed: int = 0, read_gain: float | None = 0.15) -> AutoLayout:
     """The decomposition of the module docstring. z_merge, z_read: thresholds (null standard
-    deviations); pairings: random demo pairings for the null."""
+    deviations); pairings: random demo pairings for the null; read_gain: step 5's threshold (None:
+    no step 5)."""
     D, n = demos.n_demos, demos.x[0].shape[1]
     if D < 4:
         raise LayoutError(f"--layout auto compares how demonstrations differ: it needs at least 4, got {D}")
@@ -135,4 +185,7 @@ def propose_layout(demos: Demos, *, z_merge: float = 4.0, z_read: float = 4.0, p
         reads = [j for j in range(n) if j not in owns
                  and zscore(stats[owns, j].sum(axis=0) / len(owns)) >= z_read]
         subs.append(Subsystem(tuple(owns), tuple(reads)))
-    return AutoLayout(Layout(n, tuple(subs), "auto"), tuple(merges), z)
+    layout = Layout(n, tuple(subs), "auto")
+    if read_gain is not None and len(subs) > 1:
+        layout = explaining_reads(demos, layout, read_gain=read_gain)
+    return AutoLayout(layout, tuple(merges), z)

@@ -144,3 +144,25 @@ def test_stack_arms_weak_coupling_is_consistent():
     fd = np.gradient(coupled.x[d][:, 7:], dt, axis=0) - np.gradient(free.x[d][:, 7:], dt, axis=0)
     np.testing.assert_allclose(coupled.x_dot[d][:, 7:] - free.x_dot[d][:, 7:], fd, atol=0.05)
     np.testing.assert_array_equal(coupled.x[d][:, :7], free.x[d][:, :7])
+
+
+def test_a_coordinate_that_swings_out_and_back_reads_what_explains_it():
+    """x1 swings out and back (the same x1 on the way out and back, with opposite velocities) while x0
+    moves on; their widths vary independently from demo to demo, so the demos do not differ together
+    and steps 1-4 keep them apart. x1's velocity is not a function of x1, but it is one of (x0, x1):
+    step 5 makes subsystem {1} read coordinate 0, and only that."""
+    rng = np.random.default_rng(7)
+    t = np.arange(0.0, 6.0, 0.01)
+    u = np.clip((t - 0.5) / 4.0, 0, 1)
+    s, ds = u * u * (3 - 2 * u), 6 * u * (1 - u) / 4.0
+    xs, vs = [], []
+    for _ in range(12):
+        w0, w1 = rng.uniform(0.7, 1.3, size=2)
+        xs.append(np.column_stack([w0 * (1 - s), w1 * np.sin(np.pi * s)]))
+        vs.append(np.column_stack([-w0 * ds, w1 * np.pi * np.cos(np.pi * s) * ds]))
+    demos = from_arrays(np.array(xs), np.array(vs), t=t, target=np.zeros(2))
+    plain = propose_layout(demos, read_gain=None)
+    assert owners(plain.layout) == [{0}, {1}] and all(sub.p == 0 for sub in plain.layout.subsystems)
+    auto = propose_layout(demos)
+    reads = {sub.owns: sub.reads for sub in auto.layout.subsystems}
+    assert reads[(1,)] == (0,)
