@@ -41,7 +41,10 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     rng = random.Random(args.seed)
     demos = load_demos(OPENBOX)
-    reference = LPVDS("per-joint", max_rounds=4).fit_demos(demos).fit_rel_error_
+    # the negotiated LPV-DS's fit (σ ≡ 1): what a lost worker could change. The speed factor fitted
+    # after it turns the ~1e-10 differences in f between in-process and Zenoh solves into ~2e-4 of
+    # the total fit (measured at HEAD 7f853a5 on openbox, 4 rounds, no worker killed)
+    reference = LPVDS("per-joint", max_rounds=4).fit_demos(demos).fit_rel_error_lpv_
     endpoint = f"tcp/127.0.0.1:{free_loopback_port()}"
     lost, losses, walls = 0, 0, []
     with zenoh.open(zenoh.Config.from_json5(zenoh_config_json(listen=[endpoint]))) as session:
@@ -66,7 +69,7 @@ def main(argv=None) -> int:
                 t0 = time.perf_counter()
                 try:
                     est = LPVDS("per-joint", max_rounds=4, backend=backend, on_round=on_round).fit_demos(demos)
-                    ok = est.certificate_.certified and abs(est.fit_rel_error_ - reference) <= 1e-6 * reference
+                    ok = est.certificate_.certified and abs(est.fit_rel_error_lpv_ - reference) <= 1e-6 * reference
                 except Exception as e:  # a lost job, whatever the reason
                     ok = False
                     print(f"run {run}: {type(e).__name__}: {e}")

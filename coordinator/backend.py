@@ -3,9 +3,23 @@
 ``ZenohSubsystems`` is a backend for :class:`lpvds.learner.LPVDS`: ``start`` sends each
 subsystem's data slice to a live worker (round-robin; more subsystems than workers is normal),
 and calling it with a round's SolveRequests sends them all at once and collects the replies.
-A worker that disappears (liveliness DELETE) or does not answer in time loses its subsystems to
-the other workers, which get the slice again; every request carries (job, attempt) and an answer
-to a stale attempt is ignored.
+A worker that disappears (liveliness DELETE) or goes silent loses its subsystems to the other
+workers, which get the slice again; every request carries (job, attempt) and an answer to a stale
+attempt is ignored.
+
+Busy is told from missing by the workers' heartbeats (:mod:`subsystem_worker.worker`: a progress
+message every second while a worker holds queries). A query is waited for as long as its worker
+shows a sign of life: a heartbeat that names this job, or a verified answer. ``worker_timeout``
+[s] of silence (counted from the later of the query and the last sign of life) and the query
+goes to another worker; when none is left the job fails with :class:`WorkerTimeout`, naming the
+worker, the subsystem and how long it was silent. Heartbeats are claims, not proofs: one counts
+only when it decodes (wire schema, size limit), names the worker whose key it comes on, comes
+while that worker holds a live liveliness token and is not excluded, and lists this job; and
+however many come, a query is not waited for longer than ``max_busy`` [s] (default 30 ×
+worker_timeout) after its worker last delivered a verified answer (or after it was sent): a
+worker, or someone speaking for it, that reports itself busy but delivers nothing is treated as
+stalled. While a call lasts longer than ``progress_every`` [s], ``on_progress`` hears how many
+of its subsystems are done (a :class:`lpvds.learner.SolveProgress`) every ``progress_every``.
 
 No reply is trusted: every answer is decoded with limits (:mod:`lpvds.wire`) and checked by
 :func:`lpvds.verify.verify_solution` against the slice this coordinator sent (shapes, finiteness,
@@ -29,6 +43,7 @@ from typing import Callable, Sequence
 
 from lpvds import wire
 from lpvds.errors import LPVDSError, WireError
+from lpvds.learner import SolveProgress
 from lpvds.negotiation import SolveRequest
 from lpvds.subsystem import SolverSettings, SubsystemData, SubsystemSolution
 from lpvds.verify import ReplyRejected, SetupReference, max_components, verify_ready, verify_solution
@@ -43,35 +58,65 @@ class WorkerUntrusted(WorkerLost):
     """A worker's answers failed verification: it is excluded for the job (and its work re-sent)."""
 
 
+class WorkerSilent(WorkerLost):
+    """A worker showed no sign of life for worker_timeout, or stalled past max_busy, holding a query."""
+
+
+class WorkerTimeout(LPVDSError):
+    """The job failed because its workers went silent (or stalled) and none was left to take their
+    work. ``exit_code`` 4: the code ``lpvds learn`` exits with (lpvds.cli.EXIT_TIMEOUT)."""
+
+    exit_code = 4
+
+
 @dataclass
 class _Pending:
     subsystem: int
     worker: str
     attempt: int
     token: int                    # tells this query's replies from those of earlier ones
-    deadline: float
+    sent: float                   # monotonic time the query went out
     request: SolveRequest | None  # None: a setup
+    cancel: object = None         # the query's zenoh.CancellationToken
     answered: bool = False
     rejected: list = field(default_factory=list)   # why replies to this query failed verification
     errors: list = field(default_factory=list)     # reply_err reasons
 
 
 class ZenohSubsystems:
-    """Backend over an open zenoh Session. request_timeout [s] per query; wait_for_workers [s]
-    before a job without any live worker fails; on_event(str) hears about losses and re-sends."""
+    """Backend over an open zenoh Session. worker_timeout [s]: silence (no heartbeat, no answer)
+    after which a worker's query goes elsewhere; max_busy [s]: the longest a query is waited for
+    after its worker last delivered (default 30 × worker_timeout); wait_for_workers [s] before a
+    job without any live worker fails; on_event(str) hears about losses and re-sends;
+    on_progress(SolveProgress) hears, every progress_every [s] of a call that lasts longer, how
+    many subsystems are done."""
 
-    def __init__(self, session, *, request_timeout: float = 60.0, wait_for_workers: float = 10.0,
-                 max_attempts: int = 6, on_event: Callable[[str], None] | None = None):
+    def __init__(self, session, *, worker_timeout: float = 10.0, max_busy: float | None = None,
+                 wait_for_workers: float = 10.0, max_attempts: int = 6,
+                 on_event: Callable[[str], None] | None = None,
+                 on_progress: Callable[[SolveProgress], None] | None = None, progress_every: float = 2.0):
+        if not worker_timeout > 0:
+            raise LPVDSError(f"the worker time-out must be positive, got {worker_timeout!r} s")
         self.session = session
-        self.request_timeout = request_timeout
+        self.worker_timeout = float(worker_timeout)
+        self.max_busy = 30.0 * self.worker_timeout if max_busy is None else float(max_busy)
         self.wait_s = wait_for_workers
+        self.on_progress = on_progress
+        self.progress_every = progress_every
         self.max_attempts = max_attempts
         self.on_event = on_event or (lambda msg: None)
         self.job = secrets.token_hex(16)          # 128 random bits
         self.alive: set[str] = set()
         self.excluded: set[str] = set()           # workers whose replies failed verification
+        self.silenced: set[str] = set()           # workers that went silent holding a query (until they re-announce)
         self.rejections = 0
         self._lock = threading.Lock()
+        self._heard: dict[str, float] = {}       # worker -> when its last counted heartbeat came (monotonic)
+        self._delivered: dict[str, float] = {}   # worker -> when it last delivered a verified answer
+        self._status: dict[str, dict] = {}       # worker -> its last counted heartbeat
+        self.heartbeats = 0                      # counted
+        self.heartbeats_ignored = 0              # undecodable, for another job, or not from a live worker
+        self._heartbeat_sub = session.declare_subscriber(f"{KEY_PREFIX}/*/progress", self._on_progress)
         # history: tokens already present are reported too (a get with a short timeout can miss them)
         self._subscriber = session.liveliness().declare_subscriber(f"{KEY_PREFIX}/*", self._on_liveliness, history=True)
         for reply in session.liveliness().get(f"{KEY_PREFIX}/*", timeout=0.5):
@@ -80,6 +125,7 @@ class ZenohSubsystems:
         self.assignment: dict[int, str] = {}
         self.attempts: dict[int, int] = {}
         self.losses = 0
+        self.timeouts = 0
         self._inbox: queue.Queue = queue.Queue()   # (token, reply or None when the query closed)
         self._tokens = itertools.count()
         self._setup_tokens: dict[int, tuple[int, int]] = {}   # token -> (subsystem, setup generation)
@@ -98,8 +144,30 @@ class ZenohSubsystems:
         with self._lock:
             if sample.kind == zenoh.SampleKind.PUT:
                 self.alive.add(wid)
+                self.silenced.discard(wid)   # a worker that announces itself anew is heard again
             else:
                 self.alive.discard(wid)
+
+    def _on_progress(self, sample) -> None:
+        """A heartbeat (on a Zenoh thread): counted only when it decodes, names the worker whose key it
+        comes on, that worker is live and not excluded, and it lists this job."""
+        parts = str(sample.key_expr).split("/")
+        wid = parts[-2] if len(parts) >= 2 else ""
+        try:
+            if len(sample.payload) > wire.MAX_PROGRESS_BYTES:
+                raise WireError("too long")
+            msg = wire.decode_progress(sample.payload.to_bytes())
+        except (WireError, Exception):  # noqa: BLE001 - whatever anyone publishes there
+            with self._lock:
+                self.heartbeats_ignored += 1
+            return
+        with self._lock:
+            if msg["worker"] != wid or wid not in self.alive or wid in self.excluded or self.job not in msg["jobs"]:
+                self.heartbeats_ignored += 1
+                return
+            self.heartbeats += 1
+            self._heard[wid] = time.monotonic()
+            self._status[wid] = msg
 
     def live_workers(self) -> list[str]:
         """Workers present and not excluded for this job."""
@@ -135,6 +203,7 @@ class ZenohSubsystems:
 
     def close(self) -> None:
         self._subscriber.undeclare()
+        self._heartbeat_sub.undeclare()
 
     # -- queries ----------------------------------------------------------------------------------
     def _send(self, i: int, request: SolveRequest | None) -> _Pending:
@@ -143,6 +212,7 @@ class ZenohSubsystems:
                    else wire.encode_request(self.job, attempt, request, self.secrets[i]))
         import zenoh
         token = next(self._tokens)
+        cancel = zenoh.CancellationToken()
         if request is None:   # a new setup: what its replies must agree on starts afresh
             self._generation[i] = self._generation.get(i, -1) + 1
             self._reference[i] = SetupReference(set())
@@ -150,21 +220,41 @@ class ZenohSubsystems:
         handler = zenoh.handlers.Callback(lambda reply: self._inbox.put((token, reply)),
                                           lambda: self._inbox.put((token, None)))  # replies wake us: no polling
         # every queryable on the key gets the query and every answer comes back (no consolidation):
-        # an impostor on a worker's key cannot displace the real answer, verification sorts them out
-        self.session.get(f"{KEY_PREFIX}/{worker}/rpc", handler, payload=payload, timeout=self.request_timeout,
-                         target=zenoh.QueryTarget.ALL, consolidation=zenoh.ConsolidationMode.NONE)
-        return _Pending(i, worker, attempt, token, time.monotonic() + self.request_timeout + 1.0, request)
+        # an impostor on a worker's key cannot displace the real answer, verification sorts them out.
+        # The job id travels as the attachment too: the worker's heartbeats name the jobs it holds.
+        # Zenoh's own time-out only backs ours up (heartbeats keep a query alive up to max_busy).
+        self.session.get(f"{KEY_PREFIX}/{worker}/rpc", handler, payload=payload,
+                         timeout=self.max_busy + self.worker_timeout + 5.0, attachment=self.job.encode(),
+                         target=zenoh.QueryTarget.ALL, consolidation=zenoh.ConsolidationMode.NONE,
+                         cancellation_token=cancel)
+        return _Pending(i, worker, attempt, token, time.monotonic(), request, cancel)
+
+    @staticmethod
+    def _what(p: _Pending) -> str:
+        return f"subsystem {p.subsystem} ({'its setup' if p.request is None else f'round {p.request.round}'})"
 
     def _check(self, p: _Pending) -> None:
-        """Raise WorkerLost when p's worker left or its deadline passed."""
+        """Raise WorkerLost when p's worker left, WorkerSilent when it was silent for worker_timeout
+        or has delivered nothing for max_busy."""
         if p.worker in self.excluded:
             raise WorkerLost(f"worker {p.worker} is excluded for this job")
+        if p.worker in self.silenced:
+            raise WorkerSilent(f"worker {p.worker} went silent (above) holding {self._what(p)} too")
         if p.worker not in self.alive:
             raise WorkerLost(f"worker {p.worker} left")
-        if time.monotonic() > p.deadline:
+        now = time.monotonic()
+        with self._lock:
+            heard, delivered = self._heard.get(p.worker, 0.0), self._delivered.get(p.worker, 0.0)
+        silent = now - max(p.sent, heard, delivered)
+        if silent > self.worker_timeout:
             if p.rejected:
                 raise WorkerUntrusted("; ".join(dict.fromkeys(p.rejected)))
-            raise WorkerLost(f"worker {p.worker} did not answer within {self.request_timeout:g} s")
+            raise WorkerSilent(f"worker {p.worker} went silent holding {self._what(p)}: no heartbeat or answer "
+                               f"for {silent:.1f} s (worker time-out {self.worker_timeout:g} s)")
+        busy = now - max(p.sent, delivered)
+        if busy > self.max_busy:
+            raise WorkerSilent(f"worker {p.worker} held {self._what(p)} for {busy:.0f} s, reporting itself busy "
+                               f"without delivering an answer (at most {self.max_busy:g} s = 30 × the worker time-out)")
 
     def _interpret(self, p: _Pending, reply):
         """What reply (None: the query closed) means for p: the verified answer, or None to keep
@@ -177,7 +267,8 @@ class ZenohSubsystems:
                 raise WorkerUntrusted("; ".join(dict.fromkeys(p.rejected)))
             for reason in p.errors:
                 if reason == "Timeout":
-                    raise WorkerLost(f"worker {p.worker} did not answer within {self.request_timeout:g} s")
+                    raise WorkerSilent(f"worker {p.worker} did not answer {self._what(p)} within "
+                                       f"{self.max_busy + self.worker_timeout + 5.0:g} s")
                 if "has no setup" in reason:  # the worker restarted: give it the slice again
                     raise WorkerLost(reason)
             if p.errors:
@@ -222,16 +313,21 @@ class ZenohSubsystems:
         if (job, j) == (self.job, i) and 1 <= K <= max_components(self.settings, len(self.slices[i].x)):
             self._reference[i].K.add(K)
 
-    def _failed(self, i, k, p, items, needs_setup, launch, why: str, untrusted: bool = False) -> None:
-        self._reassign(p, why, untrusted)
+    def _failed(self, i, k, p, items, needs_setup, launch, why: str, untrusted: bool = False,
+                silent: bool = False) -> None:
+        if p.cancel is not None:
+            p.cancel.cancel()   # its late replies, if any, are not waited for
+        self._reassign(p, why, untrusted, silent)
         if items[k][1] is not None:
             needs_setup.add(i)
         launch(i)
 
-    def _reassign(self, p: _Pending, why: str, untrusted: bool = False) -> None:
+    def _reassign(self, p: _Pending, why: str, untrusted: bool = False, silent: bool = False) -> None:
         i = p.subsystem
         self.attempts[i] += 1
         self.losses += 1
+        if silent:
+            self.timeouts += 1
         if untrusted and p.worker not in self.excluded:
             self.rejections += 1
             with self._lock:
@@ -239,10 +335,15 @@ class ZenohSubsystems:
             self.on_event(f"worker {p.worker} sent a reply that fails verification: {why}; not used again for this job")
             why = f"worker {p.worker} excluded"
         if self.attempts[i] > self.max_attempts:
-            raise LPVDSError(f"subsystem {i} failed on {self.attempts[i]} workers; last: {why}")
+            raise (WorkerTimeout if silent else LPVDSError)(f"subsystem {i} failed on {self.attempts[i]} workers; "
+                                                            f"last: {why}; no model is written")
         with self._lock:
-            if p.worker in self.alive and "did not answer" in why:
+            if silent:
                 self.alive.discard(p.worker)  # treat a silent worker as gone for this job
+                self.silenced.add(p.worker)
+        if silent and not self.live_workers():
+            raise WorkerTimeout(f"{why}; no other worker is left to take its work, no model is written "
+                                f"(a slower worker: raise the time-out, lpvds learn --worker-timeout SECONDS)")
         workers = self.live_workers() or self._wait_for_workers()
         load = {w: sum(1 for v in self.assignment.values() if v == w) for w in workers}
         target = min(workers, key=lambda w: (w == p.worker, load[w], w))
@@ -264,45 +365,81 @@ class ZenohSubsystems:
             req = None if i in needs_setup else items[k][1]
             pending[i] = (k, self._send(i, req))
 
-        for i in queues:
-            launch(i)
-        while pending:
-            for i, (k, p) in list(pending.items()):
-                try:
-                    self._check(p)
-                except WorkerLost as e:
-                    self._failed(i, k, p, items, needs_setup, launch, str(e), isinstance(e, WorkerUntrusted))
-            try:
-                token, reply = self._inbox.get(timeout=0.05)
-            except queue.Empty:
-                continue
-            match = [(i, k, p) for i, (k, p) in pending.items() if p.token == token]
-            if not match:  # a reply or close of a query already dealt with
-                if token in self._setup_tokens:
-                    self._late_ready(token, reply)
-                continue
-            i, k, p = match[0]
-            try:
-                out = self._interpret(p, reply)
-            except WorkerLost as e:
-                self._failed(i, k, p, items, needs_setup, launch, str(e), isinstance(e, WorkerUntrusted))
-                continue
-            if out is None:
-                continue
-            p.answered = True
-            if p.rejected:  # a good answer and a bad one on the same key: someone else answers there
-                self.on_event(f"a reply on worker {p.worker}'s key fails verification ({p.rejected[0]}) while another "
-                              f"passes: another session answers on that key; the passing answer is used")
-            if p.request is None:
-                self.on_event(f"subsystem {i} ready on worker {p.worker}: K = {out['K']}, "
-                              f"mixture and Gram factor built in {out['setup_s']:.2f} s")
-            if p.request is None and items[k][1] is not None:   # the re-sent setup is in place
-                needs_setup.discard(i)
+        t_call = last_report = time.monotonic()
+        try:
+            for i in queues:
                 launch(i)
-                continue
-            answers[k] = out
-            queues[i].pop(0)
-            del pending[i]
-            if queues[i]:
-                launch(i)
+            while pending:
+                self._wait_step(items, answers, queues, pending, needs_setup, launch)
+                if self.on_progress is not None and time.monotonic() - last_report >= self.progress_every:
+                    last_report = time.monotonic()
+                    self.on_progress(self._progress(items, queues, pending, t_call))
+        finally:
+            for _, p in pending.values():   # a failed job: its queries are not waited for
+                if p.cancel is not None:
+                    p.cancel.cancel()
         return answers
+
+    def _progress(self, items, queues, pending, t_call) -> SolveProgress:
+        """How far this call is: subsystems done of those asked, and what each busy worker reports."""
+        rounds = {r.round for _, r in items if r is not None}
+        busy = []
+        with self._lock:
+            status = dict(self._status)
+        for w in sorted({p.worker for _, p in pending.values()}):
+            st = status.get(w)
+            if st is not None and st["job"] == self.job and st["subsystem"] >= 0:
+                busy.append(f"{w} on subsystem {st['subsystem']} for {st['busy_s']:.0f} s, {st['queued']} queued")
+            elif st is None:
+                busy.append(f"{w}: no heartbeat yet")
+            else:
+                busy.append(f"{w} busy with another job, {st['queued']} queued" if st["job"] not in ("", self.job)
+                            else f"{w} reading a message, {st['queued']} queued")
+        return SolveProgress("setup" if not rounds else "round", min(rounds) if rounds else None,
+                             sum(1 for q in queues.values() if not q), len(queues),
+                             time.monotonic() - t_call, tuple(busy))
+
+    def _wait_step(self, items, answers, queues, pending, needs_setup, launch) -> None:
+        """Check every pending query's worker, then take one reply (or wait 50 ms for one)."""
+        for i, (k, p) in list(pending.items()):
+            try:
+                self._check(p)
+            except WorkerLost as e:
+                self._failed(i, k, p, items, needs_setup, launch, str(e), isinstance(e, WorkerUntrusted),
+                             isinstance(e, WorkerSilent))
+        try:
+            token, reply = self._inbox.get(timeout=0.05)
+        except queue.Empty:
+            return
+        match = [(i, k, p) for i, (k, p) in pending.items() if p.token == token]
+        if not match:  # a reply or close of a query already dealt with
+            if token in self._setup_tokens:
+                self._late_ready(token, reply)
+            return
+        i, k, p = match[0]
+        try:
+            out = self._interpret(p, reply)
+        except WorkerLost as e:
+            self._failed(i, k, p, items, needs_setup, launch, str(e), isinstance(e, WorkerUntrusted),
+                         isinstance(e, WorkerSilent))
+            return
+        if out is None:
+            return
+        p.answered = True
+        with self._lock:
+            self._delivered[p.worker] = time.monotonic()   # a verified answer: the surest sign of life
+        if p.rejected:  # a good answer and a bad one on the same key: someone else answers there
+            self.on_event(f"a reply on worker {p.worker}'s key fails verification ({p.rejected[0]}) while another "
+                          f"passes: another session answers on that key; the passing answer is used")
+        if p.request is None:
+            self.on_event(f"subsystem {i} ready on worker {p.worker}: K = {out['K']}, "
+                          f"mixture and Gram factor built in {out['setup_s']:.2f} s")
+        if p.request is None and items[k][1] is not None:   # the re-sent setup is in place
+            needs_setup.discard(i)
+            launch(i)
+            return
+        answers[k] = out
+        queues[i].pop(0)
+        del pending[i]
+        if queues[i]:
+            launch(i)

@@ -222,9 +222,10 @@ def make_certs(folder: Path | str, names: list[str], *, hosts: dict[str, list[st
 def acl_config(roles: dict[str, str]) -> dict:
     """The router's ``access_control`` section for names by role (see deploy/router-acl.json5).
 
-    Workers may declare queryables and liveliness tokens on lpvds/worker/** and reply there;
-    coordinators may query lpvds/worker/**, watch and ask for worker tokens, and put
-    lpvds/job/**; everything else is denied. Zenoh matches cert_common_names exactly.
+    Workers may declare queryables and liveliness tokens on lpvds/worker/** and reply there, and
+    publish their heartbeats on lpvds/worker/*/progress; coordinators may query lpvds/worker/**,
+    watch and ask for worker tokens, subscribe to the heartbeats, and put lpvds/job/**; everything
+    else is denied. Zenoh matches cert_common_names exactly.
     """
     workers = sorted(n for n, r in roles.items() if r == "worker")
     coordinators = sorted(n for n, r in roles.items() if r == "coordinator")
@@ -240,14 +241,25 @@ def acl_config(roles: dict[str, str]) -> dict:
         {"id": "coordinator-out", "permission": "allow", "flows": ["egress"],
          "messages": ["reply", "liveliness_token", "declare_queryable", "liveliness_query"],
          "key_exprs": ["lpvds/worker/**"]},
+        # heartbeats (subsystem_worker.worker): workers put them, coordinators subscribe and receive
+        {"id": "worker-beat", "permission": "allow", "flows": ["ingress"],
+         "messages": ["put"], "key_exprs": ["lpvds/worker/*/progress"]},
+        {"id": "worker-beat-interest", "permission": "allow", "flows": ["egress"],
+         "messages": ["declare_subscriber"], "key_exprs": ["lpvds/worker/*/progress"]},
+        {"id": "coordinator-beat-in", "permission": "allow", "flows": ["ingress"],
+         "messages": ["declare_subscriber"], "key_exprs": ["lpvds/worker/*/progress"]},
+        {"id": "coordinator-beat-out", "permission": "allow", "flows": ["egress"],
+         "messages": ["put"], "key_exprs": ["lpvds/worker/*/progress"]},
     ]
     subjects, policies = [], []
     if workers:
         subjects.append({"id": "workers", "cert_common_names": workers})
-        policies.append({"id": "workers", "rules": ["worker-in", "worker-out"], "subjects": ["workers"]})
+        policies.append({"id": "workers", "rules": ["worker-in", "worker-out", "worker-beat", "worker-beat-interest"],
+                         "subjects": ["workers"]})
     if coordinators:
         subjects.append({"id": "coordinators", "cert_common_names": coordinators})
-        policies.append({"id": "coordinators", "rules": ["coordinator-in", "coordinator-job", "coordinator-out"],
+        policies.append({"id": "coordinators", "rules": ["coordinator-in", "coordinator-job", "coordinator-out",
+                                                         "coordinator-beat-in", "coordinator-beat-out"],
                          "subjects": ["coordinators"]})
     return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects, "policies": policies}
 

@@ -1,6 +1,9 @@
-"""Screenshot of the served Rerun web viewer showing a simulated run, in headless Chromium (loopback only).
+"""Screenshots of the served Rerun web viewer, in headless Chromium (loopback only).
 
-    python docs/screenshot.py MODEL --out docs/rerun-viewer.png
+    python docs/screenshot.py MODEL --out docs/rerun-viewer.png     a simulated run of MODEL
+    python docs/screenshot.py --solve --out docs/live-solve.png     a learn, live: `lpvds learn
+        openbox.npz --rerun --serve` (two local Zenoh workers) is frozen (SIGSTOP) after the line of
+        its round --after-round, the viewer at its printed URL is captured, then the learn goes on
 
 Needs Debian's chromium (/usr/bin/chromium). The viewer is served by the rerun CLI on 127.0.0.1.
 
@@ -137,7 +140,7 @@ def spread(png: bytes) -> int:
 
 def capture(url: str, out: Path, *, width: int, height: int, wait_ms: int, min_ms: int = 8000) -> None:
     """Open ``url`` in headless Chromium and write a PNG once the viewer has drawn and settled."""
-    with tempfile.TemporaryDirectory() as profile:
+    with tempfile.TemporaryDirectory(ignore_cleanup_errors=True) as profile:  # chromium may still write there
         proc = subprocess.Popen(["/usr/bin/chromium", *CHROMIUM_FLAGS, f"--user-data-dir={profile}",
                                  f"--window-size={width},{height}", "about:blank"],
                                 stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
@@ -184,14 +187,53 @@ def capture(url: str, out: Path, *, width: int, height: int, wait_ms: int, min_m
     out.write_bytes(png)
 
 
+def capture_live_solve(out: Path, *, width: int, height: int, wait_ms: int, after_round: int = 4) -> None:
+    """Run `lpvds learn ... --rerun --serve` and capture its viewer mid-solve (frozen after a round's line)."""
+    import signal
+    env = dict(os.environ, TELEMETRY_ENABLED="false", PYTHONPATH=str(ROOT))
+    with tempfile.TemporaryDirectory() as tmp:
+        learn = subprocess.Popen([sys.executable, "-m", "lpvds.cli", "learn", str(OPENBOX), "--out", f"{tmp}/m.npz",
+                                  "--rerun", "--serve", "--workers", "2", "--rounds", "6"], stdout=subprocess.PIPE,
+                                 stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, text=True, env=env,
+                                 start_new_session=True)
+        try:
+            url = None
+            for line in learn.stdout:
+                print(line, end="", file=sys.stderr)
+                if line.startswith("rerun web viewer: "):
+                    url = line.split()[3]
+                if line.startswith(f"round {after_round:2d} "):
+                    break
+            else:
+                raise RuntimeError("the learn ended before the round")
+            os.kill(learn.pid, signal.SIGSTOP)   # mid-solve: the capture shows the rounds so far, live
+            try:
+                capture(url, out, width=width, height=height, wait_ms=wait_ms)
+            finally:
+                os.kill(learn.pid, signal.SIGCONT)
+        finally:
+            os.killpg(learn.pid, signal.SIGTERM)
+            learn.wait(30)
+
+
 def main() -> int:
     ap = argparse.ArgumentParser()
-    ap.add_argument("model", type=Path)
-    ap.add_argument("--out", type=Path, default=ROOT / "docs" / "rerun-viewer.png")
+    ap.add_argument("model", type=Path, nargs="?", help="a 7-D model to simulate (not with --solve)")
+    ap.add_argument("--solve", action="store_true", help="capture a learn's live solve view instead")
+    ap.add_argument("--after-round", type=int, default=4, help="with --solve: freeze the learn after this round")
+    ap.add_argument("--out", type=Path, help="default: docs/rerun-viewer.png, with --solve docs/live-solve.png")
     ap.add_argument("--wait-ms", type=int, default=90000, help="longest wait for the viewer to draw and settle")
     ap.add_argument("--size", default="1600x1000", help="viewport WIDTHxHEIGHT in CSS pixels")
     args = ap.parse_args()
     width, height = map(int, args.size.lower().split("x"))
+    if args.solve:
+        out = (args.out or ROOT / "docs" / "live-solve.png").resolve()
+        capture_live_solve(out, width=width, height=height, wait_ms=args.wait_ms, after_round=args.after_round)
+        print(f"screenshot written to {out}")
+        return 0
+    if args.model is None:
+        ap.error("give MODEL (or --solve)")
+    args.out = args.out or ROOT / "docs" / "rerun-viewer.png"
     model, demos, robot = Model.load(args.model), load_demos(OPENBOX), load_panda()
     result = simulate(robot, model.f, demos.x[0][0], model.target, seconds=20)
     viewer = WebViewer()

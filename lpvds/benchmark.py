@@ -62,17 +62,22 @@ def run_row(demos: Demos, name: str, layout, method: str, *, workers: int = 1) -
     scores = score_rollouts(est.model_, demos)
     return {"data": name, "n": est.model_.n, "layout": est.layout_.name, "method": method,
             "K": max(p.mixture.n_components for p in est.model_.parts), "fit_rel_error": est.fit_rel_error_,
-            "rmse": scores.rmse, "dtw": scores.dtw, "converged": scores.converged,
+            "rmse": scores.rmse, "dtw": scores.dtw, "converged": bool(scores.converged == 1.0),
+            "converged_fraction": scores.converged,
             "certified": bool(est.certificate_.certified), "margin": est.certificate_.margin, "wall_s": wall,
             "makespan_s": makespan, "workers": workers}
 
 
+MIN_EXPONENT_POINTS = 3  # a line through two points always fits: no evidence of a power law
+
+
 def fitted_exponents(rows: list[dict]) -> dict:
-    """Slope of log(time) against log(n) per series (makespan for compositional, wall otherwise)."""
+    """Slope of log(time) against log(n) per series (makespan for compositional, wall otherwise),
+    least squares over its rows; only for a series with at least 3 distinct n."""
     out = {}
     for method in sorted({series(r) for r in rows}):
         pts = [(r["n"], r["makespan_s"]) for r in rows if series(r) == method and r["makespan_s"] > 0]
-        if len({n for n, _ in pts}) >= 2:
+        if len({n for n, _ in pts}) >= MIN_EXPONENT_POINTS:
             n, t = np.array(pts, dtype=float).T
             out[method] = float(np.polyfit(np.log(n), np.log(t), 1)[0])
     return out
@@ -110,10 +115,18 @@ def compare(a: Path, b: Path) -> str:
 
 
 def plot(rows: list[dict], path: Path) -> Path:
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    fig, ax = plt.subplots(figsize=(6, 4.2))
+    """Write the log-log PNG of time against n (:func:`bench_figure`); returns the path."""
+    from lpvds.plotting import _save_png
+    return _save_png(bench_figure(rows), path)
+
+
+def bench_figure(rows: list[dict]):
+    """Time [s] against n, log-log, one curve per series; ticks at the n measured and plain numbers
+    (7, 14, 28; 0.5, 1, 2 s), not powers of ten; a series' exponent in its label when it has ≥ 3 n."""
+    from matplotlib.figure import Figure   # no pyplot: no global state, no GUI backend
+    from matplotlib.ticker import FixedLocator, FuncFormatter, LogLocator, NullFormatter
+    fig = Figure(figsize=(6, 4.2), layout="constrained")
+    ax = fig.subplots()
     exps = fitted_exponents(rows)
     styles = {"compositional": "o-", "monolithic": "s--", "lstsq": "^:"}
     for method in sorted({series(r) for r in rows}, key=lambda m: (m not in styles, m)):
@@ -123,14 +136,15 @@ def plot(rows: list[dict], path: Path) -> Path:
             n, t = zip(*pts)
             label = method + (f" (∝ n^{exps[method]:.2f})" if method in exps else "")
             ax.loglog(n, t, style, label=label)
+    plain = FuncFormatter(lambda v, _: f"{v:g}")
+    ax.xaxis.set_major_locator(FixedLocator(sorted({r["n"] for r in rows})))
+    ax.xaxis.set_major_formatter(plain)
+    ax.xaxis.set_minor_formatter(NullFormatter())
+    ax.yaxis.set_major_locator(LogLocator(base=10, subs=(1.0, 2.0, 5.0)))
+    ax.yaxis.set_major_formatter(plain)
+    ax.yaxis.set_minor_formatter(NullFormatter())
     ax.set_xlabel("state dimension n")
     ax.set_ylabel("time [s] (compositional: makespan)")
     ax.grid(True, which="both", alpha=0.3)
-    ax.legend()
-    fig.tight_layout()
-    path = Path(path)
-    tmp = path.with_name(f".{path.name}.tmp.png")
-    fig.savefig(tmp, dpi=110)
-    plt.close(fig)
-    tmp.replace(path)
-    return path
+    ax.legend(fontsize=8)
+    return fig

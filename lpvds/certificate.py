@@ -4,7 +4,7 @@ A model is certified only when all of these hold:
   * every Theorem-2 LMI: λ_max(L_ki) < 0 for every subsystem i and component k;
   * the μ-LMI: λ_max(Σ μ_i T_iᵀ D_i T_i) ≤ 0, with every μ_i > 0;
   * every P_i ≻ 0;
-  * with a speed factor σ (ẋ = σ(V) f, :mod:`lpvds.speed`): every stored pace coefficient in
+  * with a speed factor σ (ẋ = σ(x) f, :mod:`lpvds.speed`): every stored pace coefficient in
     (0, 1], hence σ ≥ 1 at every state (σ is 1 over a convex combination of them), so that the
     LMIs' ∇V·f ≤ −ξV gives σ ∇V·f ≤ −ξV;
   * V̇ + ξV ≤ 0 on the training data and on sampled states in the data's bounding box,
@@ -114,3 +114,18 @@ def check(model, data_q: np.ndarray | None = None, *, n_samples: int = 100_000, 
                  -vd_data if np.isfinite(vd_data) else np.inf, -vd_samp if np.isfinite(vd_samp) else np.inf)
     return Certificate(not failures, float(margin), tuple(lmi_max), comp_max, tuple(p_min), float(mu.min()),
                        vd_data, vd_samp, m, tuple(failures), speed_min)
+
+
+def mixture_box(model, n_sigma: float = 3.0) -> tuple[np.ndarray, np.ndarray]:
+    """A sampling box (lo, hi), each (n,) in data units, for a model that records none: the union,
+    over every subsystem's mixture components, of mean ± n_sigma σ per coordinate (σ² the diagonal
+    of the component's covariance, on the coordinates its γ_k reads), and the attractor."""
+    lo, hi = np.zeros(model.n), np.zeros(model.n)    # the attractor is the origin of the scaled state
+    for sub, part in zip(model.layout.subsystems, model.parts):
+        mix = part.mixture
+        cols = list(sub.owns) + (list(sub.reads) if mix.means.shape[1] > len(sub.owns) else [])
+        U = np.asarray(mix.precisions_cholesky, float)
+        sd = np.sqrt(np.stack([np.diag(np.linalg.inv(u @ u.T)) for u in U]))    # (K, d)
+        lo[cols] = np.minimum(lo[cols], (mix.means - n_sigma * sd).min(axis=0))
+        hi[cols] = np.maximum(hi[cols], (mix.means + n_sigma * sd).max(axis=0))
+    return model.scaling.from_scaled(lo), model.scaling.from_scaled(hi)

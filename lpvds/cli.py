@@ -16,9 +16,11 @@ import numpy as np
 
 from lpvds import extras
 from lpvds.errors import LPVDSError
+from lpvds.layout import PER_JOINT_UP_TO, default_layout
 from lpvds.procs import Stopped, on_stop, stop_on_signals
 
 EXIT_OK, EXIT_ERROR, EXIT_NOT_CERTIFIED = 0, 2, 3
+EXIT_TIMEOUT = 4   # learn: workers went silent past --worker-timeout and none was left (coordinator.backend.WorkerTimeout)
 
 
 def _stoppable(cmd):
@@ -48,6 +50,55 @@ def _finite(x):
 def _say(args, *lines):
     if not getattr(args, "quiet", False):
         print(*lines, sep="\n", file=sys.stderr if args.json else sys.stdout)
+    ticker = getattr(args, "ticker", None)
+    if ticker is not None:   # learn: something was said, the "still working" clock starts again
+        ticker.said()
+
+
+class _Ticker:
+    """While a learn runs: when nothing has been said for ``every`` seconds (a long stage between
+    rounds: the layout proposal, the budget projection, the composition, the checks), one line
+    "still working: STAGE" (on stderr with --json), so that a terminal hears from it at least
+    every ``every`` seconds. ``stage`` is set by cmd_learn as it goes."""
+
+    def __init__(self, args, every: float = 3.0):
+        import threading
+        self.args, self.every, self.stage = args, every, "loading the data"
+        self.t0 = self.last = time.monotonic()
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="lpvds-ticker", daemon=True)
+
+    def said(self) -> None:
+        self.last = time.monotonic()
+
+    def at(self, stage: str) -> None:
+        self.stage = stage
+
+    def _run(self) -> None:
+        while not self._stop.wait(0.25):
+            if time.monotonic() - self.last >= self.every:
+                _say(self.args, f"  still working: {self.stage} ({time.monotonic() - self.t0:.0f} s since the start)")
+                (sys.stderr if self.args.json else sys.stdout).flush()
+
+    def __enter__(self):
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc):
+        self._stop.set()
+        self._thread.join(1.0)
+
+
+def _ticking(cmd):
+    """Run ``cmd`` with a _Ticker on args.ticker (stopped when it returns or raises)."""
+    @functools.wraps(cmd)
+    def run(args):
+        with _Ticker(args) as args.ticker:
+            try:
+                return cmd(args)
+            finally:
+                args.ticker = None
+    return run
 
 
 # -- learn ----------------------------------------------------------------------------------------
@@ -84,13 +135,22 @@ def _speed_line(sp: dict, fitted: bool) -> str:
     return f"speed factor σ in [{sp['s_min']:.2f}, {sp['s_max']:.2f}]: {worst} (without σ: {sp['ratio_before']:.2f} ×)"
 
 
+def _uncertified_line(args) -> str:
+    lstsq = " (--method lstsq has no stability constraint)" if args.method == "lstsq" else ""
+    return (f"{args.out} is NOT CERTIFIED{lstsq}: written because you asked for it, but nothing proves that "
+            f"its motions converge; `lpvds simulate` refuses it (exit 3) unless given --allow-uncertified")
+
+
 @_stoppable
+@_ticking
 def cmd_learn(args) -> int:
     from lpvds.data import load_demos
     from lpvds.learner import LPVDS
 
     if args.rerun:
         extras.require("learn --rerun", "runtime", ("rerun",))
+    if getattr(args, "publish", None) is not None:   # checked before any work: nothing written on bad flags
+        _check_publish(args)
     t0 = time.perf_counter()
     kw = {}
     if args.target:
@@ -111,8 +171,20 @@ def cmd_learn(args) -> int:
         raise
     for note in demos.notes:
         _say(args, f"data: {note}")
+    if args.layout is None:   # the default: the paper's per-joint layout on one arm, a proposed one above
+        args.layout = default_layout(demos.n)
+        if args.layout == "auto" and args.method == "compositional":
+            _say(args, f"layout: auto, the default above {PER_JOINT_UP_TO} joints ({demos.n} here; "
+                       f"--layout per-joint has every joint read all {demos.n - 1} others)")
+
+    def on_progress(p):   # inside a long setup or round: subsystems done so far
+        _say(args, f"  {p.describe()}")
+        (sys.stderr if args.json else sys.stdout).flush()
+        args.ticker.at(f"round {p.round}" if p.phase == "round" else "the subsystems' mixtures and Gram factors")
 
     def on_round(r):
+        args.ticker.at(f"after round {r.round}: the next round, or the composition (μ-LMI), the speed factor "
+                         f"and the certificate check")
         cert = f"  certified {r.certified_fit:.4f}" if r.certified_fit is not None else ""
         _say(args, f"round {r.round:2d}  rel. error {r.fit:.4f}{cert}  primal {r.primal:.2g}  dual {r.dual:.2g}  "
              f"margin {r.margin:.2g}  {r.wall_s * 1e3:.0f} ms")
@@ -125,13 +197,20 @@ def cmd_learn(args) -> int:
             args.rerun_url, zenoh_connect = args.connect, None
         else:
             args.rerun_url = None
-        rec, viewer = _rerun_target(args, Path(args.out).with_suffix(".solve.rrd"))
-        round_logger = RoundLogger(rec)
+        rec, viewer = _rerun_target(args, Path(args.out).with_suffix(".solve.rrd"), kind="solve")
+        backend = lambda: getattr(learner, "backend", None)   # noqa: E731 (the Zenoh backend, once there)
+        round_logger = RoundLogger(rec, workers=lambda: getattr(backend(), "assignment", None),
+                                   resends=lambda: getattr(backend(), "losses", 0))
+        args.on_coordinator_event = round_logger.event
+        if viewer is not None:  # open it now: every round appears as it ends
+            print(f"rerun web viewer: {viewer.web_url}   (the solve, live; Ctrl-C stops it)",
+                  file=sys.stderr if args.json else sys.stdout, flush=True)
 
     def on_round_all(r):
-        on_round(r)
-        if round_logger:
+        if round_logger:  # in the viewer first, then on the terminal (who reads a line finds the round there)
             round_logger(r)
+        on_round(r)
+        (sys.stderr if args.json else sys.stdout).flush()
 
     n_comp = args.components if args.components == "auto" else int(args.components)
     learner = LPVDS(args.layout, args.method, n_components=n_comp, xi=args.xi, max_points=args.max_points,
@@ -142,10 +221,18 @@ def cmd_learn(args) -> int:
     args.connect = zenoh_connect
     distributed = args.method == "compositional" and (args.connect or args.zenoh_config or getattr(args, "listen", None)
                                                       or args.workers > 0)
+    args.ticker.at(("proposing the layout from the demos, then " if args.layout == "auto" else "")
+                     + "the subsystems' mixtures and Gram factors")
     if distributed:
+        args.on_progress = on_progress
         _fit_distributed(args, learner, demos)
     else:
-        learner.fit_demos(demos)
+        from lpvds.learner import LocalSubsystems
+        learner.backend = LocalSubsystems(on_progress=on_progress)
+        try:
+            learner.fit_demos(demos)
+        finally:
+            learner.backend.close()
     model, cert, tm = learner.model_, learner.certificate_, learner.timings_
     if learner.auto_layout_ is not None:
         _say(args, learner.auto_layout_.describe(tuple(demos.names)))
@@ -156,6 +243,12 @@ def cmd_learn(args) -> int:
     model.provenance["starts"] = [x[0].tolist() for x in demos.x]
     # how the data were loaded (attractor, joint limits): `lpvds check MODEL DATA` loads them the same way
     model.provenance["load"] = {k: (np.asarray(v, float).tolist() if k != "robot" else v) for k, v in kw.items()}
+    if getattr(demos, "robot", ""):   # the robot the data declare (lpvds demos): simulate drives it
+        model.provenance["robot"] = demos.robot
+    args.ticker.at("the exact proof of the certificate, then writing the model")
+    from lpvds.exact import prove      # after learn_s was measured: its own time (exact_s)
+    exact = prove(model)
+    model.exact = exact.to_dict()
     model.save(args.out)
     wall = time.perf_counter() - t0
     if round_logger:
@@ -173,6 +266,7 @@ def cmd_learn(args) -> int:
              f"μ-LMI λmax {cert.composition_max:.3g}, worst (V̇+ξV)/V {max(cert.vdot_data_max, cert.vdot_sample_max):.3g} "
              f"on data + {cert.n_samples} samples",
          *[f"  - {f}" for f in cert.failures],
+         _exact_line(exact, model.speed is not None),
          f"fit relative error {learner.fit_rel_error_:.4f}"
          + ("" if model.speed is None else f" (of σf; f alone {learner.fit_rel_error_lpv_:.4f})")
          + f"  MSE {learner.mse_:.4g}  ({args.method}, {learner.layout_.name}, {len(learner.rounds_)} rounds)",
@@ -180,11 +274,17 @@ def cmd_learn(args) -> int:
          f"time: data {tm.data_s:.3f} s, mixtures {tm.mixtures_s:.3f} s, subsystem solves {tm.solves_s:.3f} s, "
          f"composition {tm.composition_s:.3f} s (speed factor {tm.speed_s:.3f} s), check {tm.check_s:.3f} s  (learn {tm.total_s:.3f} s; "
          f"+ {tm.imports_s + getattr(args, 'startup_s', 0.0):.2f} s start-up: importing and warming cvxpy, scikit-learn)",
-         f"model written to {args.out}")
+         f"model written to {args.out}",
+         *([] if cert.certified else [_uncertified_line(args)]))
+    if not cert.certified and getattr(args, "quiet", False):   # said even with --quiet
+        print(_uncertified_line(args), file=sys.stderr)
+    published = _publish(args, model, cert) if getattr(args, "publish", None) is not None else None
     if args.json:
         print(_json({"certified": cert.certified, "fit_rel_error": learner.fit_rel_error_, "mse": learner.mse_,
+                     **({} if published is None else {"published": published}),
                      "fit_rel_error_lpv": learner.fit_rel_error_lpv_, "speed": model.provenance.get("speed"),
                      "margin": cert.margin, "wall_s": wall, "learn_s": tm.total_s, "rounds": len(learner.rounds_),
+                     "exact": exact.proved, "exact_s": exact.seconds, "exact_failures": list(exact.failures),
                      "n": model.n, "method": args.method, "layout": learner.layout_.name, "subsystems": rows,
                      "timings": {"imports_s": tm.imports_s, "data_s": tm.data_s, "mixtures_s": tm.mixtures_s, "solves_s": tm.solves_s,
                                  "composition_s": tm.composition_s, "speed_s": tm.speed_s, "check_s": tm.check_s},
@@ -194,7 +294,16 @@ def cmd_learn(args) -> int:
                      "failures": list(cert.failures), "out": str(args.out)}))
     if rec is not None:
         _finish_rerun(args, rec, viewer)
-    return EXIT_OK if cert.certified else EXIT_NOT_CERTIFIED
+    return EXIT_OK if cert.certified and exact.proved else EXIT_NOT_CERTIFIED
+
+
+def _exact_line(exact, speed: bool) -> str:
+    """One line: the exact proof's verdict (an lpvds.exact.ExactResult), or the first inequality it failed."""
+    if exact.proved:
+        return (f"exact: proved in rational arithmetic (every Theorem-2 LMI, the μ-LMI, every P_i"
+                f"{', σ ≥ 1' if speed else ''}; {exact.matrices} matrices, {exact.seconds:.3f} s)")
+    more = f" (and {len(exact.failures) - 1} more)" if len(exact.failures) > 1 else ""
+    return f"exact: NOT PROVED: {exact.failures[0]}{more}"
 
 
 def _zenoh_conf(mode: str, listen: list[str], connect: list[str], config: Path | None = None, *,
@@ -240,7 +349,10 @@ def _fit_distributed(args, learner, demos) -> None:
     from coordinator.zenoh_config import ZenohUnreachable, open_session
     from lpvds.learner import import_solvers
 
-    events = lambda msg: _say(args, f"coordinator: {msg}")
+    def events(msg):
+        _say(args, f"coordinator: {msg}")
+        if getattr(args, "on_coordinator_event", None):  # learn --rerun: in the solve's log too
+            args.on_coordinator_event(msg)
     workers = None
     listen = getattr(args, "listen", None) or []
     if args.connect or args.zenoh_config or listen:
@@ -269,7 +381,8 @@ def _fit_distributed(args, learner, demos) -> None:
         raise
     with session:
         try:
-            backend = ZenohSubsystems(session, wait_for_workers=wait, on_event=events)
+            backend = ZenohSubsystems(session, worker_timeout=args.worker_timeout, wait_for_workers=wait,
+                                      on_event=events, on_progress=getattr(args, "on_progress", None))
             if workers is not None:  # wait for all local workers (that are still running) to spread the work
                 deadline = time.monotonic() + wait
                 while (len(backend.live_workers()) < sum(p.poll() is None for p in workers.procs)
@@ -375,23 +488,24 @@ def cmd_certs(args) -> int:
 
 
 # -- simulate -------------------------------------------------------------------------------------
-def _rerun_target(args, default_rrd: Path):
-    """(recording, viewer) for --rrd / --serve / --connect URL. Until _finish_rerun, a stop signal
-    stops the viewer and drops the unfinished recording file (lpvds.procs.on_stop)."""
+def _rerun_target(args, default_rrd: Path, kind: str = "simulation"):
+    """(recording, viewer) for --rrd / --serve / --connect URL; kind: "simulation" or "solve" (the
+    blueprint the viewer opens on). Until _finish_rerun, a stop signal stops the viewer and drops the
+    unfinished recording file (lpvds.procs.on_stop)."""
     from runtime import viz
     viewer = None
     if getattr(args, "serve", False):
         from runtime.serve import WebViewer
         viewer = WebViewer()
         try:
-            rec = viz.open_recording(connect=viewer.grpc_url)
+            rec = viz.open_recording(connect=viewer.grpc_url, kind=kind)
         except BaseException:
             viewer.stop()
             raise
     elif getattr(args, "rerun_url", None):
-        rec = viz.open_recording(connect=args.rerun_url)
+        rec = viz.open_recording(connect=args.rerun_url, kind=kind)
     else:
-        rec = viz.open_recording(rrd=args.rrd or default_rrd)
+        rec = viz.open_recording(rrd=args.rrd or default_rrd, kind=kind)
     try:
         rec._lpvds_abandon = lambda: _abandon_rerun(rec, viewer, wait=False)
         on_stop.append(rec._lpvds_abandon)
@@ -422,10 +536,11 @@ def _finish_rerun(args, rec, viewer) -> Path | None:
         on_stop.remove(rec._lpvds_abandon)
     path = viz.close_recording(rec)
     if path is not None:
-        _say(args, f"rerun recording written to {path}  (open it with: rerun {path})")
+        _say(args, f"rerun recording written to {path}  (open it with: rerun --bind 127.0.0.1 {path})")
     if viewer is not None:
-        print(f"rerun web viewer: {viewer.web_url}   (Ctrl-C stops it)", file=sys.stderr if args.json else sys.stdout,
-              flush=True)
+        still = "still serving " if getattr(args, "on_coordinator_event", None) else ""  # learn printed it first
+        print(f"rerun web viewer: {still}{viewer.web_url}   (Ctrl-C stops it)",
+              file=sys.stderr if args.json else sys.stdout, flush=True)
         try:
             while viewer.proc.poll() is None:
                 time.sleep(0.5)
@@ -450,17 +565,29 @@ def _check_limits(robot, q: np.ndarray, what: str, dt: float | None = None) -> N
                      f"{len(q)} states outside); not simulated")
 
 
+def _simulated_robot(args, model):
+    """simulate's robot: --robot, else the one the model's data declared, else the Panda for a 7-D model."""
+    from runtime.robot import robot_for
+    name = getattr(args, "robot", None) or model.provenance.get("robot") or ("panda" if model.n == 7 else None)
+    if name is None:
+        raise LPVDSError(f"{args.model} is a {model.n}-D model; the simulated Panda has 7 joints (the model's data "
+                         f"name no robot: give --robot baxter|g1|talos|URDF for another robot)")
+    return robot_for(name, model.n, tuple(model.names), what=str(args.model))
+
+
 @_stoppable
 def cmd_simulate(args) -> int:
     extras.require("simulate", "runtime", ("pinocchio", "rerun"))
     from lpvds.model import Model
     from runtime import viz
-    from runtime.robot import load_panda
     from runtime.simulation import Push, simulate
 
     model = Model.load(args.model)
-    if model.n != 7:
-        raise LPVDSError(f"{args.model} is a {model.n}-D model; the simulated Panda has 7 joints")
+    robot = _simulated_robot(args, model)
+    certified, refusal = _certified_or_refuse(args, model, "simulate")
+    if refusal:   # never an uncertified model by accident
+        print(refusal, file=sys.stderr)
+        return EXIT_NOT_CERTIFIED
     demos = None
     if args.data:
         from lpvds.data import load_demos
@@ -472,7 +599,6 @@ def cmd_simulate(args) -> int:
         q0 = np.array(model.provenance["starts"][min(args.start, len(model.provenance["starts"]) - 1)])
     else:
         raise LPVDSError("give --data DEMOS: the model file does not record where its demonstrations start")
-    robot = load_panda()
     _check_limits(robot, q0[None], "the start configuration")
     _check_limits(robot, np.asarray(model.target)[None], "the model's target (its attractor)")
     from runtime.simulation import plan_trajectory   # the plan simulate() tracks, checked before the run
@@ -481,29 +607,175 @@ def cmd_simulate(args) -> int:
     _check_limits(robot, plan, "the planned path (the DS integrated from the start)", dt=0.01)
     push = None
     if args.push is not None:
-        tau = np.zeros(7)
+        tau = np.zeros(robot.nq)
         tau[[1, 3]] = args.push_torque
         push = Push(args.push, tau, args.push_duration)
     result = simulate(robot, model.f, q0, model.target, mode=args.mode, seconds=args.seconds, push=push)
     rec, viewer = _rerun_target(args, Path(args.model).with_suffix(".sim.rrd"))
+    limb_figures = {}
     try:
-        viz.log_joint_series(rec, demos, result)
-        viz.log_task_space(rec, robot, demos, result, meshes=args.meshes)
+        if robot.name == "panda":
+            viz.log_joint_series(rec, demos, result)
+            viz.log_task_space(rec, robot, demos, result, meshes=args.meshes)
+        else:   # a multi-limb robot or a URDF: its meshes, one view per limb, every end effector's path
+            from runtime.limbs import log_simulation
+            limb_figures = log_simulation(rec, robot, demos, result)
     except BaseException:
         _abandon_rerun(rec, viewer)
         raise
-    summary = result.summary()
+    summary = {**result.summary(), "robot": robot.name, **limb_figures}
     _say(args, f"{args.mode}: {'converged' if result.converged else 'NOT converged'} after {summary['sim_seconds']:.2f} s "
                f"simulated; final error {result.final_error_rad:.2e} rad, tracking RMS {result.tracking_rms_rad:.2e} rad, "
                f"max |τ|/τ_max {result.max_torque_ratio:.2f}, realtime factor {result.realtime_factor:.0f}")
     if args.json:
-        print(_json({**summary, "mode": args.mode, "rrd": str(args.rrd or Path(args.model).with_suffix(".sim.rrd"))
+        print(_json({**summary, "certified": certified, "mode": args.mode, "rrd": str(args.rrd or Path(args.model).with_suffix(".sim.rrd"))
                      if not (args.serve or args.rerun_url) else None}))
     _finish_rerun(args, rec, viewer)
     return EXIT_OK  # a run that did not converge within --seconds is reported ("converged": false), not an error
 
 
+# -- runtime, learn --publish ---------------------------------------------------------------------
+def _check_publish(args) -> None:
+    if not args.publish or len(args.publish) > 200 or any(c in args.publish for c in "/*$?#"):
+        raise LPVDSError(f"--publish {args.publish!r}: a name of 1-200 characters without / * $ ? #")
+    if not (args.connect or args.zenoh_config or getattr(args, "listen", None)):
+        raise LPVDSError("--publish NAME needs a Zenoh endpoint: --connect EP (a router, with workers there), "
+                         "--listen EP or --zenoh-config FILE")
+
+
+def _publish(args, model, cert) -> dict:
+    """Publish a certified model on lpvds/model/NAME (runtime.live.publish_model); an uncertified one
+    is not published. Returns what happened, for --json."""
+    if not cert.certified:
+        _say(args, f"not published on lpvds/model/{args.publish}: the model is NOT CERTIFIED")
+        return {"name": args.publish, "sent": False, "reason": "not certified"}
+    from coordinator.zenoh_config import open_session
+    from runtime.live import MODEL_KEY, publish_model
+    listen = getattr(args, "listen", None) or []
+    conf = _zenoh_conf(getattr(args, "zenoh_mode", "peer"), listen, [args.connect] if args.connect else [],
+                       args.zenoh_config, role="coordinator", args=args)
+    seq = int(time.time() * 1000)
+    with open_session(conf, timeout=args.worker_timeout) as session:
+        matched = publish_model(session, args.publish, model, seq=seq, source=str(args.out))
+    key = MODEL_KEY.format(name=args.publish)
+    _say(args, f"model #{seq} published on {key}" + ("" if matched else " (no runtime subscribed within 5 s)"))
+    return {"name": args.publish, "key": key, "seq": seq, "sent": True, "subscriber": matched}
+
+
+def _parse_start(text: str | None):
+    if text is None:
+        return None
+    try:
+        return int(text)
+    except ValueError:
+        pass
+    try:
+        return np.array([float(v) for v in text.split(",")])
+    except ValueError:
+        raise LPVDSError(f"--start takes a demo index K or comma-separated joint values [rad], not {text!r}") from None
+
+
+@_zenoh_errors
+def cmd_runtime(args) -> int:
+    """The runtime process (runtime.live): waits for certified models, drives the simulated Panda."""
+    import signal
+    import threading
+    want_rerun = args.rerun or args.rrd is not None or args.serve or args.rerun_url
+    extras.require("runtime", "runtime", ("pinocchio",) + (("rerun",) if want_rerun else ()))
+    from coordinator.zenoh_config import open_session
+    from runtime import live
+    from runtime.robot import load_panda
+    if args.rerun and not (args.rrd or args.serve or args.rerun_url):
+        raise LPVDSError("--rerun needs --rrd FILE, --serve or --connect-viewer URL")
+    if args.seconds is not None and not args.seconds > 0:
+        raise LPVDSError(f"--seconds {args.seconds}: must be > 0")
+    if args.samples < 1:
+        raise LPVDSError(f"--samples {args.samples}: at least 1")
+    start = _parse_start(args.start)
+    stop = threading.Event()
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, lambda *_: stop.set())
+    sys.setswitchinterval(5e-4)   # the loop thread waits at most 0.5 ms for the others (default 5 ms)
+    conf = _zenoh_conf(args.mode, args.listen or [], args.connect or [], args.config, args=args)
+    robot = load_panda()
+    say = live.printer(sys.stderr if args.json else None)
+    if args.quiet:
+        say = lambda line: None  # noqa: E731
+    rec = viewer = None
+    if want_rerun:
+        rec, viewer = _rerun_target(args, Path("runtime.rrd"))
+        on_stop.remove(rec._lpvds_abandon)   # this command ends on its own stop event and keeps the recording
+        if viewer is not None:
+            print(f"rerun web viewer: {viewer.web_url}   (live; stops with the runtime)",
+                  file=sys.stderr if args.json else sys.stdout, flush=True)
+    summary = None
+    try:
+        session = open_session(conf, say=say, stop=stop)
+        if session is not None:
+            with session:
+                summary = live.run(session, args.name, robot, stop, start=start, seconds=args.seconds,
+                                   pace=not args.as_fast_as_possible, rec=rec, meshes=args.meshes, say=say,
+                                   n_samples=args.samples, allow_uncertified=args.allow_uncertified)
+    finally:
+        if rec is not None:
+            from runtime import viz
+            path = viz.close_recording(rec)
+            if path is not None:
+                say(f"rerun recording written to {path}  (open it with: rerun --bind 127.0.0.1 {path})")
+        if viewer is not None:
+            viewer.stop()
+    if summary is None:
+        say("stopped before any model came")
+    else:
+        say(f"stopped after {summary['sim_seconds']:.2f} s simulated ({summary['steps']} steps): "
+            f"{summary['deadline_misses']} deadline misses" + ("" if not args.as_fast_as_possible else " (not paced)")
+            + f", step p50 {summary['step_p50_us']:.0f} µs, p99 {summary['step_p99_us']:.0f} µs; "
+            f"models accepted {summary['accepted']}, refused {summary['refused']}")
+    if args.json:
+        print(_json({"name": args.name, "paced": not args.as_fast_as_possible, **(summary or {"steps": 0})}))
+    return EXIT_OK
+
+
 # -- check ----------------------------------------------------------------------------------------
+BOX_SOURCES = {"data": "the bounding box of the data given",
+               "recorded": "the bounding box of the training data (recorded in the model file)",
+               "mixtures": "the box of the model's own mixtures (means ± 3 σ of every component, and the target): "
+                           "the model file records no sampling box"}
+
+
+def _sampling_box(model, q: np.ndarray | None) -> tuple[tuple[np.ndarray, np.ndarray], str]:
+    """Where the V̇ check samples states, and why (a key of BOX_SOURCES): the data's bounding box,
+    else the one learn recorded, else the box of the model's own mixtures: never nowhere."""
+    from lpvds.certificate import mixture_box
+    if q is not None and len(q):
+        return (np.min(q, axis=0), np.max(q, axis=0)), "data"
+    box = model.provenance.get("box")
+    if box:
+        return (np.asarray(box[0], float), np.asarray(box[1], float)), "recorded"
+    return mixture_box(model), "mixtures"
+
+
+def _certified_or_refuse(args, model, what: str) -> tuple[bool, str | None]:
+    """Re-check ``model``'s certificate (as `lpvds check MODEL` does) before ``what`` uses it:
+    (certified, None) when it holds; else, without --allow-uncertified, (False, the refusal's
+    message: exit 3); with it, a warning on stderr and (False, None)."""
+    from lpvds.certificate import check
+    box, source = _sampling_box(model, None)
+    cert = check(model, n_samples=100_000, box=box)
+    if cert.certified:
+        return True, None
+    why = "; ".join(cert.failures) or "its certificate does not hold"
+    method = (model.provenance or {}).get("method")
+    how = f" (learned with --method {method})" if method == "lstsq" else ""
+    if getattr(args, "allow_uncertified", False):
+        print(f"lpvds {what}: warning: {args.model} is NOT certified{how}: {why}. Running it anyway "
+              f"(--allow-uncertified): nothing proves that its motions converge", file=sys.stderr, flush=True)
+        return False, None
+    return False, (f"lpvds {what}: refused: {args.model} is NOT certified{how}: {why}. Nothing proves that "
+                   f"its motions converge; `lpvds check {args.model}` says why. Run it anyway with "
+                   f"--allow-uncertified")
+
+
 def cmd_check(args) -> int:
     from lpvds.certificate import check
     from lpvds.model import Model, NonFiniteModelError
@@ -513,10 +785,10 @@ def cmd_check(args) -> int:
     except NonFiniteModelError as e:  # a model with NaN/inf certifies nothing: exit 3, one line
         _say(args, f"NOT CERTIFIED: {e}")
         if args.json:
-            print(_json({"certified": False, "margin": None, "failures": [str(e)]}))
+            print(_json({"certified": False, "margin": None, "failures": [str(e)],
+                         "exact": False if getattr(args, "exact", False) else None}))
         return EXIT_NOT_CERTIFIED
     demos = q = None
-    box = model.provenance.get("box")
     if args.data:
         from lpvds.data import load_demos
         load = dict(model.provenance.get("load") or {})   # the attractor and joint limits learn used
@@ -530,15 +802,22 @@ def cmd_check(args) -> int:
         if demos.n != model.n:
             raise LPVDSError(f"{args.data} has {demos.n} coordinates, the model {model.n}")
         q = np.concatenate(demos.x)
-        box = None
-    cert = check(model, q, n_samples=args.samples, box=(np.array(box[0]), np.array(box[1])) if box else None)
+    if args.samples < 1:
+        raise LPVDSError(f"--samples {args.samples}: at least 1 (with no sampled state V̇ is checked on nothing "
+                         f"but the data)")
+    box, box_source = _sampling_box(model, q)
+    cert = check(model, q, n_samples=args.samples, box=box)
     out = {"certified": cert.certified, "margin": cert.margin, **{k: v for k, v in cert.to_dict().items() if k not in ("certified", "margin")}}
     out["failures"] = list(cert.failures)
     lines = [f"{'certified' if cert.certified else 'NOT CERTIFIED'}: margin {cert.margin:.3g}",
              f"  Theorem-2 LMIs λmax per subsystem: {', '.join(f'{v:.3g}' for v in cert.lmi_max)}",
              f"  μ-LMI λmax {cert.composition_max:.3g}; min λ(P_i) {min(cert.p_min):.3g}; min μ {cert.mu_min:.3g}",
              f"  worst (V̇+ξV)/V: data {cert.vdot_data_max:.3g}, {cert.n_samples} samples {cert.vdot_sample_max:.3g}",
+             f"  sampled in {BOX_SOURCES[box_source]}",
              *[f"  - {f}" for f in cert.failures]]
+    out.update(box_source=box_source, box=[box[0].tolist(), box[1].tolist()])
+    exact_line = _check_exact(args, model, out)
+    lines.append(exact_line)
     causes = []
     if demos is not None:  # is it the model learned from these data? (digest, scaling, fit: lpvds.verify)
         from lpvds.verify import provenance_check
@@ -562,9 +841,28 @@ def cmd_check(args) -> int:
     out["vdot_data_max"] = _finite(out["vdot_data_max"])
     out["vdot_sample_max"] = _finite(out["vdot_sample_max"])
     _say(args, *lines)
+    if out["exact"] is False and getattr(args, "quiet", False):   # said even with --quiet
+        print(exact_line, file=sys.stderr)
     if args.json:
         print(_json(out))
-    return EXIT_OK if cert.certified and not causes else EXIT_NOT_CERTIFIED
+    return EXIT_OK if cert.certified and not causes and out["exact"] is not False else EXIT_NOT_CERTIFIED
+
+
+def _check_exact(args, model, out: dict) -> str:
+    """With --exact: prove the certificate in rational arithmetic (lpvds.exact) now; without: what
+    `lpvds learn` recorded in the model file (None: nothing). Sets out["exact"] (True, False or
+    None) and returns the line to print."""
+    if getattr(args, "exact", False):
+        from lpvds.exact import prove
+        ex = prove(model)
+        out.update(exact=ex.proved, exact_method=ex.method, exact_s=ex.seconds, exact_failures=list(ex.failures))
+        return _exact_line(ex, model.speed is not None)
+    rec = model.exact
+    out.update(exact=None if rec is None else rec["proved"])
+    if rec is None:
+        return "exact: not run (the model file records no exact proof; --exact runs it)"
+    return (f"exact: {'proved' if rec['proved'] else 'NOT PROVED'} when learned (as the model file records; "
+            f"--exact proves it again)")
 
 
 # -- plot -----------------------------------------------------------------------------------------
@@ -610,7 +908,7 @@ def cmd_demo(args) -> int:
                                     push=None, push_torque=20.0, push_duration=0.1, rrd=rrd, serve=False, rerun_url=None,
                                     meshes="visual"))
     print(f"\ndemo outputs in {out}/: {model_path.name} (model), {png.name} (demos in red, DS rollouts in blue), "
-          f"{rrd.name} (the simulated Panda: rerun {rrd})")
+          f"{rrd.name} (the simulated Panda: rerun --bind 127.0.0.1 {rrd})")
     return rc
 
 
@@ -655,6 +953,25 @@ def cmd_record_demos(args) -> int:
          f"learn them with: lpvds learn {args.out} --robot {meta['robot']} --out MODEL.npz")
     if args.json:
         print(_json(meta))
+    return EXIT_OK
+
+
+@_stoppable
+def cmd_demos(args) -> int:
+    """Coupled demonstrations on a multi-limb robot by whole-body IK (runtime.multilimb), written atomically."""
+    extras.require("demos", "runtime", ("pinocchio",))
+    from runtime.multilimb import write_demos
+    s = write_demos(args.task, args.robot, args.out, n_demos=args.demos, seed=args.seed)
+    check = (f"hands' relative pose constant to {s['relative_drift'][0] * 1e3:.2g} mm, "
+             f"{np.degrees(s['relative_drift'][1]):.2g}°" if "relative_drift" in s else
+             f"CoM inside the support polygon by ≥ {s['com_margin_m'] * 1e3:.0f} mm")
+    _say(args, f"{s['demos']} {s['task']} demos on {s['robot']} ({s['n']} joints, {s['samples']} samples, "
+               f"{min(s['durations_s']):.1f}-{max(s['durations_s']):.1f} s; IK error ≤ {s['ik_error'][0]:.1g} m, "
+               f"{s['ik_error'][1]:.1g} rad; {check}) written to {s['out']}",
+         f"learn them with: lpvds learn {s['out']} --layout {'per-arm' if s['task'] == 'carry' else 'auto'} "
+         f"--out MODEL.npz")
+    if args.json:
+        print(_json(s))
     return EXIT_OK
 
 
@@ -757,6 +1074,39 @@ def cmd_deploy_files(args) -> int:
     return EXIT_OK
 
 
+# -- examples -------------------------------------------------------------------------------------
+def example_files() -> dict[str, object]:
+    """{name: readable file} of the built-in example data (the package data of lpvds.examples,
+    in a wheel as in a checkout): the demonstrations and their NOTICE.md."""
+    from importlib import resources
+    return {e.name: e for e in sorted(resources.files("lpvds.examples").iterdir(), key=lambda e: e.name)
+            if e.is_file() and not e.name.startswith((".", "__")) and not e.name.endswith((".py", ".pyc"))}
+
+
+def cmd_examples(args) -> int:
+    files = example_files()
+    if not files:
+        raise LPVDSError("no example files found in this install (lpvds.examples)")
+    if args.dir is None:
+        print("\n".join(files))
+        return EXIT_OK
+    out = Path(args.dir)
+    if out.exists() and not out.is_dir():
+        raise LPVDSError(f"{out} exists and is not a folder")
+    clash = [n for n in files if (out / n).exists()]
+    if clash and not args.force:
+        raise LPVDSError(f"{out} already has {', '.join(clash)} (--force overwrites)")
+    out.mkdir(parents=True, exist_ok=True)
+    for name, src in files.items():
+        tmp = out / f".{name}.tmp"
+        tmp.write_bytes(src.read_bytes())
+        tmp.replace(out / name)
+    demos = [n for n in files if n.endswith(".npz")]
+    print(f"{len(files)} example files written to {out}: {', '.join(files)}"
+          + (f"\nlearn one with: lpvds learn {out / demos[0]} --out model.npz" if demos else ""))
+    return EXIT_OK
+
+
 # -- bench ----------------------------------------------------------------------------------------
 def cmd_bench(args) -> int:
     if args.png:
@@ -808,15 +1158,56 @@ def _tls_flags(parser) -> None:
                         help="this machine's identity: DIR/NAME.pem and DIR/NAME-key.pem (with --tls)")
 
 
+def version() -> str:
+    """The installed distribution's version (importlib.metadata), else the package's own."""
+    from importlib import metadata
+    try:
+        return metadata.version("lpvds-compose")
+    except metadata.PackageNotFoundError:   # a source tree on sys.path, not installed
+        from lpvds import __version__
+        return __version__
+
+
+class _DefaultsHelp(argparse.HelpFormatter):
+    """--help shows every option's default, "(default: X)", unless its help already says it (or
+    it has none: None, a flag's False)."""
+
+    def _get_help_string(self, action):
+        text = action.help or ""
+        if ("%(default)" in text or "default" in text.lower() or action.default in (None, False, argparse.SUPPRESS)
+                or not action.option_strings or isinstance(action, (argparse._HelpAction, argparse._VersionAction))):
+            return text
+        return f"{text} (default: %(default)s)".lstrip()
+
+
+def _show_defaults(parser: argparse.ArgumentParser) -> None:
+    """The defaults formatter on the parser and every subcommand's parser (also those added later)."""
+    parser.formatter_class = _DefaultsHelp
+    for action in parser._actions:
+        if action.help is None and action.option_strings and action.default not in (None, False, argparse.SUPPRESS):
+            action.help = "(default: %(default)s)"   # argparse shows no help line for help=None
+        if isinstance(action, argparse._SubParsersAction):
+            for sp in action.choices.values():
+                _show_defaults(sp)
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="lpvds", description="Certified compositional LPV-DS learning.")
+    p.add_argument("--version", action="version", version=f"lpvds {version()}")
     sub = p.add_subparsers(dest="command", required=True)
 
-    lp = sub.add_parser("learn", help="learn a certified DS from demonstrations")
+    lp = sub.add_parser("learn", help="learn a certified DS from demonstrations",
+                        epilog="exit status: 0 certified; 3 not certified; 2 bad input (data, flags, files; "
+                               "also no worker at all within --worker-timeout); 4 worker time-out: a worker "
+                               "holding a subsystem sent no heartbeat or answer for --worker-timeout seconds "
+                               "(or stayed busy 30 × that without delivering) and no other worker was left "
+                               "(the message names the worker, the subsystem and how long it was silent); "
+                               "no model is written unless the exit status is 0 or 3")
     lp.add_argument("data", type=Path, help="demonstrations: .npz, LASA .mat, libfranka .csv or a folder of .csv")
-    lp.add_argument("--layout", default="per-joint",
+    lp.add_argument("--layout", default=None,
                     help='per-joint | per-arm | monolithic | auto (proposed from the demos) | '
-                         '"groups=[[0,1,2],[3,4],[5,6]]" | a .json/.toml layout file')
+                         '"groups=[[0,1,2],[3,4],[5,6]]" | a .json/.toml layout file '
+                         f'(default: per-joint up to {PER_JOINT_UP_TO} joints, auto above)')
     lp.add_argument("--save-layout", type=Path, metavar="FILE",
                     help="write the layout used (e.g. the one --layout auto chose) as a JSON layout file")
     lp.add_argument("--method", default="compositional", choices=["compositional", "monolithic", "coupled", "lstsq"])
@@ -859,13 +1250,20 @@ def build_parser() -> argparse.ArgumentParser:
     lp.add_argument("--mode", dest="zenoh_mode", default="peer", choices=["peer", "client"],
                     help="Zenoh mode with --connect (default peer; both work through an lpvds router)")
     _tls_flags(lp)
-    lp.add_argument("--worker-timeout", type=float, default=10.0,
-                    help="seconds to wait for a first worker before failing")
+    lp.add_argument("--worker-timeout", type=float, default=10.0, metavar="SECONDS",
+                    help="how long a worker holding a subsystem may stay silent (no heartbeat, no answer; "
+                         "busy workers send one every second) before its work goes to another worker, and "
+                         "with none left the learn fails with exit 4; also how long to wait for a first "
+                         "worker (local workers: at least 60 s)")
     lp.add_argument("--rerun", action="store_true",
                     help="watch the solve live in Rerun: rounds, fits, supply-rate negotiation, μ and margins "
                          "(with --rrd FILE, --serve, or --connect rerun+http://...)")
     lp.add_argument("--rrd", type=Path, help="with --rerun: write the solve recording here (default: OUT.solve.rrd)")
     lp.add_argument("--serve", action="store_true", help="with --rerun: serve the web viewer on 127.0.0.1")
+    lp.add_argument("--publish", metavar="NAME",
+                    help="after writing a certified model, publish it over Zenoh on lpvds/model/NAME for "
+                         "`lpvds runtime --model NAME` (through --connect EP, --listen EP or --zenoh-config FILE; "
+                         "an uncertified model is never published)")
     lp.add_argument("--quiet", action="store_true")
     lp.set_defaults(run=cmd_learn)
 
@@ -910,6 +1308,8 @@ def build_parser() -> argparse.ArgumentParser:
     cp.add_argument("model", type=Path)
     cp.add_argument("data", type=Path, nargs="?", help="demonstrations: also roll out from every demo start")
     cp.add_argument("--samples", type=int, default=100_000, help="states sampled in the data's bounding box")
+    cp.add_argument("--exact", action="store_true",
+                    help="also prove every Theorem-2 LMI, the μ-LMI and every P_i in exact rational arithmetic")
     cp.add_argument("--json", action="store_true")
     cp.add_argument("--quiet", action="store_true")
     cp.set_defaults(run=cmd_check)
@@ -934,11 +1334,53 @@ def build_parser() -> argparse.ArgumentParser:
     out.add_argument("--rrd", type=Path, help="write the recording here (default: MODEL.sim.rrd)")
     out.add_argument("--serve", action="store_true", help="serve the web viewer on 127.0.0.1 and print its URL")
     out.add_argument("--connect", dest="rerun_url", help="stream to a running viewer, e.g. rerun+http://127.0.0.1:9876/proxy")
+    sp.add_argument("--robot", metavar="panda|baxter|g1|talos|URDF",
+                    help="the simulated robot (default: the one the model's data name, else the Panda for 7 joints); "
+                         "the model's joints move, the robot's other joints are locked")
     sp.add_argument("--meshes", default="light", choices=["light", "visual"],
                     help="robot meshes in the recording: light (136 KB) or the full visual ones (11 MB)")
+    sp.add_argument("--allow-uncertified", action="store_true",
+                    help="run a model whose certificate does not hold (learned with --method lstsq, or failing "
+                         "`lpvds check`), with a warning; without it such a model is refused (exit 3)")
     sp.add_argument("--json", action="store_true")
     sp.add_argument("--quiet", action="store_true")
     sp.set_defaults(run=cmd_simulate)
+
+    up = sub.add_parser("runtime", help="a long-running process: the simulated Panda at 1 kHz, driven by the "
+                                        "certified models `lpvds learn --publish NAME` sends over Zenoh")
+    up.add_argument("--connect", action="append", metavar="ENDPOINT",
+                    help="Zenoh endpoint to connect to, e.g. a router's tcp/127.0.0.1:7447 (repeatable)")
+    up.add_argument("--listen", action="append", metavar="ENDPOINT", help="Zenoh endpoint to listen on (repeatable)")
+    up.add_argument("--mode", default="peer", choices=["peer", "client"])
+    up.add_argument("--config", type=Path, help="a Zenoh JSON5 configuration (see deploy/); overrides the flags above")
+    _tls_flags(up)
+    up.add_argument("--model", dest="name", default="default", metavar="NAME",
+                    help="follow the models published under NAME (lpvds/model/NAME); targets, pushes and status "
+                         "on lpvds/runtime/NAME/{target,push,status}")
+    up.add_argument("--start", metavar="K|Q",
+                    help="the start, at rest: K, the first model's K-th demo start (default 0), or 7 joint values "
+                         "[rad], comma-separated")
+    up.add_argument("--seconds", type=float, metavar="S", help="stop after S s of simulated time (default: run "
+                                                               "until SIGINT or SIGTERM)")
+    up.add_argument("--as-fast-as-possible", action="store_true",
+                    help="do not pace the 1 kHz loop to wall-clock time (no deadlines)")
+    up.add_argument("--samples", type=int, default=100_000,
+                    help="states sampled by the certificate check of each received model")
+    up.add_argument("--allow-uncertified", action="store_true",
+                    help="accept a received model whose certificate fails the check, with a warning "
+                         "(without it such a model is refused and logged)")
+    up.add_argument("--rerun", action="store_true", help="stream to Rerun while it runs (--rrd, --serve or "
+                                                         "--connect-viewer; --rrd alone implies it)")
+    rout = up.add_mutually_exclusive_group()
+    rout.add_argument("--rrd", type=Path, metavar="FILE",
+                      help="record to FILE (streamed while it runs; complete, under its name, on exit)")
+    rout.add_argument("--serve", action="store_true", help="serve the web viewer on 127.0.0.1 and print its URL")
+    rout.add_argument("--connect-viewer", dest="rerun_url", metavar="URL",
+                      help="stream to a running viewer, e.g. rerun+http://127.0.0.1:9876/proxy")
+    up.add_argument("--meshes", default="light", choices=["light", "visual"], help="robot meshes in the recording")
+    up.add_argument("--json", action="store_true", help="on exit, print a JSON summary on stdout")
+    up.add_argument("--quiet", action="store_true")
+    up.set_defaults(run=cmd_runtime)
 
     bp = sub.add_parser("bench", help="compositional vs monolithic vs least squares, by state dimension")
     bp.add_argument("--n", default="7,14,28", help="dimensions, multiples of 7 (arms stacked), e.g. 7,14,28,56")
@@ -959,6 +1401,17 @@ def build_parser() -> argparse.ArgumentParser:
     ip.add_argument("--json", action="store_true")
     ip.add_argument("--quiet", action="store_true")
     ip.set_defaults(run=cmd_ik_demos)
+
+    mp = sub.add_parser("demos", help="coupled demonstrations on a multi-limb robot by whole-body IK "
+                                      "(carry: Baxter's two arms hold one box; reach: G1 whole-body, feet fixed)")
+    mp.add_argument("task", help="carry (--robot baxter) or reach (--robot g1)")
+    mp.add_argument("--robot", required=True, help="baxter (carry) or g1 (reach)")
+    mp.add_argument("--out", type=Path, required=True, help="joint demonstrations (.npz: q, dq, t, q_target, names, robot, ...)")
+    mp.add_argument("--demos", type=int, default=6)
+    mp.add_argument("--seed", type=int, default=0)
+    mp.add_argument("--json", action="store_true")
+    mp.add_argument("--quiet", action="store_true")
+    mp.set_defaults(run=cmd_demos)
 
     gp = sub.add_parser("record-demos", help="realistic raw kinesthetic recordings of a task (libfranka-style CSVs "
                                              "with rests, jitter, noise, limit stretches) for lpvds learn FOLDER")
@@ -994,6 +1447,13 @@ def build_parser() -> argparse.ArgumentParser:
     fp.add_argument("--print", dest="print_name", metavar="NAME", help="print one file, e.g. router-acl.json5")
     fp.add_argument("--force", action="store_true", help="with DIR: overwrite files already there")
     fp.set_defaults(run=cmd_deploy_files, json=False)
+
+    ep = sub.add_parser("examples", help="the built-in example data (the Panda openbox demonstrations): list "
+                                         "them, or copy them to DIR (from an installed wheel too)")
+    ep.add_argument("dir", type=Path, nargs="?", help="folder to copy them to (made if missing)")
+    ep.add_argument("--force", action="store_true", help="with DIR: overwrite files already there")
+    ep.set_defaults(run=cmd_examples, json=False)
+    _show_defaults(p)
     return p
 
 
@@ -1068,7 +1528,7 @@ def _main(argv: list[str] | None) -> int:
         return EXIT_ERROR
     except (LPVDSError, OSError) as e:
         print(f"lpvds {args.command}: error: {e}", file=sys.stderr)
-        return EXIT_ERROR
+        return getattr(e, "exit_code", EXIT_ERROR)   # coordinator.backend.WorkerTimeout: EXIT_TIMEOUT
     except KeyboardInterrupt:
         print(f"lpvds {args.command}: interrupted", file=sys.stderr)
         return 130

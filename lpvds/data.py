@@ -48,6 +48,8 @@ class Demos:
         Coordinate names.
     notes : tuple of str
         What the loader did (estimated velocities, filter used, attractor chosen, ...).
+    robot : str
+        The robot the data declare (an .npz's ``robot`` field, e.g. "baxter"; names are its joints), or "".
     """
 
     x: tuple[np.ndarray, ...]
@@ -57,6 +59,7 @@ class Demos:
     source: str = "<arrays>"
     names: tuple[str, ...] = ()
     notes: tuple[str, ...] = ()
+    robot: str = ""
 
     @property
     def n(self) -> int:
@@ -276,6 +279,8 @@ def load_npz(path, *, end_tolerance: float = 0.05) -> Demos:
     q/x of shape (D, T, n) [rad for q]; dq/x_dot the same [unit/s], optional (estimated when
     missing); t of shape (T,) or (D, T) [s], optional (then ``dt`` if stored); q_target/target of
     shape (n,), optional (mean final sample). With q and n = 7, names are panda_joint1..7.
+    names (n,) str, optional: the coordinates' (joints') names; robot () str, optional: the robot
+    whose joints they are (``Demos.robot``; ``lpvds simulate`` then drives that robot).
     """
     path = _exists(path)
     try:
@@ -301,8 +306,14 @@ def load_npz(path, *, end_tolerance: float = 0.05) -> Demos:
         names = [f"panda_joint{i + 1}" for i in range(7)]
     else:
         names = None
-    return from_arrays(x, x_dot, arrays.get("t"), dt=dt, target=target, source=str(path),
-                       names=names, end_tolerance=end_tolerance)
+    demos = from_arrays(x, x_dot, arrays.get("t"), dt=dt, target=target, source=str(path),
+                        names=names, end_tolerance=end_tolerance)
+    robot = arrays.get("robot")
+    if robot is not None:
+        if robot.dtype.kind != "U" or robot.size != 1:
+            raise DataError(f"{path}: field 'robot': expected a robot's name (a string), got {robot.dtype} {robot.shape}")
+        demos = replace(demos, robot=str(robot))
+    return demos
 
 
 def load_lasa_mat(path, *, end_tolerance: float = 0.05) -> Demos:

@@ -23,7 +23,9 @@ class RolloutScores:
     rollouts: tuple
 
     def to_dict(self) -> dict:
-        return {"converged": self.converged, "rmse": self.rmse, "dtw": self.dtw,
+        """JSON form: converged is a boolean (every rollout converged), converged_fraction the fraction."""
+        return {"converged": bool(self.converged == 1.0), "converged_fraction": self.converged,
+                "rmse": self.rmse, "dtw": self.dtw,
                 "time_to_converge": [float(t) if np.isfinite(t) else None for t in self.time_to_converge]}
 
 

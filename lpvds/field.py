@@ -10,7 +10,7 @@ Subsystems whose γ is the same function of the state (``same``: per-joint under
 see ``Model._same_gamma``) share one evaluation of it.
 For many states at once (10⁵ in the check) the padded arrays would be large: use ``Model.f_scaled``.
 
-With a speed factor (:mod:`lpvds.speed`) the field is s(V(x)) f(x); V = Σ μ_i x_iᵀ P_i x_i comes
+With a speed factor (:mod:`lpvds.speed`) the field is s(x) f(x), s a function of V(x) and of x (its gate); V = Σ μ_i x_iᵀ P_i x_i comes
 from the same gathered x_i (padded coordinates read the zero slot, so they add nothing).
 """
 
@@ -60,7 +60,7 @@ class PaddedField:
             self.P[i, :ni, :ni] = (1.0 if mu is None else float(mu[i])) * part.P
 
     def __call__(self, x: np.ndarray, speed=None) -> np.ndarray:
-        """ẋ (M, n) for scaled x (M, n); speed: a :class:`lpvds.speed.SpeedFactor` (s(V) f) or None (f)."""
+        """ẋ (M, n) for scaled x (M, n); speed: a :class:`lpvds.speed.SpeedFactor` (s(V, x) f) or None (f)."""
         x = np.atleast_2d(np.asarray(x, dtype=float))
         xe = np.concatenate([x, np.zeros((len(x), 1))], axis=1)                  # (M, n + 1)
         xo = xe[:, self.own]                                                    # (M, N, n_max)
@@ -74,7 +74,7 @@ class PaddedField:
         z = np.einsum("mia,iakj->mikj", xe[:, self.inputs], self.W)             # A_k x_i + B_k w_i
         f = np.einsum("mik,mikj->mij", gamma, z)                                # (M, N, n_max)
         if speed is not None:
-            f *= speed(np.einsum("mia,iab,mib->m", xo, self.P, xo))[:, None, None]
+            f *= speed(np.einsum("mia,iab,mib->m", xo, self.P, xo), x)[:, None, None]
         out = np.zeros((len(x), self.n + 1))
         out[:, self.own.ravel()] = f.reshape(len(x), -1)   # padded outputs land in the dump slot n
         return out[:, :self.n]

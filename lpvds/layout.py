@@ -124,6 +124,17 @@ def monolithic(n: int) -> Layout:
     return Layout(n, (Subsystem(tuple(range(n))),), "monolithic")
 
 
+#: The default layout (``--layout`` not given): per-joint up to this many coordinates (one arm), ``auto`` above.
+PER_JOINT_UP_TO = 7
+
+
+def default_layout(n: int) -> str:
+    """The default layout's name for n coordinates: "per-joint" (the paper's Example 1) up to
+    PER_JOINT_UP_TO, "auto" above (per-joint with every joint reading all others does not scale:
+    n subsystem problems with n × n LMIs, and an n × n budget projection)."""
+    return "per-joint" if n <= PER_JOINT_UP_TO else "auto"
+
+
 def parse_layout(spec: str, n: int) -> Layout:
     """Layout from the CLI's ``--layout``: 'per-joint', 'per-arm', 'monolithic', 'groups=[[..],..][;reads=[[..],..]]',
     or the path of a JSON/TOML file with ``subsystems = [{owns = [...], reads = [...]}, ...]``."""

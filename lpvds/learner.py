@@ -11,19 +11,23 @@ coordinator) → the method's solves → μ-LMI → the speed factor (fitted to 
 from __future__ import annotations
 
 import time
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import FIRST_COMPLETED, ThreadPoolExecutor, wait
 from dataclasses import dataclass, replace
 from typing import Callable, Sequence
 
 import numpy as np
+from sklearn.base import BaseEstimator, RegressorMixin
+from sklearn.exceptions import NotFittedError as _SklearnNotFittedError
+from sklearn.utils.validation import check_is_fitted, validate_data
 
+from lpvds import errors
 from lpvds.certificate import check
 from lpvds.composition import solve_mu
 from lpvds.coupled import solve_coupled
-from lpvds.data import Demos
-from lpvds.errors import DataError, NotFittedError
+from lpvds.data import Demos, validate
+from lpvds.errors import DataError
 from lpvds.autolayout import propose_layout
-from lpvds.layout import Layout, monolithic, parse_layout
+from lpvds.layout import Layout, default_layout, monolithic, parse_layout
 from lpvds.metrics import mse, relative_error
 from lpvds.model import Model, SubsystemModel
 from lpvds.negotiation import NegotiationSettings, RoundReport, SolveRequest, negotiate
@@ -43,18 +47,46 @@ def subsystem_slices(layout: Layout, ts: TrainingSet) -> list[SubsystemData]:
             for s in layout.subsystems]
 
 
-class LocalSubsystems:
-    """Solves subsystems in this process; solves run on a small thread pool (Clarabel releases the GIL)."""
+@dataclass(frozen=True)
+class SolveProgress:
+    """How far a backend's call is, reported while it lasts: ``phase`` "setup" (mixtures and Gram
+    factors) or "round" (negotiation round ``round``); ``done`` of ``total`` subsystems answered
+    after ``elapsed_s`` [s]; ``busy``: what each worker still holding work reports (remote workers)."""
 
-    def __init__(self, threads: int = 2):
+    phase: str
+    round: int | None
+    done: int
+    total: int
+    elapsed_s: float
+    busy: tuple = ()
+
+    def describe(self) -> str:
+        what = "setup" if self.phase == "setup" else f"round {self.round:2d}"
+        busy = f" ({'; '.join(self.busy)})" if self.busy else ""
+        return f"{what}: {self.done}/{self.total} subsystems done after {self.elapsed_s:.0f} s{busy}"
+
+
+class LocalSubsystems:
+    """Solves subsystems in this process; solves run on a small thread pool (Clarabel releases the GIL).
+    on_progress(SolveProgress) hears every progress_every [s] of a setup or round that lasts longer."""
+
+    def __init__(self, threads: int = 2, *, on_progress: Callable[[SolveProgress], None] | None = None,
+                 progress_every: float = 2.0):
         self._pool = ThreadPoolExecutor(max(1, threads))
         self.solvers: list[SubsystemSolver] = []
+        self.on_progress, self.progress_every = on_progress, progress_every
 
     def start(self, slices: Sequence[SubsystemData], settings: SolverSettings, layout: Layout | None = None) -> None:
         # serially: the mixture fits hold the GIL, threads would only add contention. Subsystems
         # gated on the same coordinates (per-joint, gating "inputs": all of them) share one fit.
         cache: dict = {}
-        self.solvers = [SubsystemSolver(d, settings, mixture_cache=cache) for d in slices]
+        t0 = last = time.monotonic()
+        self.solvers = []
+        for d in slices:
+            self.solvers.append(SubsystemSolver(d, settings, mixture_cache=cache))
+            if self.on_progress is not None and time.monotonic() - last >= self.progress_every:
+                last = time.monotonic()
+                self.on_progress(SolveProgress("setup", None, len(self.solvers), len(slices), last - t0))
         self.setup_s = [sv.timings["mixture_s"] + sv.timings["gram_s"] for sv in self.solvers]
 
     def __call__(self, requests: Sequence[SolveRequest]) -> list[SubsystemSolution]:
@@ -73,8 +105,18 @@ class LocalSubsystems:
             return out
 
         answers: list = [None] * len(requests)
-        for indices, sols in zip(by_subsystem.values(), self._pool.map(run, by_subsystem.values())):
-            for k, sol in zip(indices, sols):
+        futures = {self._pool.submit(run, indices): indices for indices in by_subsystem.values()}
+        t0 = last = time.monotonic()
+        left = set(futures)
+        while left:
+            _, left = wait(left, timeout=None if self.on_progress is None
+                           else max(0.0, self.progress_every - (time.monotonic() - last)), return_when=FIRST_COMPLETED)
+            if left and self.on_progress is not None and time.monotonic() - last >= self.progress_every:
+                last = time.monotonic()
+                self.on_progress(SolveProgress("round", min(r.round for r in requests), len(futures) - len(left),
+                                               len(futures), last - t0))
+        for fut, indices in futures.items():
+            for k, sol in zip(indices, fut.result()):   # raises what a solve raised
                 answers[k] = sol
         return answers
 
@@ -120,10 +162,24 @@ class Timings:
         return self.data_s + self.mixtures_s + self.solves_s + self.composition_s + self.check_s
 
 
-class LPVDS:
-    """Certified LPV-DS learner.
+class NotFittedError(errors.NotFittedError, _SklearnNotFittedError):
+    """A learner used before ``fit``: both the project's error (an LPVDSError) and scikit-learn's
+    :class:`sklearn.exceptions.NotFittedError` (hence a ValueError and an AttributeError)."""
 
-    layout: "per-joint", "per-arm", "monolithic", "groups=[[0,1,2],[3,4],[5,6]]", a layout file, a Layout,
+
+class LPVDS(RegressorMixin, BaseEstimator):
+    """Certified LPV-DS learner, a scikit-learn estimator (multi-output regression of the velocities
+    X_dot (n_samples, n_features) from the positions X (n_samples, n_features)).
+
+    ``get_params`` / ``set_params`` / :func:`sklearn.base.clone` work on the settings below, which
+    the constructor stores unchanged (they are checked by ``fit``). ``fit(X, X_dot)`` learns from
+    samples, ``fit_demos(demos)`` from demonstrations; ``predict(X)`` is f(X); ``score(X, X_dot)`` is
+    1 − the relative velocity error Σ‖Ẋ − f(X)‖² / Σ‖Ẋ‖² (1: perfect; 0: no better than the zero field,
+    which is what a DS at rest at its target predicts; it is not sklearn's R², whose baseline, the
+    mean velocity, is not a dynamical system).
+
+    layout: "default" (:func:`lpvds.layout.default_layout`: per-joint up to 7 coordinates, "auto"
+    above), "per-joint", "per-arm", "monolithic", "groups=[[0,1,2],[3,4],[5,6]]", a layout file, a Layout,
     or "auto" (proposed from the demos by :mod:`lpvds.autolayout`; the proposal is kept in auto_layout_).
     method: "compositional" (negotiated supply rates, the default), "coupled" (all subsystems in one
     SDP, the reference), "monolithic" (one LPV-DS on the full state) or "lstsq" (unconstrained floor:
@@ -143,10 +199,11 @@ class LPVDS:
 
     After ``fit``: model_, certificate_, rounds_, timings_, fit_rel_error_, mse_, layout_,
     solutions_ and subsystem_fit_ (per subsystem), setup_s_, speed_fit_ (a :class:`lpvds.speed.SpeedFit`
-    or None), fit_rel_error_lpv_ (the relative error of f alone, σ ≡ 1; fit_rel_error_ is that of σ f).
+    or None), fit_rel_error_lpv_ (the relative error of f alone, σ ≡ 1; fit_rel_error_ is that of σ f;
+    on the training samples fit_rel_error_ = 1 − score), n_features_in_.
     """
 
-    def __init__(self, layout: str | Layout = "per-joint", method: str = "compositional", *,
+    def __init__(self, layout: str | Layout = "default", method: str = "compositional", *,
                  n_components: int | str = "auto", xi: float = 0.05, max_points: int = 4000,
                  max_rounds: int = 6, seed: int = 0, backend=None,
                  on_round: Callable[[RoundReport], None] | None = None, check_samples: int = 100_000,
@@ -171,19 +228,66 @@ class LPVDS:
 
     # -- fitting -------------------------------------------------------------------------------
     def fit(self, X: np.ndarray, X_dot: np.ndarray, target: np.ndarray | None = None) -> "LPVDS":
-        """X, X_dot: (n_samples, n_features) positions and velocities of one or more demos;
-        target (n_features,), default the origin."""
-        X = np.asarray(X, dtype=float)
-        if X.ndim != 2:
-            raise DataError(f"X must have shape (n_samples, n_features), got {X.shape}")
+        """Learn from samples.
+
+        Parameters
+        ----------
+        X : array of shape (n_samples, n_features)
+            Positions of one or more demos [data unit], at least two samples.
+        X_dot : array of shape (n_samples, n_features)
+            Velocities at X [unit/s] (shape (n_samples,) when n_features is 1).
+        target : array of shape (n_features,), optional
+            The attractor; the origin by default.
+
+        The samples are validated like demonstrations (:func:`lpvds.data.validate`: finite values, at
+        least two samples, no coordinate constant over all of them) except for the check that a demo
+        ends at the target, since samples carry no order. Raises DataError (a ValueError) naming the
+        field and the widths expected and given.
+        """
+        if X_dot is None:
+            raise DataError("LPVDS requires y to be passed, but the target y is None: fit(X, X_dot) needs the "
+                            "velocities X_dot, an array of X's shape (n_samples, n_features)")
+        X, X_dot = self._validate(X, X_dot, reset=True)
         target = np.zeros(X.shape[1]) if target is None else np.asarray(target, dtype=float)
-        demos = Demos((X,), (np.asarray(X_dot, dtype=float),), (np.arange(len(X), dtype=float),), target)
-        _check_samples(demos)
+        demos = Demos((X,), (X_dot,), (np.arange(len(X), dtype=float),), target, source="fit(X, X_dot)")
+        validate(demos, end_tolerance=np.inf)
         return self._fit(demos, time.perf_counter())
 
     def fit_demos(self, demos: Demos) -> "LPVDS":
         """Learn from validated demonstrations (see :mod:`lpvds.data`)."""
+        self.n_features_in_ = demos.n
         return self._fit(demos, time.perf_counter())
+
+    def _validate(self, X, X_dot=None, *, reset: bool):
+        """X (and X_dot) as float arrays, through scikit-learn's checks (dense, 2-D, finite, width =
+        n_features_in_ unless reset); its ValueErrors become DataErrors that name the widths."""
+        what = "X" if X_dot is None else "X, X_dot"
+        if not reset:
+            self._check_fitted()
+        try:
+            if X_dot is None:
+                return validate_data(self, X, reset=False, dtype=np.float64)
+            X, X_dot = validate_data(self, X, X_dot, reset=reset, multi_output=True, y_numeric=True,
+                                     dtype=np.float64)
+        except ValueError as e:
+            if "features" in str(e) and not reset:   # "X has 2 features, but LPVDS is expecting 3 ..."
+                raise DataError(f"{e} Give X of shape (n_samples, {self.n_features_in_}).") from None
+            raise DataError(f"{what}: {e}") from None
+        if len(X) < 2:
+            raise DataError(f"X has {len(X)} sample(s), need at least 2")
+        if X_dot.ndim == 1 and X.shape[1] == 1:
+            X_dot = X_dot[:, None]
+        if X_dot.shape != X.shape:
+            raise DataError(f"X_dot has shape {X_dot.shape}, expected {X.shape} like X: one velocity of "
+                            f"width {X.shape[1]} per sample of X (given width "
+                            f"{X_dot.shape[1] if X_dot.ndim == 2 else 1})")
+        return X, X_dot
+
+    def _check_fitted(self) -> None:
+        try:
+            check_is_fitted(self, "model_")
+        except _SklearnNotFittedError:
+            raise NotFittedError("this LPVDS is not fitted yet: call fit or fit_demos first") from None
 
     def _fit(self, demos: Demos, t_start: float) -> "LPVDS":
         if self.method not in METHODS:
@@ -193,11 +297,12 @@ class LPVDS:
         ts = training_set(demos, max_points=self.max_points)
         n = ts.x.shape[1]
         self.auto_layout_ = None
-        if isinstance(self.layout, str) and self.layout.strip() == "auto":
+        spec = default_layout(n) if isinstance(self.layout, str) and self.layout.strip() == "default" else self.layout
+        if isinstance(spec, str) and spec.strip() == "auto":
             self.auto_layout_ = propose_layout(demos)
             layout = self.auto_layout_.layout
         else:
-            layout = self.layout if isinstance(self.layout, Layout) else parse_layout(self.layout, n)
+            layout = spec if isinstance(spec, Layout) else parse_layout(spec, n)
         if layout.n != n:
             raise DataError(f"layout is for {layout.n} coordinates, the data has {n}")
         if self.method in ("monolithic", "lstsq"):
@@ -215,7 +320,9 @@ class LPVDS:
             rounds: list[RoundReport] = []
             # fits reported as relative errors Σ‖ẋ−f‖²/Σ‖ẋ‖² (data units)
             norm = float(sum(np.sum(d.x_dot ** 2 * d.weight) for d in slices) / len(ts.x))
-            if self.method == "compositional":
+            # one subsystem has nobody to negotiate with: it is solved once under the composing budget
+            whole = self.method == "monolithic" or (self.method == "compositional" and len(layout.subsystems) == 1)
+            if self.method == "compositional" and not whole:
                 rate = float(np.sqrt(np.mean(ts.x_dot ** 2)))
 
                 def relative(r: RoundReport) -> RoundReport:
@@ -233,7 +340,7 @@ class LPVDS:
                 sols = result.solutions
             elif self.method == "coupled":
                 sols = solve_coupled(layout, backend.solvers)
-            elif self.method == "monolithic":
+            elif whole:
                 m = layout.n
                 cap = -NegotiationSettings().eps * np.eye(m)  # the same composition margin as the others
                 sols = list(backend([SolveRequest(0, 0, cap, cap, None, self.refine_p)]))
@@ -260,16 +367,17 @@ class LPVDS:
         t_speed0 = time.perf_counter()
         if self.speed and self.method != "lstsq":   # the unconstrained floor is left as it is
             sc = ts.scaling
-            self.speed_fit_ = fit_speed(model.f_lpv_scaled, model.V_scaled, [sc.to_scaled(x) for x in demos.x],
-                                        list(demos.t), sc.scale, SpeedSettings(s_max=self.speed_max),
-                                        [v / sc.scale for v in demos.x_dot])
-            model.speed = limit_speed(self.speed_fit_.speed, model, ts)
+            self.speed_fit_, model.speed = fit_speed(
+                model.f_lpv_scaled, model.V_scaled, [sc.to_scaled(x) for x in demos.x], list(demos.t), sc.scale,
+                SpeedSettings(s_max=self.speed_max), [v / sc.scale for v in demos.x_dot],
+                limit=lambda speed: limit_speed(speed, model, ts))
         model.provenance["speed"] = ({"s_max": self.speed_max, **self.speed_fit_.summary(),
                                       "limited_by_fit": model.speed is not self.speed_fit_.speed}
                                      if self.speed_fit_ is not None else None)
         if self.speed_fit_ is not None and model.speed is not self.speed_fit_.speed:   # the range σ kept
             model.provenance["speed"].update(s_min=1.0 if model.speed is None else model.speed.s_min,
-                                             s_max=1.0 if model.speed is None else model.speed.s_max)
+                                             s_max=1.0 if model.speed is None else model.speed.s_max,
+                                             ratio_after=self.speed_fit_.ratio(model.speed))
         t_speed = time.perf_counter()
         q = ts.scaling.from_scaled(ts.x)
         q_dot = ts.x_dot * ts.scaling.scale
@@ -293,10 +401,29 @@ class LPVDS:
 
     # -- using ------------------------------------------------------------------------------------
     def predict(self, X: np.ndarray) -> np.ndarray:
-        """q̇ = f(q) for X of shape (n_samples, n_features) in data units."""
-        if not hasattr(self, "model_"):
-            raise NotFittedError("this LPVDS is not fitted yet: call fit or fit_demos first")
+        """Ẋ = f(X): array of shape (n_samples, n_features) [unit/s] for X of shape
+        (n_samples, n_features) [data unit], n_features = n_features_in_."""
+        X = self._validate(X, reset=False)
         return self.model_.f(X)
+
+    def score(self, X: np.ndarray, X_dot: np.ndarray, sample_weight=None) -> float:
+        """1 − Σ‖Ẋ − f(X)‖² / Σ‖Ẋ‖² (dimensionless, at most 1): one minus the relative velocity
+        error that fit reports as fit_rel_error_ (the sums weighted by sample_weight, of shape
+        (n_samples,), when given)."""
+        X = self._validate(X, reset=False)
+        _, X_dot = self._validate(X, X_dot, reset=False)
+        w = np.ones(len(X)) if sample_weight is None else np.asarray(sample_weight, dtype=float).reshape(-1)
+        if w.shape != (len(X),):
+            raise DataError(f"sample_weight has {w.size} values, X has {len(X)} samples")
+        num = float(np.sum(w[:, None] * (X_dot - self.model_.f(X)) ** 2))
+        den = float(np.sum(w[:, None] * X_dot ** 2))
+        return 1.0 - (num / den if den > 0 else (np.inf if num > 0 else 0.0))
+
+    def __sklearn_tags__(self):
+        tags = super().__sklearn_tags__()
+        tags.target_tags.multi_output = True     # X_dot has the width of X
+        tags.target_tags.required = True
+        return tags
 
 
 def limit_speed(speed, model: Model, ts: TrainingSet, *, ratio: float = 3.0, slack: float = 0.2):
@@ -314,17 +441,6 @@ def limit_speed(speed, model: Model, ts: TrainingSet, *, ratio: float = 3.0, sla
     V = model.V_scaled(ts.x)
     for alpha in (1.0, 0.5, 0.25, 0.125, 0.0625):
         trial = speed if alpha == 1.0 else replace(speed, pace=1.0 - alpha * (1.0 - speed.pace))
-        if relative_error(q_dot, trial(V)[:, None] * f * ts.scaling.scale) <= bound:
+        if relative_error(q_dot, trial(V, ts.x)[:, None] * f * ts.scaling.scale) <= bound:
             return trial
     return None
-
-
-def _check_samples(demos: Demos) -> None:
-    x, v = demos.x[0], demos.x_dot[0]
-    if v.shape != x.shape:
-        raise DataError(f"X_dot has shape {v.shape}, X has {x.shape}")
-    for name, a in (("X", x), ("X_dot", v)):
-        if not np.isfinite(a).all():
-            raise DataError(f"{name} has {int((~np.isfinite(a)).sum())} non-finite values")
-    if len(x) < 2:
-        raise DataError("need at least two samples")

@@ -3,7 +3,7 @@
 In scaled coordinates x = (q − q*) / s (``Scaling``), subsystem i evaluates
 f_i = Σ_k γ_k(x_i)(A_k x_i + B_k w_i) and V_i = x_iᵀ P_i x_i; V = Σ μ_i V_i. Velocities come
 back in data units (q̇ = s ⊙ ẋ); V is dimensionless (scaled units). With a speed factor
-(:mod:`lpvds.speed`, ``Model.speed``) the model's field is σ(V(x)) f(x), σ ≥ 1: ``f``, ``f_scaled``
+(:mod:`lpvds.speed`, ``Model.speed``) the model's field is σ(x) f(x), σ ≥ 1: ``f``, ``f_scaled``
 and everything that rolls out use it; ``f_lpv_scaled`` is the LPV-DS alone.
 
 File layout (version 1): arrays ``target``, ``scale``, ``mu`` and for each subsystem i the arrays
@@ -13,8 +13,12 @@ File layout (version 1): arrays ``target``, ``scale``, ``mu`` and for each subsy
 ``precisions_cholesky`` (K, d_i, d_i) with d_i = n_i (γ of x_i, gating "own", every file written
 before gating existed) or d_i = n_i + p_i (γ of (x_i, w_i), gating "inputs"); and ``meta``, a JSON string with ``format``,
 ``version``, ``xi``, ``names``, ``layout`` (name), ``certificate`` (margins) and ``provenance``.
-Optional (a file without them has σ ≡ 1): ``speed.range`` (2,) and ``speed.pace`` (m + 2,), the
-speed factor's log-V range and coefficients (:class:`lpvds.speed.SpeedFactor`).
+Optional (a file without them has σ ≡ 1): ``speed.range`` (2,) and ``speed.pace`` (m + 2,) or (K, m + 2),
+the speed factor's log-V range and coefficients, with, for K > 1, its gate ``speed.gate.weights`` (K,),
+``speed.gate.means`` (K, n) and ``speed.gate.precisions_cholesky`` (K, n, n) on the scaled state
+(:class:`lpvds.speed.SpeedFactor`). Optional in ``meta``:
+``exact``, the exact proof ``lpvds learn`` ran (:class:`lpvds.exact.ExactResult`, ``proved`` true or
+false; files without it: not run).
 """
 
 from __future__ import annotations
@@ -87,6 +91,7 @@ class Model:
     certificate: dict = field(default_factory=dict)
     provenance: dict = field(default_factory=dict)
     speed: SpeedFactor | None = None      # σ(V) of ẋ = σ f; None: σ ≡ 1
+    exact: dict | None = None             # lpvds.exact.ExactResult.to_dict() of `lpvds learn`; None: not run
 
     @property
     def n(self) -> int:
@@ -111,7 +116,7 @@ class Model:
             return self._padded(x, self.speed)
         out = self.f_lpv_scaled(x)
         if self.speed is not None:
-            out *= self.speed(self.V_scaled(x))[:, None]
+            out *= self.speed(self.V_scaled(x), x)[:, None]
         return out
 
     def f_lpv_scaled(self, x: np.ndarray) -> np.ndarray:
@@ -156,7 +161,8 @@ class Model:
         q = np.atleast_2d(np.asarray(q, dtype=float))
         if self.speed is None:
             return np.ones(len(q))
-        return self.speed(self.V_scaled(self.scaling.to_scaled(q)))
+        x = self.scaling.to_scaled(q)
+        return self.speed(self.V_scaled(x), x)
 
     def f(self, q: np.ndarray) -> np.ndarray:
         """q̇ = f(q) in data units/s, for q of shape (n,) or (M, n)."""
@@ -206,6 +212,8 @@ class Model:
         meta = {"format": FORMAT, "version": VERSION, "xi": self.xi, "names": list(self.names),
                 "layout": self.layout.name, "n_subsystems": len(self.parts),
                 "certificate": self.certificate, "provenance": self.provenance}
+        if self.exact is not None:
+            meta["exact"] = self.exact
         arrays["meta"] = np.array(json.dumps(meta, default=_json_default))
         path.parent.mkdir(parents=True, exist_ok=True)
         fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
@@ -271,7 +279,17 @@ class Model:
         except (ValueError, TypeError) as e:
             raise ModelFileError(f"{path}: inconsistent model file ({e})") from None
         return cls(Scaling(a["target"], a["scale"]), layout, parts, a["mu"], float(meta["xi"]),
-                   tuple(meta.get("names", ())), meta.get("certificate", {}), meta.get("provenance", {}), speed)
+                   tuple(meta.get("names", ())), meta.get("certificate", {}), meta.get("provenance", {}), speed,
+                   _exact_record(path, meta.get("exact")))
+
+
+def _exact_record(path, rec):
+    """The optional ``exact`` metadata (files written before it existed have none: None)."""
+    if rec is None:
+        return None
+    if not (isinstance(rec, dict) and isinstance(rec.get("proved"), bool)):
+        raise ModelFileError(f"{path}: metadata exact must be an object with a boolean 'proved', got {rec!r:.80}")
+    return rec
 
 
 class NonFiniteModelError(ModelFileError):

@@ -9,19 +9,38 @@ from pathlib import Path
 import numpy as np
 
 
+def coordinate_unit(demos) -> str:
+    """The unit of the demos' coordinates for axis labels: mm for LASA ``.mat`` files, rad otherwise
+    (joint positions, as every other loader reads them)."""
+    return "mm" if str(demos.source).lower().endswith(".mat") else "rad"
+
+
+def coordinate_label(names, j: int) -> str:
+    """Axis name of coordinate j (0-based): the data's own name (panda_joint1 ...), else "joint j + 1"
+    (numbered 1..n, as Franka's documentation numbers the Panda's joints)."""
+    return names[j] if names and j < len(names) else f"joint {j + 1}"
+
+
 def plot_rollouts(model, demos, scores, path: str | Path) -> Path:
-    """Write a PNG: one panel per coordinate, q vs time (2-D: :func:`plot_field_2d`); returns the path."""
+    """Write a PNG: one panel per coordinate, q [rad] vs time [s] (2-D: :func:`plot_field_2d`); returns the path."""
     if model.n == 2:
         return plot_field_2d(model, demos, scores, path)
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    return _save_png(rollout_figure(model, demos, scores), path)
+
+
+def rollout_figure(model, demos, scores):
+    """The figure of :func:`plot_rollouts` (n != 2): every panel has its unit and its time ticks (each
+    column's lowest panel its time label); one legend for the figure (demonstrations, DS rollouts,
+    target) at the bottom, apart from the title."""
+    from matplotlib.figure import Figure   # no pyplot: no global state, no GUI backend
 
     n = model.n
     cols = 2 if n > 3 else 1
     rows = int(np.ceil(n / cols))
-    fig, axes = plt.subplots(rows, cols, figsize=(6 * cols, 1.9 * rows + 0.6), sharex=True, squeeze=False)
-    names = model.names or tuple(f"x{j}" for j in range(n))
+    unit = coordinate_unit(demos)
+    fig = Figure(figsize=(6 * cols, 1.9 * rows + 1.0), layout="constrained")
+    axes = fig.subplots(rows, cols, sharex=True, squeeze=False)
+    names = model.names or demos.names
     for j, ax in enumerate(axes.ravel()):
         if j >= n:
             ax.axis("off")
@@ -30,23 +49,20 @@ def plot_rollouts(model, demos, scores, path: str | Path) -> Path:
             ax.plot(t - t[0], x[:, j], color="tab:red", lw=1.0, alpha=0.7, label="demonstrations" if d == 0 else None)
         for d, run in enumerate(scores.rollouts):
             ax.plot(run.t, run.q[:, j], color="tab:blue", lw=1.0, ls="--", label="DS rollouts" if d == 0 else None)
-        ax.axhline(model.target[j], color="k", lw=0.6, ls=":")
-        ax.set_ylabel(names[j])
+        ax.axhline(model.target[j], color="k", lw=0.8, ls=":", label="target")
+        ax.set_ylabel(f"{coordinate_label(names, j)} [{unit}]", fontsize=8)
         ax.grid(alpha=0.3)
-    for ax in axes[-1]:
-        ax.set_xlabel("time [s]")
-    axes[0, 0].legend(loc="best", fontsize=8)
+        ax.tick_params(labelbottom=True, labelsize=7)   # time ticks on every panel, every column
+    for c in range(cols):  # the lowest panel in use of each column names the time axis
+        used = [r for r in range(rows) if r * cols + c < n]
+        if used:
+            axes[used[-1], c].set_xlabel("time [s]")
     state = "certified" if model.certified else "NOT certified"
     fig.suptitle(f"{Path(str(model.provenance.get('source', ''))).name}  ·  {model.layout.name}  ·  {state}  ·  "
-                 f"converged {scores.converged:.0%}  ·  DTW {scores.dtw:.3g}", fontsize=10)
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp.png")
-    fig.savefig(tmp, dpi=110)
-    plt.close(fig)
-    tmp.replace(path)
-    return path
+                 f"converged {scores.converged:.0%}  ·  DTW {scores.dtw:.3g} {unit}", fontsize=10)
+    handles, labels = axes[0, 0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="outside lower center", ncol=len(labels), fontsize=8, frameon=False)
+    return fig
 
 
 # -- 2-D: the field's streamlines over the demonstrations ------------------------------------------
@@ -98,7 +114,10 @@ def draw_field_2d(ax, model, demos, scores=None, *, unit: str | None = None, tit
     xs, ys, u, v = field_grid(model, demos)
     speed = np.hypot(u, v)
     width = 0.4 + 1.2 * speed / max(float(speed.max()), 1e-12)
-    stream = ax.streamplot(xs, ys, u, v, density=1.0, color="0.55", linewidth=width, arrowsize=0.9,
+    # the orbits are drawn from the field's direction (σ only re-times them): streamplot's interpolation
+    # between grid points then does not bend a line towards where the field is faster
+    unit_u, unit_v = (np.divide(c, speed, out=np.zeros_like(c), where=speed > 0) for c in (u, v))
+    stream = ax.streamplot(xs, ys, unit_u, unit_v, density=1.0, color="0.55", linewidth=width, arrowsize=0.9,
                            broken_streamlines=True, zorder=1)
     stream.lines.set_label("streamlines of the DS")
     demo_lines = tuple(ax.plot(x[:, 0], x[:, 1], color="tab:red", lw=1.4, zorder=2,

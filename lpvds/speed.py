@@ -6,28 +6,30 @@ s ∇V·f + ξV = s (∇V·f + ξV) − (s − 1) ξV ≤ 0 when s ≥ 1, so eve
 the same ξ, and the paths are those of f (s only re-times them).
 
 Why it is needed: an LPV-DS decays exponentially near the target, so a rollout creeps in
-(10-28 s on the Panda tasks) where the demonstrator stops in 8-10 s. s(x) depends on x only
-through V(x) (scaled units):
+(10-28 s on the Panda tasks) where the demonstrator stops in 8-10 s. s(x) depends on x through
+V(x) (scaled units) and, where rollouts from different starts need different paces at the same
+level of V, through a partition of unity γ_k(x) (a Gaussian mixture on the scaled state, the gate):
 
-    s(x) = 1 / u(log V(x)),   u(ℓ) = Σ_j c_j B_j(clip(ℓ, lo, hi)),
+    s(x) = 1 / u(x),   u(x) = Σ_k γ_k(x) Σ_j c_kj B_j(clip(log V(x), lo, hi)),
 
-with B_j the uniform quadratic B-splines on [lo, hi] (m intervals, m + 2 coefficients; the end
-coefficients are tied, so that u is C¹ also where the argument is clipped). The B_j are ≥ 0 and sum
-to one, so u lies between the smallest and the largest coefficient: every "pace" coefficient
-c_j ∈ (0, 1] gives 1 ≤ s ≤ 1 / min c_j everywhere, which the certificate checks from the stored
-coefficients alone.
+with B_j the uniform quadratic B-splines on [lo, hi] (m intervals, m + 2 coefficients per gate
+component; the end coefficients are tied, so that u is C¹ also where the argument is clipped). The
+B_j and the γ_k are ≥ 0 and each sum to one, so u lies between the smallest and the largest
+coefficient: every "pace" coefficient c_kj ∈ (0, 1] gives 1 ≤ s ≤ 1 / min c everywhere, which the
+certificate checks from the stored coefficients alone (whatever the gate is). Without a gate K = 1.
 
-Fit (``fit_speed``): along a rollout of f, ℓ = log V decreases monotonically, and the time the
-re-timed rollout needs is ∫ u(ℓ(τ)) dτ, linear in c. Per demonstration d and basis j,
-a_dj = ∫ B_j(ℓ(τ)) dτ over the rollout of f from the demo's start until it converges, and
-b_dj = ∫ B_j(L_d(t)) dt over the demo until it converges (L_d(t) = max over t' ≥ t of its log V:
-the highest level still to come). c solves a bounded least-squares problem: Σ_j a_dj c_j ≈ D_d
-(the demo's total time), a_dj c_j ≈ b_dj (its pace at every level, weighted less), and a smoothness term;
-then c is shrunk until every rollout converges within ``target_ratio`` × its demo's time (a demo
-that never comes within the radius counts until it ends, as near as it came; when f alone is within
-``target_ratio`` of every demo, no factor is fitted: σ ≡ 1). Each c_j
-is bounded below so that s never drives a rollout faster than ``peak_ratio`` × the demonstrated
-peak speed (where f alone is faster, s stays 1 there).
+Fit (``fit_speed``): the paths of s f are those of f, re-timed, and the time a re-timed rollout
+needs is ∫ u(x(τ)) dτ along f's rollout, linear in c. Per demonstration d and feature (k, j),
+a_d,kj = ∫ γ_k B_j dτ over the rollout of f from the demo's start until it converges, and
+b_d,kj = ∫ γ_k B_j(L_d(t)) dt over the demo until it converges (L_d(t) = max over t' ≥ t of its
+log V: the highest level still to come). c solves a small quadratic programme (cvxpy, Clarabel):
+Σ a_d c ≈ D_d (the demo's total time) and a_d,kj c_kj ≈ b_d,kj (its pace at every level, weighted
+less), a smoothness term over j, subject to every rollout converging within ``target_ratio`` × its
+demo's time (a demo that never comes within the radius counts until it ends, as near as it came;
+when f alone is within ``target_ratio`` of every demo, no factor is fitted: σ ≡ 1; a rollout
+that cannot be brought within it costs a large linear penalty instead). Each c_kj is bounded below
+so that s never drives a rollout faster than ``peak_ratio`` × the demonstrated peak speed where
+that rollout's γ_k ≥ 0.2 (where f alone is faster, s stays 1 there).
 """
 
 from __future__ import annotations
@@ -37,52 +39,72 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from lpvds.mixture import Mixture, fit_mixture
+
 #: Default bound s_max on the speed factor.
 S_MAX = 10.0
 
 
 @dataclass(frozen=True)
 class SpeedFactor:
-    """s(V) = 1 / Σ_j pace_j B_j(clip(log V, lo, hi)).
+    """s(x) = 1 / Σ_k γ_k(x) Σ_j pace_kj B_j(clip(log V(x), lo, hi)).
 
-    lo, hi: the range of log V (V dimensionless, scaled units) the spline spans; pace: (m + 2,)
-    coefficients, in (0, 1] for s ≥ 1 (checked by :func:`lpvds.certificate.check`, not here).
+    lo, hi: the range of log V (V dimensionless, scaled units) the spline spans; pace: (K, m + 2)
+    coefficients (or (m + 2,) for K = 1), in (0, 1] for s ≥ 1 (checked by
+    :func:`lpvds.certificate.check`, not here); gate: the mixture γ on the scaled state (n,) with K
+    components, or None (K = 1: s depends on V alone).
     """
 
     lo: float
     hi: float
     pace: np.ndarray
+    gate: Mixture | None = None
 
     def __post_init__(self):
-        object.__setattr__(self, "pace", np.asarray(self.pace, dtype=float))
-        if self.pace.ndim != 1 or len(self.pace) < 3:
-            raise ValueError(f"pace must have shape (m + 2,) with m ≥ 1, got {self.pace.shape}")
+        pace = np.asarray(self.pace, dtype=float)
+        object.__setattr__(self, "pace", pace.reshape(1, -1) if pace.ndim == 1 else pace)
+        K = 1 if self.gate is None else self.gate.n_components
+        if self.pace.ndim != 2 or self.pace.shape[1] < 3 or self.pace.shape[0] != K:
+            raise ValueError(f"pace must have shape (K, m + 2) with m ≥ 1 and K = {K} (the gate's components), "
+                             f"got {np.asarray(self.pace).shape}")
         if not (np.isfinite(self.lo) and np.isfinite(self.hi) and self.hi > self.lo):
             raise ValueError(f"need finite lo < hi, got {self.lo}, {self.hi}")
 
     @property
     def m(self) -> int:
-        return len(self.pace) - 2
+        return self.pace.shape[1] - 2
 
     @property
     def s_min(self) -> float:
-        """A lower bound of s over all states, 1 / max pace_j."""
+        """A lower bound of s over all states, 1 / max pace."""
         return float(1.0 / self.pace.max())
 
     @property
     def s_max(self) -> float:
-        """An upper bound of s over all states, 1 / min pace_j."""
+        """An upper bound of s over all states, 1 / min pace."""
         return float(1.0 / self.pace.min())
 
-    def pace_of(self, v: np.ndarray) -> np.ndarray:
-        """u = 1/s (M,) for V values v (M,); V = 0 (the target) is clipped to lo."""
+    def _weights(self, x, count: int) -> np.ndarray:
+        """γ (M, K) at the scaled states x (M, n); ones (M, 1) without a gate."""
+        if self.gate is None:
+            return np.ones((count, 1))
+        if x is None:
+            raise ValueError("this speed factor has a gate: it needs the scaled state x as well as V")
+        return self.gate.gamma(np.atleast_2d(np.asarray(x, dtype=float)))
+
+    def pace_of(self, v: np.ndarray, x: np.ndarray | None = None) -> np.ndarray:
+        """u = 1/s (M,) for V values v (M,) at scaled states x (M, n) (only needed with a gate); V = 0
+        (the target) is clipped to lo."""
         v = np.asarray(v, dtype=float)
-        if v.size == 1:        # one state (the 1 kHz loop): plain floats, a few µs
+        if v.size == 1 and self.gate is None:   # one state (the 1 kHz loop): plain floats, a few µs
             return np.full(v.shape, self._pace_scalar(float(v.reshape(-1)[0])))
-        t, i = self._cell(v)
+        t, i = self._cell(v.reshape(-1))
         r = t - i
-        c = self.pace
-        return c[i] * (0.5 * (1 - r) ** 2) + c[i + 1] * (0.5 + r - r * r) + c[i + 2] * (0.5 * r * r)
+        c = self._weights(x, len(t)) @ self.pace                                  # (M, m + 2)
+        rows = np.arange(len(t))
+        u = (c[rows, i] * (0.5 * (1 - r) ** 2) + c[rows, i + 1] * (0.5 + r - r * r)
+             + c[rows, i + 2] * (0.5 * r * r))
+        return u.reshape(v.shape)
 
     def _pace_scalar(self, v: float) -> float:
         ell = math.log(v) if v > 1e-300 else math.log(1e-300)   # NaN (never from a finite state) → lo
@@ -90,15 +112,15 @@ class SpeedFactor:
         t = min(max(t, 0.0), float(self.m)) if t == t else 0.0
         i = min(int(t), self.m - 1)
         r = t - i
-        c = self.pace
+        c = self.pace[0]
         return float(c[i] * (0.5 * (1 - r) ** 2) + c[i + 1] * (0.5 + r - r * r) + c[i + 2] * (0.5 * r * r))
 
-    def __call__(self, v: np.ndarray) -> np.ndarray:
-        """s (M,) for V values v (M,)."""
-        return 1.0 / self.pace_of(v)
+    def __call__(self, v: np.ndarray, x: np.ndarray | None = None) -> np.ndarray:
+        """s (M,) for V values v (M,) at scaled states x (M, n) (only needed with a gate)."""
+        return 1.0 / self.pace_of(v, x)
 
     def basis(self, v: np.ndarray) -> np.ndarray:
-        """B (M, m + 2): u(v) = B @ pace."""
+        """B (M, m + 2): the level features; u = Σ_k γ_k (B @ pace_k)."""
         t, i = self._cell(v)
         r = t - i
         B = np.zeros((len(t), self.m + 2))
@@ -116,7 +138,12 @@ class SpeedFactor:
         return t, np.minimum(t.astype(np.intp), self.m - 1)
 
     def to_arrays(self) -> dict:
-        return {"speed.range": np.array([self.lo, self.hi]), "speed.pace": self.pace.copy()}
+        out = {"speed.range": np.array([self.lo, self.hi]),
+               "speed.pace": self.pace[0].copy() if self.gate is None else self.pace.copy()}
+        if self.gate is not None:
+            out.update({"speed.gate.weights": self.gate.weights.copy(), "speed.gate.means": self.gate.means.copy(),
+                        "speed.gate.precisions_cholesky": self.gate.precisions_cholesky.copy()})
+        return out
 
     @classmethod
     def from_arrays(cls, arrays: dict) -> "SpeedFactor":
@@ -124,9 +151,28 @@ class SpeedFactor:
         if r.shape != (2,):
             raise ValueError(f"field speed.range has shape {r.shape}, expected (2,)")
         p = np.asarray(arrays["speed.pace"], dtype=float)
-        if p.ndim != 1 or len(p) < 3 or not np.isfinite(p).all():
-            raise ValueError(f"field speed.pace must be a finite (m + 2,) array with m ≥ 1, got shape {p.shape}")
-        return cls(float(r[0]), float(r[1]), p)
+        if p.ndim not in (1, 2) or p.shape[-1] < 3 or not np.isfinite(p).all():
+            raise ValueError(f"field speed.pace must be a finite (m + 2,) or (K, m + 2) array with m ≥ 1, "
+                             f"got shape {p.shape}")
+        keys = ("speed.gate.weights", "speed.gate.means", "speed.gate.precisions_cholesky")
+        present = [k for k in keys if k in arrays]
+        if present and len(present) < len(keys):
+            raise ValueError(f"fields {', '.join(keys)} come together; {', '.join(set(keys) - set(present))} missing")
+        gate = None
+        if present:
+            w, mu, U = (np.asarray(arrays[k], dtype=float) for k in keys)
+            K = len(w)
+            if not (w.ndim == 1 and mu.ndim == 2 and mu.shape[0] == K and U.shape == (K, mu.shape[1], mu.shape[1])
+                    and np.isfinite(w).all() and np.isfinite(mu).all() and np.isfinite(U).all() and np.all(w > 0)
+                    and np.all(np.abs(np.diagonal(U, axis1=1, axis2=2)) > 0)):
+                raise ValueError(f"fields speed.gate.*: weights (K,) > 0, means (K, n), precisions_cholesky "
+                                 f"(K, n, n) finite and invertible expected, got {w.shape}, {mu.shape}, {U.shape}")
+            gate = Mixture(w, mu, U)
+        K = 1 if gate is None else gate.n_components
+        if (p.shape[0] if p.ndim == 2 else 1) != K:
+            raise ValueError(f"field speed.pace has {p.shape[0] if p.ndim == 2 else 1} rows of coefficients, one per "
+                             f"component of the gate expected ({K})")
+        return cls(float(r[0]), float(r[1]), p, gate)
 
 
 @dataclass(frozen=True)
@@ -137,10 +183,12 @@ class SpeedSettings:
     times; higher values follow the demos' pace more closely but, where rollouts leave the demos,
     distort the velocities at the demo states); smooth: weight of the second differences of the
     coefficients; tol: convergence radius [data unit]; peak_ratio: rollouts of s f no faster than
-    this × the demonstrated peak speed; rtol: of the rollouts."""
+    this × the demonstrated peak speed; rtol: of the rollouts; gate_components: K of the gate γ
+(1: s depends on V alone; at most one per demo)."""
 
     s_max: float = S_MAX
     intervals: int = 24
+    gate_components: int = 6
     target_ratio: float = 1.1
     smooth: float = 0.05
     tol: float = 1e-3
@@ -160,12 +208,21 @@ class SpeedFit:
     base_s: np.ndarray
     demo_s: np.ndarray
     fitted_s: np.ndarray
+    times: np.ndarray | None = None    # (D, K (m + 2)): f's rollout d's time in each feature γ_k B_j [s]
+
+    def ratio(self, speed: SpeedFactor | None) -> float:
+        """Max over demos of (rollout time of σ f) / (demo time) for ``speed``: this fit's factor or one
+        with its gate and range and other pace (e.g. pulled toward 1); None: f alone."""
+        if speed is None or self.times is None:
+            return float(np.max(self.base_s / self.demo_s))
+        return float(np.max(self.times @ speed.pace.ravel() / self.demo_s))
 
     def summary(self) -> dict:
         lo, hi = (1.0, 1.0) if self.speed is None else (self.speed.s_min, self.speed.s_max)
         return {"s_min": lo, "s_max": hi,
                 "ratio_before": float(np.max(self.base_s / self.demo_s)),
-                "ratio_after": float(np.max(self.fitted_s / self.demo_s))}
+                "ratio_after": float(np.max(self.fitted_s / self.demo_s)),
+                "gate_components": 0 if self.speed is None else len(self.speed.pace)}
 
 
 def _converge_index(dist: np.ndarray, tol: float) -> int:
@@ -192,12 +249,65 @@ def _integrate(f_scaled, x0: np.ndarray, scale: np.ndarray, tol: float, t_max: f
     return t, sol.sol(t).T.reshape(len(t), D, n)
 
 
+def _fit_pace(aw: np.ndarray, bw: np.ndarray, lb: np.ndarray, K: int, m: int, st: "SpeedSettings"):
+    """θ (K m,) of the quadratic programme in the module docstring, solved by Clarabel (None when it
+    fails): aw, bw (D, K m) the rollouts' and demos' times per feature over each demo's time, lb (K m,)
+    the lower bounds. Variables z = (θ, late): late_d ≥ 0 is how far rollout d may end up past
+    target_ratio, at a cost of 1e3 per unit."""
+    import clarabel
+    import scipy.sparse as sp
+    D, nv = aw.shape
+    D2 = np.kron(np.eye(K), np.diff(np.eye(m), 2, axis=0))
+    # cost θᵀHθ + gᵀθ + 1e3 Σ late, with Σ_d Σ_kj (aw θ − bw)² = Σ_kj (q θ² − 2 r θ) + const (diagonal)
+    H = st.profile * np.diag(np.sum(aw ** 2, axis=0)) + aw.T @ aw + st.smooth * D2.T @ D2
+    g = -2.0 * st.profile * np.sum(aw * bw, axis=0) - 2.0 * aw.sum(axis=0)
+    P = sp.block_diag([sp.csc_matrix(np.triu(2.0 * H)), sp.csc_matrix((D, D))], format="csc")
+    q = np.concatenate([g, np.full(D, 1e3)])
+    I, Z = sp.identity(nv), sp.csc_matrix((nv, D))
+    A = sp.vstack([sp.hstack([I, Z]), sp.hstack([-I, Z]),                    # lb ≤ θ ≤ 1
+                   sp.hstack([sp.csc_matrix(aw), -sp.identity(D)]),          # aw θ − late ≤ target_ratio
+                   sp.hstack([sp.csc_matrix((D, nv)), -sp.identity(D)])], format="csc")   # late ≥ 0
+    b = np.concatenate([np.ones(nv), -lb, np.full(D, st.target_ratio), np.zeros(D)])
+    settings = clarabel.DefaultSettings()
+    settings.verbose = False
+    # tight: the same f must give the same σ to ~1e-9 (a model learned over Zenoh equals one learned here)
+    settings.tol_gap_abs = settings.tol_gap_rel = settings.tol_feas = 1e-11
+    solution = clarabel.DefaultSolver(P, q, A, b, [clarabel.NonnegativeConeT(len(b))], settings).solve()
+    if solution.status not in (clarabel.SolverStatus.Solved, clarabel.SolverStatus.AlmostSolved):
+        return None
+    return np.asarray(solution.x[:nv], dtype=float)
+
+
 def fit_speed(f_scaled, V_scaled, demos_x: list[np.ndarray], demos_t: list[np.ndarray], scale: np.ndarray,
-              settings: SpeedSettings = SpeedSettings(), demos_x_dot: list[np.ndarray] | None = None) -> SpeedFit:
+              settings: SpeedSettings = SpeedSettings(), demos_x_dot: list[np.ndarray] | None = None,
+              limit=None) -> tuple[SpeedFit, SpeedFactor | None]:
     """Fit s for the LPV-DS ``f_scaled`` (scaled states (M, n) → ẋ) with Lyapunov function
     ``V_scaled``; demos_x: scaled demo states (T_d, n) (target at the origin), demos_t their times [s];
     scale (n,): data units per scaled unit (the convergence radius is in data units); demos_x_dot:
-    their scaled velocities (for the peak speed; by default differences of demos_x)."""
+    their scaled velocities (for the peak speed; by default differences of demos_x).
+
+    limit: a guard that returns the factor to keep (the same object when it keeps it as fitted, or
+    one pulled toward 1, or None); identity by default. Returns (the fit, the factor kept). s of V
+    alone (K = 1) is fitted first; when the factor kept leaves a rollout slower than
+    ``target_ratio`` × its demo (rollouts from different starts needing different paces at the same
+    level of V), the gated one (``settings.gate_components``) is fitted on the same rollouts too, and
+    kept if its rollouts come closer to the demos' times (by more than 0.02)."""
+    limit = limit or (lambda speed: speed)
+    runs = _rollouts(f_scaled, V_scaled, demos_x, demos_t, scale, settings, demos_x_dot)
+    best = None
+    for k in dict.fromkeys((1, settings.gate_components)):
+        fit = runs(k)
+        kept = limit(fit.speed)
+        if best is None or fit.ratio(kept) < best[0].ratio(best[1]) - 0.02:
+            best = (fit, kept)
+        if best[0].ratio(best[1]) <= settings.target_ratio + 0.01:
+            break
+    return best
+
+
+def _rollouts(f_scaled, V_scaled, demos_x, demos_t, scale, settings, demos_x_dot):
+    """f's rollouts from the demo starts and the demos' levels of V, computed once; returns a function
+    of the gate's K that fits the factor on them (a SpeedFit)."""
     st = settings
     if demos_x_dot is None:
         demos_x_dot = [np.gradient(x, t, axis=0) if len(x) > 1 else np.zeros_like(x) for x, t in zip(demos_x, demos_t)]
@@ -222,50 +332,62 @@ def fit_speed(f_scaled, V_scaled, demos_x: list[np.ndarray], demos_t: list[np.nd
     base_idx = [_converge_index(np.linalg.norm(y[:, d] * scale, axis=1), r) for d, r in enumerate(radius)]
     base_s = np.array([tau[min(k, len(tau) - 1)] for k in base_idx])
     if np.max(base_s / demo_s) <= st.target_ratio:  # f alone is as brisk as the demos: no factor (σ ≡ 1)
-        return SpeedFit(None, base_s, demo_s, base_s)
+        return lambda K: SpeedFit(None, base_s, demo_s, base_s)
     roll_ell = [np.log(np.maximum(V_scaled(y[:k + 1, d]), 1e-300)) for d, k in enumerate(base_idx)]
+    return lambda K: _fit_factor(K, st, demos_x, scale, peak, demo_s, demo_ell, demo_dt, tau, y, base_s, roll_ell)
 
+
+def _fit_factor(K, st, demos_x, scale, peak, demo_s, demo_ell, demo_dt, tau, y, base_s, roll_ell) -> SpeedFit:
+    """The factor with a gate of K components fitted on f's rollouts y (T, D, n) at times tau (T,)
+    and the demos' levels (module docstring)."""
     finite = np.concatenate([e[np.isfinite(e)] for e in roll_ell + demo_ell])
     lo, hi = float(finite.min()), float(finite.max())
     hi = max(hi, lo + 1.0)
     m = st.intervals
-    probe = SpeedFactor(lo, hi, np.ones(m + 2))
+    K = max(1, min(K, len(demos_x)))
+    gate = None
+    if K > 1:
+        from threadpoolctl import threadpool_limits
+        with threadpool_limits(1):       # a small mixture: BLAS threads only contend (10× slower on a busy machine)
+            gate = fit_mixture(np.concatenate(demos_x), K)
+    probe = SpeedFactor(lo, hi, np.ones((K, m + 2)), gate)
     E = np.zeros((m + 2, m))                       # tied ends: c = E θ, c_0 = c_1, c_m = c_{m+1}
     E[0, 0] = 1.0
     E[1:m + 1] = np.eye(m)
     E[m + 1, m - 1] = 1.0
+    EK = np.kron(np.eye(K), E)                     # (K (m + 2), K m): per gate component
 
-    def time_in_basis(B, t):
-        return np.trapezoid(B, t, axis=0) if len(t) > 1 else np.zeros(m + 2)
+    def features(ell, x):
+        """(γ, γ_k B_j) at the levels ell (T,) and scaled states x (T, n): (T, K), (T, K (m + 2))."""
+        g = probe._weights(x, len(ell))
+        return g, (g[:, :, None] * probe.basis(np.exp(ell))[:, None, :]).reshape(len(ell), -1)
 
-    B_roll = [probe.basis(np.exp(e)) for e in roll_ell]
-    a = np.array([time_in_basis(B, tau[:len(B)]) for B in B_roll]) @ E            # (D, m)
-    # lower bounds: where f moves at speed v, s ≤ peak_ratio·peak / v, i.e. c_j ≥ v / (peak_ratio·peak)
-    lb = np.full(m + 2, 1.0 / st.s_max)
-    for d, B in enumerate(B_roll):
-        v = np.linalg.norm(np.gradient(y[:len(B), d], tau[:len(B)], axis=0) * scale, axis=1) if len(B) > 1 else np.zeros(1)
-        need = np.where(B > 0, v[:, None] / (st.peak_ratio * peak), 0.0).max(axis=0)
-        lb = np.maximum(lb, need)
-    lb_theta = lb[1:m + 1].copy()                    # θ_j is c_{j+1}, and c_0 = θ_0, c_{m+1} = θ_{m-1}
-    lb_theta[0], lb_theta[-1] = max(lb_theta[0], lb[0]), max(lb_theta[-1], lb[m + 1])
-    lb_theta = np.minimum(lb_theta, 1.0)
-    b = np.array([time_in_basis(probe.basis(np.exp(e)), t) for e, t in zip(demo_ell, demo_dt)]) @ E
-    b = b * (demo_s / np.maximum(b.sum(axis=1), 1e-12))[:, None]              # Σ_j b_dj = D_d exactly
+    def time_in(F, t):
+        return np.trapezoid(F, t, axis=0) if len(t) > 1 else np.zeros(F.shape[1])
 
-    from scipy.optimize import lsq_linear
-    w = 1.0 / demo_s[:, None]
-    pw = np.sqrt(st.profile)
-    rows = [pw * ((a * w)[:, :, None] * np.eye(m)[None]).reshape(-1, m), a * w,   # a_dj θ_j ≈ b_dj, Σ_j ≈ D_d
-            np.sqrt(st.smooth) * np.diff(np.eye(m), 2, axis=0)]
-    rhs = [pw * (b * w).ravel(), np.ones(len(a)), np.zeros(m - 2)]
-    rows, rhs = np.concatenate(rows), np.concatenate(rhs)
-    upper = np.ones(m)
-    lb_theta = np.minimum(lb_theta, upper - 1e-12)
-    theta = np.clip(lsq_linear(rows, rhs, bounds=(lb_theta, upper)).x, lb_theta, upper)
-    for _ in range(20):                              # shrink until every rollout is within target_ratio
-        ratio = (a @ theta) / demo_s
-        if ratio.max() <= st.target_ratio or np.all(theta <= lb_theta):
-            break
-        theta = np.clip(theta * (st.target_ratio / ratio.max()) * 0.999, lb_theta, upper)
-    speed = SpeedFactor(lo, hi, np.clip(E @ theta, 1.0 / st.s_max, 1.0))
-    return SpeedFit(speed, base_s, demo_s, a @ theta)
+    nv = K * m
+    a = np.zeros((len(demo_s), nv))
+    times = np.zeros((len(demo_s), K * (m + 2)))
+    lb = np.full(nv, 1.0 / st.s_max)
+    for d, e in enumerate(roll_ell):
+        x_d, t_d = y[:len(e), d], tau[:len(e)]
+        g, F = features(e, x_d)
+        times[d] = time_in(F, t_d)
+        a[d] = times[d] @ EK
+        # where f moves at speed v, s ≤ peak_ratio·peak / v, i.e. c_kj ≥ v / (peak_ratio·peak)
+        v = np.linalg.norm(np.gradient(x_d, t_d, axis=0) * scale, axis=1) if len(e) > 1 else np.zeros(1)
+        used = (g >= 0.2)[:, :, None] & (probe.basis(np.exp(e)) > 0)[:, None, :]          # (T, K, m + 2)
+        need = np.where(used, (v / (st.peak_ratio * peak))[:, None, None], 0.0).max(axis=0)
+        need[:, 1], need[:, -2] = np.maximum(need[:, 1], need[:, 0]), np.maximum(need[:, -2], need[:, -1])
+        lb = np.maximum(lb, need[:, 1:m + 1].ravel())
+    lb = np.minimum(lb, 1.0 - 1e-12)
+    b = np.array([time_in(features(e, x[:len(e)])[1], t) for e, t, x in zip(demo_ell, demo_dt, demos_x)]) @ EK
+    b = b * (demo_s / np.maximum(b.sum(axis=1), 1e-12))[:, None]              # Σ b_d = D_d exactly
+
+    aw, bw = a / demo_s[:, None], b / demo_s[:, None]          # in units of each demo's time
+    theta = _fit_pace(aw, bw, lb, K, m, st)
+    if theta is None:            # the factor is a fit, not a certificate: without a solution, σ ≡ 1
+        return SpeedFit(None, base_s, demo_s, base_s)
+    theta = np.clip(theta, lb, 1.0)                              # any θ in [lb, 1] keeps σ ≥ 1
+    speed = SpeedFactor(lo, hi, np.clip((EK @ theta).reshape(K, m + 2), 1.0 / st.s_max, 1.0), gate)
+    return SpeedFit(speed, base_s, demo_s, a @ theta, times)

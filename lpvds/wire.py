@@ -44,7 +44,7 @@ _DTYPES = {"<f8": np.float64}
 #: Python memory that decoding may build, as a multiple of the payload's length (plus a floor):
 #: binaries cost their length, everything else a few bytes more than its encoding. A layout
 #: (decomposition messages only) is lists of small integers: 8 bytes of list slot each.
-_BUDGET = {"default": 1.25, "decomposition": 12.0}
+_BUDGET = {"default": 1.25, "decomposition": 12.0, "model": 12.0}   # a model carries its layout too
 _BUDGET_FLOOR = 2**16
 
 #: fields of each message type: name -> kind ("array", "array?", "int", "float", "str", "bool", "map")
@@ -59,6 +59,19 @@ SCHEMA = {
               "P": "array", "D": "array", "fit": "float", "lmi_max": "float", "solve_s": "float",
               "weights": "array", "means": "array", "precisions_cholesky": "array"},
     "ready": {"job": "str", "subsystem": "int", "K": "int", "setup_s": "float"},
+    # a worker's heartbeat while it holds queries (see encode_progress)
+    "progress": {"worker": "str", "seq": "int", "handled": "int", "queued": "int", "jobs": "list",
+                 "job": "str", "subsystem": "int", "busy_s": "float"},
+    # runtime messages (lpvds learn --publish, lpvds runtime; see encode_model and below)
+    "model": {"name": "str", "seq": "int", "source": "str", "claims_certified": "bool", "xi": "float",
+              "target": "array", "scale": "array", "mu": "array", "layout": "map", "parts": "list",
+              "speed": "map", "box": "array", "starts": "array"},
+    "target": {"name": "str", "q": "array"},
+    "push": {"name": "str", "tau": "array", "duration": "float"},
+    "status": {"name": "str", "state": "str", "model_seq": "int", "model_source": "str", "accepted": "int",
+               "refused": "int", "sim_time": "float", "steps": "int", "deadline_misses": "int",
+               "step_p50_us": "float", "step_p99_us": "float", "q": "array", "target": "array",
+               "distance": "float"},
 }
 
 
@@ -148,7 +161,8 @@ def decode(payload: bytes, expected: str | tuple[str, ...] | None = None, *, wri
     if len(payload) > MAX_BYTES:
         raise WireError(f"message of {len(payload)} bytes exceeds the {MAX_BYTES}-byte limit")
     allowed = (expected,) if isinstance(expected, str) else expected
-    factor = _BUDGET["decomposition"] if allowed is not None and "decomposition" in allowed else _BUDGET["default"]
+    factor = max((_BUDGET.get(k, _BUDGET["default"]) for k in allowed), default=_BUDGET["default"]) \
+        if allowed is not None else _BUDGET["default"]
     budget = _Budget(int(factor * len(payload)) + _BUDGET_FLOOR)
     try:
         msg = msgpack.unpackb(payload, raw=False, strict_map_key=True, use_list=True,
@@ -173,7 +187,7 @@ def decode(payload: bytes, expected: str | tuple[str, ...] | None = None, *, wri
     out = {"type": kind}
     checks = {"int": lambda v: type(v) is int, "bool": lambda v: isinstance(v, bool),
               "float": lambda v: isinstance(v, float), "str": lambda v: isinstance(v, str) and len(v) < 256,
-              "map": lambda v: isinstance(v, dict)}
+              "map": lambda v: isinstance(v, dict), "list": lambda v: isinstance(v, list)}
     for name, how in SCHEMA[kind].items():
         if name not in msg:
             raise WireError(f"{kind} message lacks field {name!r}")
@@ -308,3 +322,175 @@ def decode_ready(payload: bytes) -> tuple[str, int, int, float]:
     if m["K"] < 1 or not (np.isfinite(m["setup_s"]) and m["setup_s"] >= 0):
         raise WireError(f"ready: K = {m['K']}, setup_s = {m['setup_s']!r}")
     return m["job"], m["subsystem"], m["K"], m["setup_s"]
+
+
+# -- runtime messages: a certified model, targets, pushes, status ----------------------------------
+#: the parts of one subsystem in a model message: name -> number of dimensions
+MODEL_PART = {"weights": 1, "means": 2, "precisions_cholesky": 3, "A": 3, "B": 3, "P": 2, "D": 2}
+MAX_PUSH_TORQUE = 200.0     # [N·m] per joint: a push above this is refused
+MAX_PUSH_S = 2.0            # [s]
+
+
+def encode_model(name: str, seq: int, model, *, box, starts, source: str = "") -> bytes:
+    """A model (:class:`lpvds.model.Model`) as a ``model`` message published under ``name``.
+
+    seq: the publisher's number for it (``lpvds learn --publish`` uses the time in ms); box (2, n):
+    the sampling box of the certificate check (lo, hi) [data units]; starts (S, n): the demos'
+    start states. The publisher's verdict travels as ``claims_certified`` only: a receiver checks
+    the certificate itself (:func:`lpvds.certificate.check`)."""
+    parts = [{"weights": _pack_array(p.mixture.weights), "means": _pack_array(p.mixture.means),
+              "precisions_cholesky": _pack_array(p.mixture.precisions_cholesky), "A": _pack_array(p.A),
+              "B": _pack_array(p.B), "P": _pack_array(p.P), "D": _pack_array(p.D)} for p in model.parts]
+    # the speed factor as its own arrays (SpeedFactor.to_arrays, the model file's speed.* fields); {}: σ ≡ 1
+    speed = {} if model.speed is None else {k: _pack_array(v) for k, v in model.speed.to_arrays().items()}
+    return encode("model", name=name, seq=seq, source=str(source)[-200:], claims_certified=model.certified,
+                  xi=model.xi, target=model.scaling.target, scale=model.scaling.scale, mu=model.mu,
+                  layout=model.layout.to_dict(), parts=parts, speed=speed,
+                  box=np.asarray(box, float), starts=np.asarray(starts, float).reshape(-1, model.n))
+
+
+def model_fields(m: dict):
+    """A decoded model message → (name, seq, model, box (lo, hi), starts (S, n), source).
+
+    Every shape is checked against the layout (as :meth:`lpvds.model.Model.load` checks a file),
+    every number finite, scales and mixture weights positive, the box non-degenerate (lo < hi);
+    WireError otherwise. Whether the model is *stable* is not checked here: that is the
+    receiver's certificate check."""
+    from lpvds.errors import LayoutError
+    from lpvds.layout import Layout
+    from lpvds.model import Model, SubsystemModel
+    from lpvds.preprocessing import Scaling
+    from lpvds.speed import SpeedFactor
+
+    try:
+        layout = Layout.from_dict(m["layout"])
+    except (LayoutError, ValueError, TypeError) as e:
+        raise WireError(f"model: bad layout ({e})") from None
+    n, N = layout.n, len(layout.subsystems)
+    for key, shape in (("target", (n,)), ("scale", (n,)), ("mu", (N,)), ("box", (2, n))):
+        if m[key].shape != shape:
+            raise WireError(f"model: {key} has shape {m[key].shape}, the layout needs {shape}")
+    if m["starts"].ndim != 2 or m["starts"].shape[1] != n or len(m["starts"]) < 1:
+        raise WireError(f"model: starts has shape {m['starts'].shape}, expected (S ≥ 1, {n})")
+    if len(m["parts"]) != N:
+        raise WireError(f"model: {len(m['parts'])} parts for a layout of {N} subsystems")
+    parts = []
+    for i, (sub, raw) in enumerate(zip(layout.subsystems, m["parts"])):
+        if not isinstance(raw, dict) or set(raw) != set(MODEL_PART):
+            raise WireError(f"model: part {i} must be a map of exactly {', '.join(MODEL_PART)}")
+        a = {k: _unpack_array(raw[k], f"parts[{i}].{k}") for k in MODEL_PART}
+        K, ni, pi = len(a["weights"]), sub.n, sub.p
+        d = a["means"].shape[1] if a["means"].ndim == 2 and a["means"].shape[1] in (ni, ni + pi) else ni
+        want = {"weights": (K,), "means": (K, d), "precisions_cholesky": (K, d, d), "A": (K, ni, ni),
+                "B": (K, ni, pi), "P": (ni, ni), "D": (ni + pi, ni + pi)}
+        for k, shape in want.items():
+            if a[k].shape != shape:
+                raise WireError(f"model: part {i} field {k} has shape {a[k].shape}, expected {shape}")
+        if K < 1 or not (a["weights"] > 0).all():
+            raise WireError(f"model: part {i} needs K ≥ 1 positive mixture weights")
+        if not (np.abs(np.diagonal(a["precisions_cholesky"], axis1=1, axis2=2)) > 0).all():
+            raise WireError(f"model: part {i} has a singular mixture precision factor")
+        bad = [k for k, v in a.items() if not np.isfinite(v).all()]
+        if bad:
+            raise WireError(f"model: part {i} has non-finite values in {', '.join(bad)}")
+        parts.append(SubsystemModel(Mixture(a["weights"], a["means"], a["precisions_cholesky"]),
+                                    a["A"], a["B"], a["P"], a["D"]))
+    for key in ("target", "scale", "mu", "box", "starts"):
+        if not np.isfinite(m[key]).all():
+            raise WireError(f"model: {key} has non-finite values")
+    if not (m["scale"] > 0).all():
+        raise WireError("model: scale has non-positive values")
+    if not (np.isfinite(m["xi"]) and m["xi"] > 0):
+        raise WireError(f"model: xi = {m['xi']!r} (a decay rate > 0)")
+    lo, hi = m["box"]
+    if not (lo < hi).all():
+        raise WireError("model: box must have lo < hi in every coordinate")
+    speed = None
+    if m["speed"]:
+        if len(m["speed"]) > 8 or not all(isinstance(k, str) and k.startswith("speed.") for k in m["speed"]):
+            raise WireError("model: speed must map at most 8 names speed.* to arrays")
+        arrays = {k: _unpack_array(v, k) for k, v in m["speed"].items()}
+        if not all(np.isfinite(v).all() for v in arrays.values()):
+            raise WireError("model: the speed factor has non-finite values")
+        try:
+            speed = SpeedFactor.from_arrays(arrays)
+        except (KeyError, ValueError, TypeError) as e:
+            raise WireError(f"model: bad speed factor ({e})") from None
+    model = Model(Scaling(m["target"], m["scale"]), layout, parts, m["mu"], float(m["xi"]),
+                  provenance={"box": [lo.tolist(), hi.tolist()], "starts": m["starts"].tolist(),
+                              "source": m["source"]},
+                  speed=speed)
+    return m["name"], m["seq"], model, (lo.copy(), hi.copy()), m["starts"], m["source"]
+
+
+def decode_model(payload: bytes):
+    """A model message → (name, seq, model, box, starts, source); see :func:`model_fields`."""
+    return model_fields(decode(payload, "model"))
+
+
+def encode_target(name: str, q) -> bytes:
+    """A new attractor q (n,) [rad] for the runtime ``name``."""
+    return encode("target", name=name, q=np.asarray(q, float))
+
+
+def decode_target(payload: bytes, n: int) -> tuple[str, np.ndarray]:
+    """A target message → (name, q (n,)), finite; WireError otherwise."""
+    m = decode(payload, "target")
+    if m["q"].shape != (n,) or not np.isfinite(m["q"]).all():
+        raise WireError(f"target: q must be {n} finite joint values, got shape {m['q'].shape}")
+    return m["name"], m["q"]
+
+
+def encode_push(name: str, tau, duration: float) -> bytes:
+    """An external torque tau (n,) [N·m] applied for ``duration`` [s] from its arrival."""
+    return encode("push", name=name, tau=np.asarray(tau, float), duration=duration)
+
+
+def decode_push(payload: bytes, n: int) -> tuple[str, np.ndarray, float]:
+    """A push message → (name, tau (n,), duration); |tau| ≤ MAX_PUSH_TORQUE, 0 < duration ≤ MAX_PUSH_S."""
+    m = decode(payload, "push")
+    tau, dur = m["tau"], m["duration"]
+    if tau.shape != (n,) or not np.isfinite(tau).all() or np.abs(tau).max(initial=0) > MAX_PUSH_TORQUE:
+        raise WireError(f"push: tau must be {n} finite torques of at most {MAX_PUSH_TORQUE:g} N·m, "
+                        f"got shape {tau.shape}")
+    if not (np.isfinite(dur) and 0 < dur <= MAX_PUSH_S):
+        raise WireError(f"push: duration {dur!r} s (0 < duration ≤ {MAX_PUSH_S:g})")
+    return m["name"], tau, dur
+
+
+def encode_status(**fields) -> bytes:
+    """The runtime's status (see SCHEMA["status"])."""
+    return encode("status", **fields)
+
+
+def decode_status(payload: bytes) -> dict:
+    return decode(payload, "status")
+
+
+# -- worker heartbeats -------------------------------------------------------------------------------
+MAX_PROGRESS_BYTES = 8192     # a heartbeat is a few hundred bytes
+MAX_PROGRESS_JOBS = 32
+
+
+def encode_progress(worker: str, seq: int, handled: int, queued: int, jobs, job: str = "", subsystem: int = -1,
+                    busy_s: float = 0.0) -> bytes:
+    """A worker's heartbeat: ``handled`` queries answered so far, ``queued`` waiting, ``jobs`` the
+    jobs whose queries it holds (queued or being answered, at most MAX_PROGRESS_JOBS), and the one
+    it is working on: ``job`` and ``subsystem`` ("" and -1 when none) for ``busy_s`` [s]."""
+    return encode("progress", worker=worker, seq=seq, handled=handled, queued=queued,
+                  jobs=[str(j)[:64] for j in list(jobs)[:MAX_PROGRESS_JOBS]], job=job, subsystem=subsystem,
+                  busy_s=busy_s)
+
+
+def decode_progress(payload: bytes) -> dict:
+    """A heartbeat → its fields, checked (size first, then the schema, then each value)."""
+    if len(payload) > MAX_PROGRESS_BYTES:
+        raise WireError(f"progress message of {len(payload)} bytes (at most {MAX_PROGRESS_BYTES})")
+    m = decode(payload, "progress")
+    jobs = m["jobs"]
+    if len(jobs) > MAX_PROGRESS_JOBS or not all(isinstance(j, str) and len(j) <= 64 for j in jobs):
+        raise WireError(f"progress: jobs must be at most {MAX_PROGRESS_JOBS} strings of at most 64 characters")
+    if min(m["seq"], m["handled"], m["queued"]) < 0 or m["subsystem"] < -1 \
+            or not (np.isfinite(m["busy_s"]) and m["busy_s"] >= 0):
+        raise WireError("progress: negative counts or a bad busy time")
+    return m

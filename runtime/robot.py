@@ -1,10 +1,12 @@
 """Robot models through Pinocchio: the Franka Panda from example-robot-data's URDF (found through the
-installed package), and any fixed-base arm from a URDF (``load_robot``: a path, or the name of an
-arm that example-robot-data ships: panda, ur5, xarm7), with the joint limits the URDF declares."""
+installed package), and any fixed-base robot from a URDF (``load_robot``: a path, or the name of a
+robot that example-robot-data ships: the arms panda, ur5, xarm7; the multi-limb baxter (two arms),
+g1 and talos (humanoids, pelvis fixed)), with the joint limits the URDF declares, its limbs and their
+end effectors, and joint impedance gains."""
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -24,7 +26,31 @@ ROBOTS = {
     "panda": ("panda_description/urdf/panda.urdf", "panda_hand_tcp", ("panda_finger_joint1", "panda_finger_joint2")),
     "ur5": ("ur_description/urdf/ur5_joint_limited_robot.urdf", "tool0", ()),   # every joint ±π
     "xarm7": ("xarm_description/urdf/xarm7.urdf", "link_eef", ()),
+    # multi-limb robots (fixed base: Baxter's pedestal, the humanoids' pelvis / base_link)
+    "baxter": ("baxter_description/urdf/baxter.urdf", "left_gripper",
+               ("head_pan", "l_gripper_l_finger_joint", "l_gripper_r_finger_joint", "r_gripper_l_finger_joint",
+                "r_gripper_r_finger_joint")),
+    "g1": ("g1_description/urdf/g1_29dof_rev_1_0.urdf", "right_rubber_hand", ()),
+    "talos": ("talos_data/robots/talos_reduced.urdf", "gripper_left_base_link",
+              ("gripper_left_joint", "gripper_right_joint", "head_1_joint", "head_2_joint")),
 }
+
+#: the limbs of the multi-limb robots: (limb, joint-name prefixes, end-effector frame) in display order;
+#: a joint belongs to the first limb one of whose prefixes starts its name
+LIMBS = {
+    "baxter": (("left arm", ("left_",), "left_gripper"), ("right arm", ("right_",), "right_gripper")),
+    "g1": (("left leg", ("left_hip", "left_knee", "left_ankle"), "left_ankle_roll_link"),
+           ("right leg", ("right_hip", "right_knee", "right_ankle"), "right_ankle_roll_link"),
+           ("waist", ("waist_",), "torso_link"),
+           ("left arm", ("left_shoulder", "left_elbow", "left_wrist"), "left_rubber_hand"),
+           ("right arm", ("right_shoulder", "right_elbow", "right_wrist"), "right_rubber_hand")),
+    "talos": (("left leg", ("leg_left_",), "left_sole_link"), ("right leg", ("leg_right_",), "right_sole_link"),
+              ("torso", ("torso_",), "torso_2_link"), ("left arm", ("arm_left_",), "gripper_left_base_link"),
+              ("right arm", ("arm_right_",), "gripper_right_base_link")),
+}
+#: natural frequency [rad/s] of the joint impedance of robots without libfranka's gains: K_i = M_ii ω²,
+#: D_i = 2 M_ii ω (critically damped on each joint's effective inertia M_ii, armature included)
+IMPEDANCE_OMEGA = 30.0
 
 
 def robots_dir() -> Path:
@@ -69,6 +95,14 @@ class Robot:
     urdf: Path
     name: str = ""
     joint_names: tuple[str, ...] = ()
+    #: joint impedance gains [N·m/rad], [N·m·s/rad] (nq,); None: libfranka's (STIFFNESS, DAMPING)
+    stiffness: np.ndarray | None = None
+    damping: np.ndarray | None = None
+    #: end-effector frame ids by limb name (multi-limb robots; else empty) and each limb's joints (q indices)
+    ees: dict = field(default_factory=dict)
+    limbs: dict = field(default_factory=dict)
+    #: the full model's configuration the locked joints are held at
+    q_reference: np.ndarray | None = None
 
     @property
     def nq(self) -> int:
@@ -94,11 +128,19 @@ class Panda(Robot):
 
 
 def load_robot(robot: str | Path, *, ee: str | None = None, lock: tuple[str, ...] | None = None,
-               armature: float = ARMATURE) -> Robot:
-    """A fixed-base arm from a URDF file, or by name (``ROBOTS``: panda, ur5, xarm7).
+               armature: float = ARMATURE, joints: tuple[str, ...] | None = None,
+               reference: np.ndarray | dict | None = None) -> Robot:
+    """A fixed-base robot from a URDF file, or by name (``ROBOTS``: panda, ur5, xarm7, and the
+    multi-limb baxter, g1, talos; humanoids with their pelvis / base link fixed in the world).
 
     ee: end-effector frame (default: the named robot's, or the URDF's last frame); lock: joints
-    fixed at their neutral value (default: the named robot's grippers, none for a URDF file).
+    fixed at their reference value (default: the named robot's grippers and heads, none for a URDF
+    file); joints: the joints to keep, in the model's order (every other joint is locked; overrides
+    ``lock``); reference: the full model's configuration the locked joints are held at (nq of the
+    URDF, or a dict joint name -> value [rad]; default: the neutral one, clipped into the limits).
+    Gains: the Panda keeps libfranka's (``STIFFNESS``, ``DAMPING``); any other robot gets
+    K_i = M_ii ω², D_i = 2 M_ii ω with ω = ``IMPEDANCE_OMEGA`` and M_ii the diagonal of the joint-space
+    inertia (armature included) in the middle of the limits.
     Raises LPVDSError for an unknown name, a missing or unreadable file, or a model whose
     configuration is not one angle per joint (continuous or floating joints)."""
     import pinocchio as pin
@@ -114,24 +156,53 @@ def load_robot(robot: str | Path, *, ee: str | None = None, lock: tuple[str, ...
         full = pin.buildModelFromUrdf(str(urdf))
     except (RuntimeError, ValueError) as e:
         raise LPVDSError(f"{urdf}: not a URDF Pinocchio can read ({e})") from None
+    q_ref = np.clip(pin.neutral(full), full.lowerPositionLimit, full.upperPositionLimit)
+    if isinstance(reference, dict):
+        for joint, value in reference.items():
+            if not full.existJointName(joint):
+                raise LPVDSError(f"{urdf}: no joint {joint!r} in the reference posture")
+            q_ref[full.joints[full.getJointId(joint)].idx_q] = float(value)
+    elif reference is not None:
+        q_ref = np.asarray(reference, dtype=float).reshape(full.nq)
     lock = lock_default if lock is None else lock
+    if joints is not None:
+        unknown = [j for j in joints if not full.existJointName(j)]
+        if unknown:
+            raise LPVDSError(f"{urdf}: no joint {unknown[0]!r} (joints: {', '.join(full.names[1:])})")
+        lock = tuple(full.names[i] for i in range(1, full.njoints) if full.names[i] not in joints)
     ids = []
     for joint in lock:
         if not full.existJointName(joint):
             raise LPVDSError(f"{urdf}: no joint {joint!r} to lock")
         ids.append(full.getJointId(joint))
-    model = pin.buildReducedModel(full, ids, pin.neutral(full)) if ids else full
+    model = pin.buildReducedModel(full, ids, q_ref) if ids else full
     if model.nq != model.nv or model.nq == 0:
         raise LPVDSError(f"{urdf}: {model.nq} configuration values for {model.nv} joint velocities: only arms "
                          f"with one angle per joint (revolute or prismatic, no continuous joints) are supported")
+    names = tuple(model.names[i] for i in range(1, model.njoints))
+    if joints is not None and tuple(joints) != names:
+        raise LPVDSError(f"{urdf}: give the joints in the model's order ({', '.join(names)})")
     ee = ee or ee_default or model.frames[len(model.frames) - 1].name
     if not model.existFrame(ee):
         raise LPVDSError(f"{urdf}: no frame {ee!r} for the end effector")
     model.armature[:] = armature
+    data = model.createData()
+    limbs, ees = {}, {}
+    for limb, prefixes, frame in LIMBS.get(name, ()):
+        idx = [k for k, j in enumerate(names) if j.startswith(prefixes)]
+        if idx and model.existFrame(frame):
+            limbs[limb], ees[limb] = idx, model.getFrameId(frame)
+    if not limbs:
+        limbs, ees = {"arm": list(range(len(names)))}, {"arm": model.getFrameId(ee)}
+    stiffness = damping = None
+    if name != "panda":
+        q_mid = np.clip(pin.neutral(model), model.lowerPositionLimit, model.upperPositionLimit)
+        m_ii = np.diag(pin.crba(model, data, q_mid)).copy()
+        stiffness, damping = m_ii * IMPEDANCE_OMEGA ** 2, 2.0 * m_ii * IMPEDANCE_OMEGA
     cls = Panda if name == "panda" else Robot
-    return cls(model, model.createData(), model.lowerPositionLimit.copy(), model.upperPositionLimit.copy(),
-               model.velocityLimit.copy(), model.effortLimit.copy(), model.getFrameId(ee), urdf, name,
-               tuple(model.names[i] for i in range(1, model.njoints)))
+    return cls(model, data, model.lowerPositionLimit.copy(), model.upperPositionLimit.copy(),
+               model.velocityLimit.copy(), model.effortLimit.copy(), model.getFrameId(ee), urdf, name, names,
+               stiffness, damping, ees, limbs, q_ref)
 
 
 def load_panda(armature: float = ARMATURE) -> Panda:
@@ -144,3 +215,25 @@ def load_panda(armature: float = ARMATURE) -> Panda:
     return Panda(model, model.createData(), model.lowerPositionLimit.copy(), model.upperPositionLimit.copy(),
                  model.velocityLimit.copy(), model.effortLimit.copy(), model.getFrameId("panda_hand_tcp"), urdf,
                  "panda", tuple(model.names[i] for i in range(1, model.njoints)))
+
+
+def robot_for(name: str | Path, n: int, names: tuple[str, ...] = (), what: str = "the model") -> Robot:
+    """The robot that drives an n-D model whose coordinates are ``names``: ``panda`` (7 joints), a
+    name of ``ROBOTS`` or a URDF file. When the names are joints of the robot other than its default
+    set, those joints are kept in the model's order and every other one is locked at the reference
+    posture (``load_robot(joints=...)``). Raises LPVDSError when the dimensions do not match."""
+    if str(name) == "panda":
+        if n != 7:
+            raise LPVDSError(f"{what} is a {n}-D model; the simulated Panda has 7 joints")
+        return load_panda()
+    robot = load_robot(name)
+    names = tuple(names)
+    if len(names) == n and names != robot.joint_names:
+        import pinocchio as pin
+        full = pin.buildModelFromUrdf(str(robot.urdf))
+        if all(full.existJointName(j) for j in names):
+            robot = load_robot(name, joints=names)
+    if robot.nq != n:
+        raise LPVDSError(f"{what} is a {n}-D model; the simulated {robot.name} has {robot.nq} joints "
+                         f"({', '.join(robot.joint_names)})")
+    return robot

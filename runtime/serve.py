@@ -16,6 +16,18 @@ from lpvds.errors import LPVDSError
 from lpvds.procs import child_preexec
 
 
+# Analytics off for every rerun CLI process (viewer, `rerun rrd ...`). TELEMETRY_ENABLED=false turns off
+# its performance telemetry (re_perf_telemetry) only: rerun 0.41 still writes analytics_enabled: true to
+# ~/.config/rerun/analytics.json and queues a "cli_command_invoked" event for tel.rerun.io, unless it
+# sees CI in its environment (then re_analytics does not start). Neither changes the user's own config.
+NO_ANALYTICS = {"TELEMETRY_ENABLED": "false", "CI": "1"}
+
+
+def rerun_env(env: dict | None = None) -> dict:
+    """``env`` (default: this process's) with Rerun's analytics and telemetry off, for a rerun CLI process."""
+    return {**(os.environ if env is None else env), **NO_ANALYTICS}
+
+
 def _free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -45,7 +57,7 @@ class WebViewer:
 
     def __init__(self, grpc_port: int | None = None, web_port: int | None = None):
         self.grpc_port, self.web_port = grpc_port or _free_port(), web_port or _free_port()
-        env = dict(os.environ, TELEMETRY_ENABLED="false")
+        env = rerun_env()
         self.proc = subprocess.Popen([rerun_cli(), "--serve-web", "--bind", "127.0.0.1", "--port", str(self.grpc_port),
                                       "--web-viewer-port", str(self.web_port)], env=env,
                                      stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, stdin=subprocess.DEVNULL,

@@ -81,12 +81,20 @@ def _interpolate(t_plan: np.ndarray, y: np.ndarray, t: np.ndarray) -> np.ndarray
     return y[j] + a * (y[np.minimum(j + 1, len(y) - 1)] - y[j])
 
 
+def _gains(robot) -> tuple[np.ndarray, np.ndarray]:
+    """Joint impedance (K [N·m/rad], D [N·m·s/rad]) of the robot: its own (``Robot.stiffness``, ``damping``:
+    critically damped on each joint's inertia, see ``runtime.robot.load_robot``), else libfranka's."""
+    K, D = getattr(robot, "stiffness", None), getattr(robot, "damping", None)
+    return (STIFFNESS, DAMPING) if K is None or D is None else (np.asarray(K, float), np.asarray(D, float))
+
+
 def simulate(robot: Panda, f, q0: np.ndarray, target: np.ndarray, *, mode: str = "plan", seconds: float = 10.0,
              dt: float = 1e-3, push: Push | None = None, tol: float = 1e-3, ds_rate: float = 200.0,
              settle: float = 0.2) -> SimResult:
     """Run the loop from rest at q0; stops ``settle`` s after ‖q − q*‖ ≤ tol, or at ``seconds``.
 
-    f: q (7,) -> q̇ (7,) in rad/s. In reactive mode the DS is asked at ``ds_rate`` [Hz] (zero-order
+    robot: a ``runtime.robot.Robot`` (the Panda, or any robot of ``load_robot``: its n joints).
+    f: q (n,) -> q̇ (n,) in rad/s. In reactive mode the DS is asked at ``ds_rate`` [Hz] (zero-order
     hold in between); in plan mode the plan (100 Hz samples of the DS rollout) is interpolated.
     wall_s counts the plan's integration and the loop."""
     import pinocchio as pin
@@ -97,7 +105,8 @@ def simulate(robot: Panda, f, q0: np.ndarray, target: np.ndarray, *, mode: str =
     n_steps = int(round(seconds / dt))
     q, v = np.array(q0, dtype=float), np.zeros(len(q0))
     zeros = np.zeros(len(q0))
-    K, Dg, tau_max, v_max = STIFFNESS, DAMPING, robot.tau_max, robot.v_max
+    K, Dg = _gains(robot)
+    tau_max, v_max = robot.tau_max, robot.v_max
     lo, hi = -tau_max, tau_max
     start = time.perf_counter()
     plan_dt = 0.01  # the DS rollout: tracked in plan mode, the reference for tracking_rms in both
@@ -149,3 +158,20 @@ def simulate(robot: Panda, f, q0: np.ndarray, target: np.ndarray, *, mode: str =
     track = float(np.sqrt(np.mean(np.sum((ref - Q) ** 2, axis=1))))
     g_free = np.abs(TAU) / tau_max
     return SimResult(T, Q, V, QD, VD, TAU, plan_t, plan, wall, final <= tol, final, track, float(g_free.max()))
+
+
+def reactive_torque(robot: Panda, q: np.ndarray, v: np.ndarray, vd: np.ndarray) -> np.ndarray:
+    """The reactive mode's command, one step: τ = 2D (q̇_d − q̇) + g(q) + C(q, q̇) q̇ [N·m], clipped
+    to the effort limits (what ``simulate`` applies in reactive mode; the live runtime calls it)."""
+    import pinocchio as pin
+    tau = 2.0 * _gains(robot)[1] * (vd - v) + pin.rnea(robot.model, robot.data, q, v, np.zeros(len(q)))
+    return np.minimum(np.maximum(tau, -robot.tau_max), robot.tau_max)
+
+
+def advance(robot: Panda, q: np.ndarray, v: np.ndarray, tau: np.ndarray, dt: float = 1e-3,
+            tau_ext: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """One step of the plant: q̈ = ABA(q, q̇, τ + τ_ext), semi-implicit Euler over dt [s]; (q, q̇) after it."""
+    import pinocchio as pin
+    acc = pin.aba(robot.model, robot.data, q, v, tau if tau_ext is None else tau + tau_ext)
+    v = v + dt * acc
+    return q + dt * v, v

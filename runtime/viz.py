@@ -1,12 +1,21 @@
 """Rerun logging of demonstrations, DS rollouts, executed motion and solves (helpers take a stream).
 
-Entities (one default blueprint, ``blueprint()``):
-  joints/j{k}/demos (or demo{d}), joints/j{k}/ds, joints/j{k}/robot   joint k [rad]: red demos, blue DS,
-  black robot;  control/tracking_error [rad], control/torque [N·m] (7 lines)
-  world/robot/...   the Panda's meshes (URDF), moving;  world/paths/{demos,ds,robot}  TCP paths,
-  world/triads/{ds,robot}  orientation triads along them
-  solve/...         live solve monitoring (``RoundLogger``)
-Series are sent with ``send_columns`` after the loop, so logging never slows the 1 kHz loop.
+Two recordings, each with its own blueprint (no empty views in either):
+  a simulation (``blueprint()``):
+    joints/j{k}/demos (or demo{d}), joints/j{k}/ds, joints/j{k}/robot   joint k = 1..7 (as Franka's
+    documentation, panda_joint{k}) [rad]: red demos, blue DS (wide, so it shows around the executed
+    motion drawn over it), black robot; legends on;  control/tracking_error [rad],
+    control/torque [N·m] (τ1..τ7, a colour per joint, the same as ``JOINT_COLORS``)
+    world/robot/...   the Panda's meshes (URDF), moving;  world/paths/{demos,ds,robot}  TCP paths,
+    world/triads/{ds,robot}  orientation triads along them
+  a solve (``solve_blueprint()``, on the ``round`` timeline; ``RoundLogger``):
+    solve/fit/{proposals,certified}  relative error per round;  solve/negotiation/{primal,dual}  ADMM
+    residuals;  solve/solve_s/s{i}  per-subsystem solve time [s];  solve/subsystem_fit/s{i};
+    solve/margin/composition (per round), solve/margin/lmi_s{i} (the final certificate);
+    solve/workers/busy_s/{worker}  seconds of solves per worker;  solve/workers/resends  re-sends after a
+    lost or failed worker;  solve/log  one line per round (who solved what) and every coordinator event.
+Series of a simulation are sent with ``send_columns`` after the loop, so logging never slows the 1 kHz
+loop; a solve's rounds are sent (and flushed) as each ends.
 """
 
 from __future__ import annotations
@@ -19,35 +28,69 @@ import numpy as np
 
 from lpvds.procs import new_file_mode
 
-os.environ.setdefault("TELEMETRY_ENABLED", "false")  # no usage analytics from the SDK or the rerun CLI
+os.environ.setdefault("TELEMETRY_ENABLED", "false")  # no performance telemetry from the SDK; a rerun CLI
+# process gets runtime.serve.rerun_env() (its usage analytics off too)
 
 RED, BLUE, BLACK, GREY = [214, 39, 40], [31, 119, 180], [20, 20, 20], [150, 150, 150]
+# one colour per joint 1..7 (torques, per-joint lines): distinct hues, none the demos' red or the DS's blue
+JOINT_COLORS = [[255, 127, 14], [44, 160, 44], [148, 103, 189], [140, 86, 75], [227, 119, 194], [188, 189, 34],
+                [23, 190, 207]]
 TIMELINE = "sim_time"
+SOLVE_TIMELINE = "round"
 BASE_FRAME = "panda_link0"  # the URDF's root link: Pinocchio's forward kinematics are in this frame
 
 
+def joint_color(k: int) -> list[int]:
+    """The colour of joint k (0-based index; joint k + 1 in Franka's numbering)."""
+    return JOINT_COLORS[k % len(JOINT_COLORS)]
+
+
 def blueprint(n_joints: int = 7):
+    """A simulation's views: task space, tracking error and torques, and every joint (1..n) with legends."""
     import rerun.blueprint as rrb
-    # no legends on the joint plots (9 demos would cover them): red demos, blue DS, black robot
-    joints = rrb.Grid(*[rrb.TimeSeriesView(origin=f"joints/j{k}", name=f"joint {k + 1} [rad]",
-                                           plot_legend=rrb.PlotLegend(visible=False)) for k in range(n_joints)],
-                      grid_columns=2)
+    legend = rrb.PlotLegend(corner="RightTop", visible=True)
+    joints = rrb.Grid(*[rrb.TimeSeriesView(origin=f"joints/j{k + 1}", name=f"joint {k + 1} [rad] vs time [s]",
+                                           plot_legend=legend) for k in range(n_joints)], grid_columns=2)
     return rrb.Blueprint(rrb.Horizontal(
-        rrb.Vertical(rrb.Spatial3DView(origin="world", name="task space"),
-                     rrb.Horizontal(rrb.TimeSeriesView(origin="control/tracking_error", name="tracking error [rad]"),
-                                    rrb.TimeSeriesView(origin="control/torque", name="torque [N·m]")),
+        rrb.Vertical(rrb.Spatial3DView(origin="world", name="task space [m]"),
+                     rrb.Horizontal(rrb.TimeSeriesView(origin="control/tracking_error", name="tracking error [rad] vs time [s]",
+                                                       plot_legend=legend),
+                                    rrb.TimeSeriesView(origin="control/torque", name="torque [N·m] vs time [s]",
+                                                       plot_legend=legend)),
                      row_shares=[3, 2]),
-        rrb.Tabs(joints, rrb.Vertical(rrb.TimeSeriesView(origin="solve/fit", name="relative error per round"),
-                                      rrb.TimeSeriesView(origin="solve/margin", name="certificate margins"),
-                                      rrb.TimeSeriesView(origin="solve/solve_s", name="solve time [s]"),
-                                      name="solve")),
-        column_shares=[3, 2]), collapse_panels=True)
+        joints, column_shares=[3, 2]), rrb.TimePanel(timeline=TIMELINE, state="collapsed"), collapse_panels=True)
 
 
-def open_recording(*, rrd: Path | None = None, connect: str | None = None, app_id: str = "lpvds"):
+def solve_blueprint():
+    """A solve's views, all on the ``round`` timeline: fits, ADMM residuals, solve times, margins,
+    workers and re-sends, and the round-by-round log."""
+    import rerun.blueprint as rrb
+    legend = rrb.PlotLegend(corner="RightTop", visible=True)
+
+    def view(origin, name):
+        return rrb.TimeSeriesView(origin=origin, name=name, plot_legend=legend)
+
+    return rrb.Blueprint(rrb.Vertical(
+        rrb.Grid(view("solve/fit", "relative error per round (proposals, certified)"),
+                 view("solve/negotiation", "ADMM residuals per round (primal ‖D − Z‖, dual ρ‖ΔZ‖)"),
+                 view("solve/solve_s", "solve time per subsystem [s]"),
+                 view("solve/subsystem_fit", "relative error per subsystem"),
+                 view("solve/margin", "margins (> 0: composes; final: −λmax of each LMI)"),
+                 view("solve/workers", "per worker: solve time [s]; re-sends after a loss [count]"),
+                 grid_columns=2),
+        rrb.TextLogView(origin="solve/log", name="rounds: who solved what; coordinator events"),
+        row_shares=[4, 1], name="solve"), rrb.TimePanel(timeline=SOLVE_TIMELINE, state="collapsed"), collapse_panels=True)
+
+
+def open_recording(*, rrd: Path | None = None, connect: str | None = None, app_id: str = "lpvds",
+                   kind: str = "simulation"):
     """A RecordingStream writing to ``rrd`` (written to a temporary file, renamed by ``close_recording``)
-    or streaming to a running viewer at ``connect`` (a rerun+http:// URL)."""
+    or streaming to a running viewer at ``connect`` (a rerun+http:// URL). kind: "simulation" or
+    "solve", which blueprint the viewer opens on."""
     import rerun as rr
+    if kind not in ("simulation", "solve"):
+        raise ValueError(f"kind must be simulation or solve, got {kind!r}")
+    bp = solve_blueprint() if kind == "solve" else blueprint()
     rec = rr.RecordingStream(app_id)
     if rrd is not None:
         rrd = Path(rrd)
@@ -55,14 +98,14 @@ def open_recording(*, rrd: Path | None = None, connect: str | None = None, app_i
         fd, tmp = tempfile.mkstemp(dir=rrd.parent, prefix=f".{rrd.name}.", suffix=".tmp")
         os.close(fd)
         try:
-            rec.save(tmp, default_blueprint=blueprint())
+            rec.save(tmp, default_blueprint=bp)
         except BaseException:   # e.g. a stop signal meanwhile (lpvds.procs.Stopped): leave no file
             rec.disconnect()
             Path(tmp).unlink(missing_ok=True)
             raise
         rec._lpvds_paths = (Path(tmp), rrd)
     elif connect is not None:
-        rec.connect_grpc(connect, default_blueprint=blueprint())
+        rec.connect_grpc(connect, default_blueprint=bp)
     return rec
 
 
@@ -79,11 +122,13 @@ def close_recording(rec) -> Path | None:
 
 
 def _series(rec, path: str, t: np.ndarray, y: np.ndarray, color, width: float = 1.5, name: str | list[str] = ""):
-    """One entity's line series in one ``send_columns``: y (T,) one line, or (T, k) k lines named ``name``."""
+    """One entity's line series in one ``send_columns``: y (T,) one line, or (T, k) k lines named ``name``;
+    color: one RGB for every line, or one per line."""
     import rerun as rr
     k = 1 if y.ndim == 1 else y.shape[1]
     names = name if isinstance(name, list) else [name or path.rsplit("/", 1)[-1]] * k
-    rec.log(path, rr.SeriesLines(colors=[color] * k, widths=[width] * k, names=names), static=True)
+    colors = color if np.ndim(color) == 2 else [color] * k
+    rec.log(path, rr.SeriesLines(colors=colors, widths=[width] * k, names=names), static=True)
     rec.send_columns(path, indexes=[rr.TimeColumn(TIMELINE, duration=t)], columns=rr.Scalars.columns(scalars=y))
 
 
@@ -93,20 +138,23 @@ def _same_clock(demos) -> bool:
 
 
 def log_joint_series(rec, demos, result) -> None:
-    """Demonstrations (red; one entity ``demos`` per joint when they share a clock, else ``demo{d}``),
-    DS rollout (blue), executed (black); tracking error and torques (one entity, 7 lines)."""
+    """Per joint j1..j7: demonstrations (red, thin; one entity ``demos`` when they share a clock, else
+    ``demo{d}``), DS rollout (blue, wide) and executed motion (black, thin, drawn over the DS so that
+    both show); tracking error and torques τ1..τ7 (one entity, a colour per joint)."""
     n = result.q.shape[1]
     shared = demos is not None and _same_clock(demos)
     for k in range(n):
-        if shared:
-            _series(rec, f"joints/j{k}/demos", demos.t[0] - demos.t[0][0], np.stack([x[:, k] for x in demos.x], axis=1),
-                    RED, 1.0, [f"demonstration {d}" for d in range(demos.n_demos)])
+        j = f"joints/j{k + 1}"
+        if shared:  # one legend entry: every demo line carries the same name
+            _series(rec, f"{j}/demos", demos.t[0] - demos.t[0][0], np.stack([x[:, k] for x in demos.x], axis=1),
+                    RED, 1.0, ["demonstrations"] * demos.n_demos)
         for d, (x, t) in enumerate(zip(demos.x, demos.t)) if demos is not None and not shared else []:
-            _series(rec, f"joints/j{k}/demo{d}", t - t[0], x[:, k], RED, 1.0, "demonstration")
+            _series(rec, f"{j}/demo{d}", t - t[0], x[:, k], RED, 1.0, "demonstrations")
         if len(result.plan):
-            _series(rec, f"joints/j{k}/ds", result.plan_t, result.plan[:, k], BLUE, 2.0, "DS rollout")
-        _series(rec, f"joints/j{k}/robot", result.t, result.q[:, k], BLACK, 2.0, "robot")
-    _series(rec, "control/torque", result.t, result.tau, GREY, 1.0, [f"τ{k + 1}" for k in range(n)])
+            _series(rec, f"{j}/ds", result.plan_t, result.plan[:, k], BLUE, 4.0, "DS rollout")
+        _series(rec, f"{j}/robot", result.t, result.q[:, k], BLACK, 1.2, "executed (robot)")
+    _series(rec, "control/torque", result.t, result.tau, [joint_color(k) for k in range(n)], 1.2,
+            [f"τ{k + 1}" for k in range(n)])
     if len(result.plan):
         ref = np.array([np.interp(result.t, result.plan_t, result.plan[:, k]) for k in range(n)]).T
         _series(rec, "control/tracking_error", result.t, np.linalg.norm(ref - result.q, axis=1), BLACK, 1.5,
@@ -188,17 +236,52 @@ def log_robot(rec, robot, t: np.ndarray, q: np.ndarray, *, rate: float = 30.0, m
 
 
 class RoundLogger:
-    """on_round callback for LPVDS: logs each negotiation round on the ``round`` timeline."""
+    """on_round callback for LPVDS: logs each negotiation round on the ``round`` timeline as it ends,
+    and flushes, so a viewer shows it at once.
 
-    def __init__(self, rec):
+    workers: called after each round, returns {subsystem: worker} (who solved each subsystem's last
+    request of the round) or None (this process); resends: called after each round, returns the
+    number of re-sends so far (requests that went to another worker after a loss)."""
+
+    def __init__(self, rec, *, workers=None, resends=None, flush_s: float = 2.0):
+        """flush_s: longest wait for a round to reach the viewer (a slow or gone viewer never stops the solve)."""
         import rerun as rr
         self.rec, self.rr = rec, rr
-        rec.log("solve/fit/proposals", rr.SeriesLines(colors=[BLUE], names=["proposals"]), static=True)
-        rec.log("solve/fit/certified", rr.SeriesLines(colors=[BLACK], names=["certified"]), static=True)
+        self.workers, self.resends, self.flush_s = workers, resends, flush_s
+        self._resent, self._round = 0, 0
+        rec.log("solve/fit/proposals", rr.SeriesLines(colors=[BLUE], widths=[2.0], names=["proposals"]), static=True)
+        rec.log("solve/fit/certified", rr.SeriesPoints(colors=[BLACK], markers=["circle"], marker_sizes=[5.0],
+                                                       names=["certified"]), static=True)
+        rec.log("solve/negotiation/primal", rr.SeriesLines(colors=[JOINT_COLORS[0]], names=["primal ‖D − Z‖"]),
+                static=True)
+        rec.log("solve/negotiation/dual", rr.SeriesLines(colors=[JOINT_COLORS[1]], names=["dual ρ‖ΔZ‖"]), static=True)
+        rec.log("solve/margin/composition", rr.SeriesLines(colors=[BLACK], names=["composition −λmax"]), static=True)
+        rec.log("solve/workers/resends", rr.SeriesPoints(colors=[RED], markers=["cross"], marker_sizes=[6.0],
+                                                         names=["re-sends"]), static=True)
+        self._styled: set[str] = set()
+
+    def _style(self, path: str, i: int, name: str, points: bool = False) -> None:
+        if path not in self._styled:
+            self._styled.add(path)
+            arch = (self.rr.SeriesPoints(colors=[joint_color(i)], marker_sizes=[5.0], names=[name]) if points else
+                    self.rr.SeriesLines(colors=[joint_color(i)], names=[name]))
+            self.rec.log(path, arch, static=True)
+
+    def _flush(self) -> None:
+        try:
+            self.rec.flush(timeout_sec=self.flush_s)
+        except RuntimeError:   # "Flush timed out": the viewer lags or is gone; the data stay queued
+            pass
+
+    def event(self, msg: str) -> None:
+        """A coordinator event (a worker ready, lost, re-sent to): a line of the log, at the current round."""
+        self.rec.set_time(SOLVE_TIMELINE, sequence=self._round)
+        self.rec.log("solve/log", self.rr.TextLog(f"coordinator: {msg}", level="INFO"))
 
     def __call__(self, r) -> None:
         rr, rec = self.rr, self.rec
-        rec.set_time("round", sequence=r.round)
+        self._round = r.round
+        rec.set_time(SOLVE_TIMELINE, sequence=r.round)
         rec.log("solve/fit/proposals", rr.Scalars(r.fit))
         if r.certified_fit is not None:
             rec.log("solve/fit/certified", rr.Scalars(r.certified_fit))
@@ -206,14 +289,39 @@ class RoundLogger:
         rec.log("solve/negotiation/primal", rr.Scalars(r.primal))
         rec.log("solve/negotiation/dual", rr.Scalars(r.dual))
         for i, (f, s) in enumerate(zip(r.subsystem_fit, r.solve_s)):
+            self._style(f"solve/subsystem_fit/s{i}", i, f"s{i}")
+            self._style(f"solve/solve_s/s{i}", i, f"s{i}")
             rec.log(f"solve/subsystem_fit/s{i}", rr.Scalars(f))
             rec.log(f"solve/solve_s/s{i}", rr.Scalars(s))
-        rec.log("solve/log", rr.TextLog(f"round {r.round}: fit {r.fit:.4f}"
-                                        + (f", certified {r.certified_fit:.4f}" if r.certified_fit is not None else "")))
+        who = (self.workers() if self.workers else None) or {i: "this process" for i in range(len(r.solve_s))}
+        busy: dict[str, float] = {}
+        for i, s in enumerate(r.solve_s):
+            busy[who.get(i, "?")] = busy.get(who.get(i, "?"), 0.0) + float(s)
+        for k, (w, s) in enumerate(sorted(busy.items())):
+            path = f"solve/workers/busy_s/{w.replace(' ', '_')}"
+            self._style(path, k + 2, f"{w} [s]")
+            rec.log(path, rr.Scalars(s))
+        total = int(self.resends()) if self.resends else 0
+        rec.log("solve/workers/resends", rr.Scalars(total - self._resent))
+        resent, self._resent = total - self._resent, total
+        by_worker: dict[str, list[int]] = {}
+        for i in range(len(r.solve_s)):
+            by_worker.setdefault(who.get(i, "?"), []).append(i)
+        solved = "; ".join(f"{w}: " + " ".join(f"s{i}" for i in subs) for w, subs in sorted(by_worker.items()))
+        rec.log("solve/log", rr.TextLog(
+            f"round {r.round}: fit {r.fit:.4f}"
+            + (f", certified {r.certified_fit:.4f}" if r.certified_fit is not None else "")
+            + f", primal {r.primal:.2g}, dual {r.dual:.2g}, margin {r.margin:.2g}, {r.wall_s:.2f} s; solved by {solved}"
+            + (f"; {resent} re-sent after a loss" if resent else ""),
+            level="WARN" if resent else "INFO"))
+        self._flush()
 
     def final(self, certificate) -> None:
         rr, rec = self.rr, self.rec
         for i, v in enumerate(certificate.lmi_max):
+            self._style(f"solve/margin/lmi_s{i}", i, f"LMI s{i} (final)", points=True)
             rec.log(f"solve/margin/lmi_s{i}", rr.Scalars(-v))
         rec.log("solve/log", rr.TextLog(("certified" if certificate.certified else "NOT certified")
-                                        + f", margin {certificate.margin:.3g}"))
+                                        + f", margin {certificate.margin:.3g}",
+                                        level="INFO" if certificate.certified else "ERROR"))
+        self._flush()

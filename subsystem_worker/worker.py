@@ -6,6 +6,14 @@ It announces itself with the liveliness token ``lpvds/worker/<id>`` and answers 
 rounds of that job and answered only to the session that sent it (its secret); a ``solve``
 message is answered with the solution. Failures are answered with
 ``reply_err`` and a readable reason; the worker itself keeps running. SIGTERM/SIGINT stop it.
+
+While it holds queries (queued or being answered) it publishes a heartbeat on
+``lpvds/worker/<id>/progress`` every ``heartbeat_s`` (1 s): queries answered so far, queries
+waiting, the jobs they belong to (the job id a coordinator attaches to its query) and the
+subsystem it is working on and for how long (:func:`lpvds.wire.encode_progress`). A coordinator
+tells a busy worker from a missing one by these: it waits for a worker as long as its
+heartbeats keep coming (:mod:`coordinator.backend`). The heartbeat is sent by its own thread,
+so a solve that holds the interpreter (a C call that keeps the GIL) shows as silence.
 """
 
 from __future__ import annotations
@@ -26,6 +34,17 @@ from lpvds.subsystem import SubsystemSolver
 KEY_PREFIX = "lpvds/worker"
 MAX_JOBS = 16  # solvers of the oldest jobs (sessions) are dropped beyond this many
 MIN_SECRET = 32  # hex digits: 128 bits
+HEARTBEAT_S = 1.0  # seconds between heartbeats while the worker holds queries
+
+
+def attached_job(query) -> str:
+    """The job id a coordinator attached to its query ("" when none, or not a short ASCII word)."""
+    try:
+        att = query.attachment
+        raw = b"" if att is None else att.to_bytes()
+    except Exception:  # noqa: BLE001 - whatever a peer attached
+        return ""
+    return raw.decode("ascii") if len(raw) <= 64 and raw.isascii() and raw.isalnum() else ""
 
 
 class Worker:
@@ -40,6 +59,7 @@ class Worker:
         self.id = worker_id
         self.solvers: OrderedDict[tuple[str, int, bytes], SubsystemSolver] = OrderedDict()
         self.handled = 0
+        self.current: tuple[str, int, float] | None = None   # (job, subsystem, monotonic start) being answered
 
     @staticmethod
     def _owner(secret: str) -> bytes:
@@ -54,6 +74,7 @@ class Worker:
         if msg["type"] == "setup":
             t0 = time.perf_counter()
             job, i, data, settings, secret = wire.setup_fields(msg)
+            self.current = (job, i, time.monotonic())
             del msg
             key = (job, i, self._owner(secret))
             self.solvers[key] = solver = SubsystemSolver(data, settings)
@@ -64,6 +85,7 @@ class Worker:
                     del self.solvers[k]
             return wire.encode_ready(job, i, solver.K, time.perf_counter() - t0)
         job, attempt, r, secret = wire.request_fields(msg)
+        self.current = (job, r.subsystem, time.monotonic())
         solver = self.solvers.get((job, r.subsystem, self._owner(secret)))
         if solver is None:
             raise LPVDSError(f"worker {self.id} has no setup for job {job} subsystem {r.subsystem}"
@@ -75,8 +97,63 @@ class Worker:
         return wire.encode_solution(job, attempt, r.subsystem, r.round, sol)
 
 
+class _Holding:
+    """The queries a worker holds, by job (queued in its inbox, or being answered), for its heartbeats."""
+
+    def __init__(self):
+        self._lock = threading.Lock()
+        self.queued: dict[str, int] = {}
+        self.answering: str | None = None
+
+    def arrived(self, job: str) -> None:
+        with self._lock:
+            self.queued[job] = self.queued.get(job, 0) + 1
+
+    def taken(self, job: str) -> None:
+        with self._lock:
+            self.queued[job] -= 1
+            if not self.queued[job]:
+                del self.queued[job]
+            self.answering = job
+
+    def done(self) -> None:
+        with self._lock:
+            self.answering = None
+
+    def snapshot(self) -> tuple[int, list[str], bool]:
+        """(queries waiting, jobs held, whether one is being answered)."""
+        with self._lock:
+            jobs = dict.fromkeys(j for j in [self.answering, *self.queued] if j)
+            return sum(self.queued.values()), list(jobs), self.answering is not None
+
+
+def _heartbeats(session, worker: Worker, holding: _Holding, stop: threading.Event, every: float) -> None:
+    """Publish a progress message every ``every`` seconds while the worker holds a query."""
+    publisher = session.declare_publisher(f"{KEY_PREFIX}/{worker.id}/progress")
+    seq = 0
+    try:
+        while not stop.wait(every):
+            queued, jobs, answering = holding.snapshot()
+            if not (queued or answering):
+                continue
+            current = worker.current if answering else None
+            job, sub, busy = ("", -1, 0.0) if current is None else (current[0], current[1], time.monotonic() - current[2])
+            if current is not None and job not in jobs:
+                jobs = [job, *jobs]
+            seq += 1
+            try:
+                publisher.put(wire.encode_progress(worker.id, seq, worker.handled, queued, jobs, job[:64], sub, busy))
+            except Exception:  # noqa: BLE001 - the session is closing: the worker is stopping anyway
+                return
+    finally:
+        try:
+            publisher.undeclare()
+        except Exception:  # noqa: BLE001
+            pass
+
+
 def serve(conf, *, worker_id: str | None = None, stop: threading.Event | None = None, log=print,
-          threads: int = 1, retry_s: float = 0.5) -> None:
+          threads: int = 1, retry_s: float = 0.5, heartbeat_s: float = HEARTBEAT_S) -> None:
     """Run a worker until ``stop`` is set (or SIGTERM/SIGINT when run as the main thread).
 
     conf: a zenoh.Config (coordinator.zenoh_config). Started before its router, the worker says
@@ -85,7 +162,8 @@ def serve(conf, *, worker_id: str | None = None, stop: threading.Event | None = 
     threads: BLAS threads of this process (workers are the parallelism: one per core, one thread
     each, is the deployment this default is for). The solvers are imported and warmed before the
     worker announces itself (a forked worker has them already): its first setup is then quick, and
-    costs the memory of its slice, not that of the imports."""
+    costs the memory of its slice, not that of the imports.
+    heartbeat_s: seconds between heartbeats while it holds queries (module docstring)."""
     from threadpoolctl import threadpool_limits
 
     from coordinator.zenoh_config import open_session
@@ -104,15 +182,27 @@ def serve(conf, *, worker_id: str | None = None, stop: threading.Event | None = 
     if session is None:  # stopped before the router came up
         log(f"lpvds worker {worker.id}: stopped before connecting", flush=True)
         return
+    holding = _Holding()
+
+    def arrive(query):  # on a Zenoh thread: note the query's job for the heartbeats, queue it (no polling)
+        job = attached_job(query)
+        holding.arrived(job)
+        inbox.put((job, query))
+
     with session:
         token = session.liveliness().declare_token(f"{KEY_PREFIX}/{worker.id}")
-        queryable = session.declare_queryable(f"{KEY_PREFIX}/{worker.id}/rpc", inbox.put)  # no polling
+        queryable = session.declare_queryable(f"{KEY_PREFIX}/{worker.id}/rpc", arrive)
+        beating = threading.Event()
+        heart = threading.Thread(target=_heartbeats, args=(session, worker, holding, beating, heartbeat_s),
+                                 name="lpvds-heartbeat", daemon=True)
+        heart.start()
         log(f"lpvds worker {worker.id}: ready on {KEY_PREFIX}/{worker.id}/rpc", flush=True)
         while not stop.is_set():
             try:
-                query = inbox.get(timeout=0.2)
+                job, query = inbox.get(timeout=0.2)
             except queue.Empty:
                 continue
+            holding.taken(job)
             payload = query.payload.to_bytes() if query.payload is not None else b""
             try:
                 query.reply(query.key_expr, worker.handle(payload))
@@ -122,7 +212,11 @@ def serve(conf, *, worker_id: str | None = None, stop: threading.Event | None = 
                 query.reply_err(f"worker {worker.id}: {type(e).__name__}: {e}".encode())
             finally:
                 worker.handled += 1
+                worker.current = None
+                holding.done()
                 del query  # finalises the query: the coordinator's reply channel closes
+        beating.set()
+        heart.join(5)
         token.undeclare()
         queryable.undeclare()
     log(f"lpvds worker {worker.id}: stopped after {worker.handled} queries", flush=True)

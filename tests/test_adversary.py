@@ -183,7 +183,12 @@ def test_a_resent_setup_with_other_data_does_not_replace_the_slice(router, sessi
     stop, sent, answers = threading.Event(), [], []
     rng = np.random.default_rng(0)
 
+    probed = threading.Event()
+
     def attack(sample):
+        if str(sample.key_expr) == "lpvds/job/probe/decomposition":
+            probed.set()   # the subscription has reached the coordinator's session
+            return
         job, layout = wire.decode_decomposition(sample.payload.to_bytes())
         sent.append(job)
 
@@ -202,7 +207,11 @@ def test_a_resent_setup_with_other_data_does_not_replace_the_slice(router, sessi
                 time.sleep(0.05)
 
         thread = threading.Thread(target=loop, daemon=True)
-        time.sleep(0.5)
+        deadline = time.monotonic() + 30
+        while not probed.is_set():   # the job's decomposition would reach the attacker too
+            assert time.monotonic() < deadline, "the attacker's subscription never reached the coordinator"
+            session.put("lpvds/job/probe/decomposition", b"probe")
+            probed.wait(0.05)
         thread.start()
         try:
             est, backend, events = learn(session, demos)
@@ -326,7 +335,10 @@ def test_a_real_worker_takes_a_hostile_message_for_at_most_4x_its_size():
             return next(int(l.split()[1]) * 1024 for l in open(f"/proc/{w.pid}/status") if l.startswith(key))
 
         with zenoh.open(zenoh.Config.from_json5(zenoh_config_json(connect=[endpoint]))) as s:
-            time.sleep(0.5)
+            seen = threading.Event()
+            token = s.liveliness().declare_subscriber("lpvds/worker/mem", lambda _: seen.set(), history=True)
+            assert seen.wait(30), "the worker's liveliness token never reached this session"
+            token.undeclare()
             payload = _bomb("maps", 32 * 2**20)
             before = status("VmRSS")
             open(f"/proc/{w.pid}/clear_refs", "w").write("5")

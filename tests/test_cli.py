@@ -36,7 +36,7 @@ def test_learn_json_then_check(tmp_path, small_file):
     c = lpvds("check", model, small_file, "--json", "--samples", "5000")
     assert c.returncode == 0, c.stderr
     res = json.loads(c.stdout)
-    assert res["certified"] is True and res["converged"] == 1.0
+    assert res["certified"] is True and res["converged"] is True and res["converged_fraction"] == 1.0
     assert res["dtw"] >= 0 and res["rmse"] >= 0
     png = tmp_path / "p.png"
     p = lpvds("plot", model, small_file, "--png", png)
@@ -80,7 +80,7 @@ def test_panda_example_per_joint(tmp_path):
     assert json.loads(r.stdout)["certified"] is True
     c = lpvds("check", model, OPENBOX, "--json")
     assert c.returncode == 0, c.stderr
-    assert json.loads(c.stdout)["converged"] == 1.0
+    assert json.loads(c.stdout)["converged"] is True and json.loads(c.stdout)["converged_fraction"] == 1.0
 
 
 def test_bench_rows_and_compare(tmp_path):

@@ -177,7 +177,9 @@ def test_streamlines_follow_the_field(work, ess_model):
     mid = seg[keep].mean(axis=1)
     f = model.f(mid)
     cos = np.sum(step[keep] * f, axis=1) / (np.linalg.norm(step[keep], axis=1) * np.linalg.norm(f, axis=1))
-    assert np.mean(cos > 0.9) > 0.97, np.quantile(cos, [0.01, 0.05, 0.5])
+    # where the field all but vanishes (at the target) its direction turns within a grid cell
+    moving = np.linalg.norm(f, axis=1) > 0.02 * np.linalg.norm(f, axis=1).max()
+    assert moving.mean() > 0.8 and np.mean(cos[moving] > 0.9) > 0.97, np.quantile(cos, [0.01, 0.05, 0.5])
     # the drawn field is the model's
     gx, gy = np.meshgrid(drawn.xs, drawn.ys)
     np.testing.assert_allclose(np.column_stack([drawn.u.ravel(), drawn.v.ravel()]),

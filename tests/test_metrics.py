@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import time
-
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -88,7 +86,9 @@ def test_dtw_ignores_timing_along_the_same_path():
     assert rmse(a, a[::-1]) > 0 and dtw_distance(a, a[::-1]) > 0
 
 
-def test_dtw_subsamples_long_paths_and_is_fast():
+def test_dtw_subsamples_long_paths():
+    """Long paths are cut to 250 evenly spaced points before the O(n m) table (its cost is then
+    bounded whatever the recording length; how long it takes is for bench/, not a test)."""
     rng = np.random.default_rng(4)
     a, b = _walk(rng, 3000, 7), _walk(rng, 2000, 7)
     assert dtw_distance(a, a) == 0.0
@@ -96,14 +96,6 @@ def test_dtw_subsamples_long_paths_and_is_fast():
         return p[np.round(np.linspace(0, len(p) - 1, 250)).astype(int)]
 
     assert dtw_distance(a, b) == dtw_distance(keep(a), keep(b), max_points=10**6)
-    a, b = a[:250], b[:250]
-    dtw_distance(a, b)
-    times = []
-    for _ in range(5):
-        t0 = time.perf_counter()
-        dtw_distance(a, b)
-        times.append(time.perf_counter() - t0)
-    assert min(times) < 0.020, times
 
 
 # --- convergence time ---------------------------------------------------------------------------

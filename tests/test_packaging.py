@@ -23,7 +23,8 @@ from lpvds.examples import OPENBOX
 
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = ("lpvds", "coordinator", "subsystem_worker", "runtime")
-BASE = {"numpy", "scipy", "scikit-learn", "threadpoolctl", "cvxpy", "clarabel", "msgpack", "eclipse-zenoh"}
+BASE = {"numpy", "scipy", "scikit-learn", "threadpoolctl", "cvxpy", "clarabel", "msgpack", "eclipse-zenoh",
+        "python-flint"}
 RUNTIME = {"pin", "example-robot-data", "rerun-sdk", "matplotlib"}
 BLOCKED = ("pinocchio", "pin", "example_robot_data", "rerun", "rerun_bindings", "rerun_cli", "matplotlib", "cryptography")
 
@@ -104,7 +105,7 @@ def test_wheel_metadata_base_is_what_a_worker_needs(wheel):
     meta = z.read(next(n for n in z.namelist() if n.endswith(".dist-info/METADATA"))).decode()
     req = _requires(meta)
     assert {_name(r) for r in req[None]} == BASE
-    for pin in ("cvxpy==1.9.3", "clarabel==0.11.1", "eclipse-zenoh==1.10.2"):
+    for pin in ("cvxpy==1.9.3", "clarabel==0.11.1", "eclipse-zenoh==1.10.2", "python-flint==0.9.0"):
         assert pin in req[None]
     assert {_name(r) for r in req["runtime"]} == RUNTIME
     assert {"pin==4.1.0", "rerun-sdk==0.41.0", "example-robot-data==6.0.0"} <= req["runtime"]

@@ -146,7 +146,8 @@ def test_learn_stopped_leaves_no_worker_and_no_model(tmp_path, data_28d, sig):
 def test_learn_in_process_stopped_writes_neither_model_nor_recording(tmp_path, data_28d):
     """--workers 0 --rerun: SIGTERM while solving leaves no model, no recording and no temporary file."""
     pytest.importorskip("rerun")
-    job = Proc("learn", data_28d, "--workers", "0", "--rerun", "--rrd", tmp_path / "solve.rrd", "--out", tmp_path / "m.npz")
+    job = Proc("learn", data_28d, "--workers", "0", "--layout", "per-joint", "--rerun", "--rrd", tmp_path / "solve.rrd",
+               "--out", tmp_path / "m.npz")   # per-joint: the 28-D default is auto, done in seconds
     wait_until(lambda: list(tmp_path.glob(".solve.rrd.*")), 60, "the recording's temporary file (the solve began)")
     os.kill(job.pid, signal.SIGTERM)
     assert job.finish(10) == 143, "".join(job.err)[-2000:]

@@ -25,18 +25,23 @@ def test_readme_first_lines_are_the_two_setup_commands():
     block = re.search(r"```bash\n(.*?)```", README.read_text(), re.S).group(1).strip().splitlines()
     assert block[0].startswith("python3 -m venv .venv") and "lpvds demo" in block[0]
     test_cmd = block[1]
-    ci = (README.parent / ".ci" / "run").read_text()
-    assert test_cmd.replace(".venv/bin/python -m pytest -q", "") == "" and ".venv/bin/python -m pytest -q" in ci
+    # the README's test command is the line .ci/run runs, slow tests included
+    ci = [line for line in (README.parent / ".ci" / "run").read_text().splitlines() if "pytest" in line
+          and not line.startswith("#")]
+    assert ci == [test_cmd], (ci, test_cmd)
+    assert test_cmd == ".venv/bin/python -m pytest -q && .venv/bin/python -m pytest -q -m slow"
 
 
 def _commands_tests_run() -> list[str]:
     """The README commands that other tests run as typed (each test keeps them in a constant)."""
     import importlib
-    netns, packaging, speed, anyarm, lasa = (importlib.import_module(m) for m in
-                                             ("test_netns", "test_packaging", "test_speed", "test_anyarm", "test_lasa"))
+    netns, packaging, speed, anyarm, lasa, hygiene, live, pictures = (importlib.import_module(m) for m in (
+        "test_netns", "test_packaging", "test_speed", "test_anyarm", "test_lasa", "test_cli_hygiene",
+        "test_live_solve", "test_pictures"))
     return [*netns.README.values(), packaging.README_BUILD, packaging.README_BASE, packaging.README_ALL,
             packaging.README_DEPLOY, *speed.README_COMMANDS, *anyarm.README,
-            lasa.MAKE_SYNTHETIC, lasa.BENCH, lasa.LEARN, lasa.PLOT, *WHAT_YOU_GET]
+            lasa.MAKE_SYNTHETIC, lasa.BENCH, lasa.LEARN, lasa.PLOT, *WHAT_YOU_GET, *hygiene.README_COMMANDS,
+            *live.README_LIVE.values(), *pictures.README_SAVED]
 
 
 def test_readme_shows_the_commands_the_tests_run_verbatim():

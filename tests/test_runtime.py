@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import os
 import re
 import subprocess
 import sys
@@ -17,7 +16,7 @@ pin = pytest.importorskip("pinocchio")
 from lpvds.data import load_demos  # noqa: E402
 from lpvds.examples import OPENBOX  # noqa: E402
 from runtime.robot import load_panda  # noqa: E402
-from runtime.serve import rerun_cli  # noqa: E402
+from runtime.serve import rerun_cli, rerun_env  # noqa: E402
 from runtime.simulation import Push, simulate  # noqa: E402
 
 
@@ -56,7 +55,7 @@ def test_linear_ds_converges_in_both_modes_and_absorbs_a_push(robot):
     assert np.linalg.norm(pushed.q[k] - calm.q[k]) > 1e-2  # the push did move the arm
 
 
-NO_ANALYTICS = dict(os.environ, TELEMETRY_ENABLED="false")   # the rerun CLI would otherwise turn analytics on
+NO_ANALYTICS = rerun_env()   # the rerun CLI would otherwise turn analytics on (runtime.serve.rerun_env)
 
 
 def rrd_rows(path) -> Counter:
@@ -65,7 +64,7 @@ def rrd_rows(path) -> Counter:
                          env=NO_ANALYTICS).stdout
     rows = Counter()
     for m in re.finditer(r"with (\d+) rows .*? - (/\S+) - data columns: \[([^\]]*)\]", out):
-        if "SeriesLines" not in m.group(3):  # the static style rows of a series are not samples
+        if not re.search(r"Series(Lines|Points):", m.group(3)):  # the static style rows of a series are not samples
             rows[m.group(2)] += int(m.group(1))
     return rows
 
@@ -93,8 +92,9 @@ def test_simulate_cli_writes_a_recording_rerun_can_read(model_file, tmp_path):
     rows = rrd_rows(rrd)
     n_steps = 3001
     for k in range(7):
-        assert rows[f"/joints/j{k}/robot"] == n_steps
-        assert rows[f"/joints/j{k}/ds"] > 0 and rows[f"/joints/j{k}/demos"] == len(load_demos(OPENBOX).t[0])
+        j = f"/joints/j{k + 1}"   # joints 1..7, as Franka's documentation numbers them
+        assert rows[f"{j}/robot"] == n_steps
+        assert rows[f"{j}/ds"] > 0 and rows[f"{j}/demos"] == len(load_demos(OPENBOX).t[0])
         assert rows[f"/world/robot/joints/panda_joint{k + 1}"] >= 90  # 30 Hz for 3 s
     assert rows["/control/tracking_error"] == rows["/control/torque"] == n_steps
     for path in ("/world/paths/demos", "/world/paths/ds", "/world/paths/robot", "/world/triads/robot"):

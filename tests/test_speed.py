@@ -44,13 +44,55 @@ def test_basis_is_a_partition_of_unity_and_s_is_at_least_one():
     B = sp.basis(v)
     assert B.min() >= 0
     np.testing.assert_allclose(B.sum(axis=1), 1.0, rtol=0, atol=1e-14)
-    np.testing.assert_allclose(sp.pace_of(v), B @ sp.pace, rtol=1e-14)
+    np.testing.assert_allclose(sp.pace_of(v), B @ sp.pace[0], rtol=1e-14)
     one_by_one = np.array([sp.pace_of(np.array([vk]))[0] for vk in v[::25]])   # the one-state fast path
     np.testing.assert_allclose(one_by_one, sp.pace_of(v[::25]), rtol=1e-14)
     s = sp(v)
     assert np.isfinite(s).all()
     # 1 ≤ 1/max pace ≤ s ≤ 1/min pace
     assert s.min() >= 1.0 and s.min() >= sp.s_min * (1 - 1e-14) and s.max() <= sp.s_max * (1 + 1e-14)
+
+
+def _gated(rng, K=3, n=4, m=7):
+    """A factor with a random gate γ (K components on n coordinates) and random pace (K, m + 2)."""
+    A = rng.normal(size=(K, n, n))
+    gate = Mixture(rng.uniform(0.5, 1.0, K) / K, rng.normal(size=(K, n)),
+                   np.triu(A) + 3 * np.eye(n)[None])
+    pace = rng.uniform(0.1, 1.0, (K, m + 2))
+    pace[:, 0], pace[:, -1] = pace[:, 1], pace[:, -2]
+    return SpeedFactor(-12.0, 3.0, pace, gate)
+
+
+def test_gated_factor_is_a_convex_combination_of_the_components_and_s_is_at_least_one():
+    rng = np.random.default_rng(3)
+    sp = _gated(rng)
+    x = rng.normal(size=(400, 4)) * 2
+    v = _v_values(rng)[:400]
+    g = sp.gate.gamma(x)
+    np.testing.assert_allclose(g.sum(axis=1), 1.0, atol=1e-14)
+    expected = np.einsum("mk,mk->m", g, sp.basis(v) @ sp.pace.T)          # Σ_k γ_k (B pace_k)
+    np.testing.assert_allclose(sp.pace_of(v, x), expected, rtol=1e-13)
+    s = sp(v, x)
+    assert np.all(s >= 1.0) and np.all(s >= sp.s_min - 1e-12) and np.all(s <= sp.s_max + 1e-12)
+    one = np.array([sp(v[k:k + 1], x[k:k + 1])[0] for k in range(0, 400, 40)])   # one state at a time
+    np.testing.assert_allclose(one, s[::40], rtol=1e-13)
+    with pytest.raises(ValueError, match="needs the scaled state"):
+        sp(v)
+
+
+def test_gated_factor_round_trips_and_half_a_gate_is_refused():
+    sp = _gated(np.random.default_rng(4))
+    back = SpeedFactor.from_arrays(sp.to_arrays())
+    np.testing.assert_array_equal(back.pace, sp.pace)
+    np.testing.assert_array_equal(back.gate.means, sp.gate.means)
+    arrays = sp.to_arrays()
+    del arrays["speed.gate.means"]
+    with pytest.raises(ValueError, match="come together"):
+        SpeedFactor.from_arrays(arrays)
+    arrays = sp.to_arrays()
+    arrays["speed.pace"] = arrays["speed.pace"][:2]                       # K rows ≠ the gate's components
+    with pytest.raises(ValueError, match="one per component of the gate"):
+        SpeedFactor.from_arrays(arrays)
 
 
 def test_factor_is_continuously_differentiable_in_log_v():
@@ -103,7 +145,7 @@ def test_padded_path_equals_subsystem_path_with_speed(spec):
     rng = np.random.default_rng(3)
     model = _random_model(spec, 6, rng)
     x = rng.normal(size=(300, 6))
-    sigma = model.speed(model.V_scaled(x))
+    sigma = model.speed(model.V_scaled(x), x)
     assert sigma.min() >= 1.0 and np.ptp(sigma) > 0      # the factor really varies over these states
     by_subsystem = model.f_lpv_scaled(x) * sigma[:, None]   # 300 rows: the per-subsystem path
     np.testing.assert_allclose(model.f_scaled(x), by_subsystem, rtol=1e-12, atol=1e-12)
@@ -126,7 +168,8 @@ def example():
 def test_default_learn_has_a_speed_factor_and_is_certified(example):
     est, _ = example
     model, cert = est.model_, est.certificate_
-    assert model.speed is not None and model.provenance["speed"]["s_max"] == est.speed_max
+    assert model.speed is not None and 1.0 <= model.provenance["speed"]["s_max"] <= est.speed_max
+    assert model.provenance["speed"]["s_max"] == pytest.approx(model.speed.s_max)
     assert cert.certified and cert.failures == ()
     assert cert.speed_min == pytest.approx(1.0 / model.speed.pace.max()) and cert.speed_min >= 1.0
     assert model.speed.pace.max() <= 1.0 and model.speed.pace.min() > 0
@@ -225,7 +268,7 @@ def test_certificate_fails_when_sigma_below_one_is_written(example, tmp_path, pa
     model, demos = example[0].model_, example[1]
     a = _arrays(model.save(tmp_path / "m.npz"))
     pace = a["speed.pace"].copy()
-    pace[np.argmax(pace)] = pace_max
+    pace.flat[np.argmax(pace)] = pace_max
     a["speed.pace"] = pace
     np.savez(tmp_path / "slow.npz", **a)
     bad = Model.load(tmp_path / "slow.npz")
@@ -239,7 +282,7 @@ def test_certificate_fails_on_a_non_positive_pace(example):
     bad = copy.deepcopy(example[0].model_)
     pace = bad.speed.pace.copy()
     pace[0] = 0.0
-    bad.speed = SpeedFactor(bad.speed.lo, bad.speed.hi, pace)
+    bad.speed = SpeedFactor(bad.speed.lo, bad.speed.hi, pace, bad.speed.gate)
     cert = check(bad, np.concatenate(example[1].x), n_samples=0)
     assert not cert.certified and any("speed factor" in f for f in cert.failures)
     assert cert.speed_min == 0.0                           # finite: the check's JSON stays valid
@@ -287,3 +330,24 @@ def test_speed_factor_never_makes_the_velocity_error_useless(small_demos):
         err = relative_error(q_dot, kept(model.V_scaled(ts.x))[:, None] * f)
         assert err <= min(1.0, max(3 * base, base + 0.2)) + 1e-12
     assert limit_speed(SpeedFactor(-10.0, 2.0, np.ones(5)), model, ts).s_max == 1.0  # σ ≡ 1 is kept as it is
+
+
+def test_the_gate_lets_rollouts_from_different_starts_keep_their_own_pace():
+    """f = −x; demo A (from (3, 0)) moves as f does, demo B (from (0, 3)) twice as fast. They pass the
+    same levels of V, so a σ of V alone that brings B within 1.1× of its time speeds A up as well; the
+    gate (γ separating the two paths) keeps each near its own demo's time."""
+    from lpvds.speed import SpeedSettings, _rollouts
+    t = np.arange(0.0, 12.0, 0.005)
+    demos_x = [np.outer(np.exp(-t), [3.0, 0.0]), np.outer(np.exp(-2 * t), [0.0, 3.0])]
+    demos_v = [-x for x in demos_x[:1]] + [-2 * demos_x[1]]
+    fit_with = _rollouts(lambda x: -x, lambda x: np.sum(x * x, axis=1), demos_x, [t, t], np.ones(2),
+                         SpeedSettings(), demos_v)             # f's rollouts once, then one fit per gate size
+    ratios = {}
+    for k in (1, 6):
+        fit = fit_with(k)
+        assert fit.speed.pace.min() > 0 and fit.speed.pace.max() <= 1.0                  # σ ≥ 1
+        ratios[k] = fit.fitted_s / fit.demo_s
+        assert ratios[k].max() <= 1.1 + 1e-6
+        np.testing.assert_allclose(fit.ratio(fit.speed), ratios[k].max(), rtol=1e-9)   # the same times
+    assert ratios[1].min() < 0.8                           # V alone: A re-timed well below its own time
+    assert ratios[6].min() > 0.9                           # gated: each within 10 % of its demo

@@ -13,7 +13,7 @@ import shutil
 import stat
 import subprocess
 import sys
-import time
+import threading
 from pathlib import Path
 
 import numpy as np
@@ -176,9 +176,12 @@ def test_shipped_acl_refuses_a_non_worker_identity_queryable(procs, certs, data,
     sneaky = open_session(zenoh_config(connect=[ep], role="worker", tls=TlsFiles(certs, "worker-2")))
     coord = open_session(zenoh_config(connect=[ep], role="coordinator", tls=TlsFiles(certs, "coordinator")))
     try:
-        time.sleep(1.0)
+        seen = threading.Event()   # the real worker's token has reached the coordinator
+        watch = coord.liveliness().declare_subscriber("lpvds/worker/worker-1", lambda _: seen.set(), history=True)
+        assert seen.wait(30), "worker-1's liveliness token never reached the coordinator"
+        watch.undeclare()
         live = sorted(str(r.ok.key_expr) for r in coord.liveliness().get("lpvds/worker/*", timeout=2) if r.ok)
-        assert live == ["lpvds/worker/worker-1"]
+        assert live == ["lpvds/worker/worker-1"]   # the fake's token, declared before it, is not let through
         assert list(coord.get("lpvds/worker/x/rpc", payload=b"junk", timeout=2)) == []
         replies = list(coord.get("lpvds/worker/worker-1/rpc", payload=b"junk", target=zenoh.QueryTarget.ALL,
                                  timeout=5))
