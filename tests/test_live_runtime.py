@@ -94,6 +94,21 @@ class Lines:
                 return m
         raise AssertionError(f"no line matching {pattern!r} (exit {self.proc.poll()}):\n" + "\n".join(self.seen[-40:]))
 
+    def wait_all(self, patterns: list[str], timeout: float = 60.0) -> None:
+        """Lines matching every pattern, in any order (messages on different keys are not ordered)."""
+        todo, deadline = [re.compile(p) for p in patterns], time.monotonic() + timeout
+        while todo and time.monotonic() < deadline:
+            try:
+                line = self.q.get(timeout=0.2)
+            except queue.Empty:
+                continue
+            if line is None:
+                break
+            todo = [rx for rx in todo if not rx.search(line)]
+        if todo:
+            raise AssertionError(f"no lines matching {[rx.pattern for rx in todo]} (exit {self.proc.poll()}):\n"
+                                 + "\n".join(self.seen[-40:]))
+
 
 def start(procs, cmd: str, cwd: Path) -> Lines:
     argv = cmd.split()
@@ -224,8 +239,7 @@ def test_runtime_receives_refuses_and_swaps_mid_motion(tmp_path, procs):
         send = subprocess.run([sys.executable, "-c", README_SEND.replace("tcp/127.0.0.1:7447", ep)],
                               capture_output=True, text=True, cwd=tmp_path, env=ENV, timeout=60)
         assert send.returncode == 0, send.stderr
-        runtime.wait(r"new target \[")
-        runtime.wait(r"push of 20 N·m for 0.1 s")
+        runtime.wait_all([r"new target \[", r"push of 20 N·m for 0.1 s"])   # two keys: either may come first
         session.put("lpvds/runtime/box/target", wire.encode_target("box", np.full(7, 9.0)))
         runtime.wait(r"target REFUSED: joint 1 = 9 rad is outside its limits")
         session.put("lpvds/runtime/box/push", b"junk")
