@@ -116,7 +116,9 @@ def test_rounds_are_in_the_served_stream_while_the_learn_runs(tmp_path, where):
         sub = subprocess.Popen([rerun_cli(), "--save", str(live), "--bind", "127.0.0.1", "--port", str(_free_port()),
                                 grpc_url], env=ENV, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
                                stdin=subprocess.DEVNULL, start_new_session=True)
-        _lines_until(learn, "round  1 ", seen)
+        # round 2's line: rounds 0 and 1 were flushed to the viewer well before (a flush waits at most 2 s
+        # for the viewer; what is still in flight when the learn is stopped arrives after SIGCONT)
+        _lines_until(learn, "round  2 ", seen)
         os.kill(learn.pid, signal.SIGSTOP)   # mid-solve: the learn cannot go on (nor finish) until SIGCONT
         try:
             need = ("/solve/fit/proposals", "/solve/negotiation/primal", "/solve/negotiation/dual",
