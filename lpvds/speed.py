@@ -22,7 +22,7 @@ Fit (``fit_speed``): the paths of s f are those of f, re-timed, and the time a r
 needs is ∫ u(x(τ)) dτ along f's rollout, linear in c. Per demonstration d and feature (k, j),
 a_d,kj = ∫ γ_k B_j dτ over the rollout of f from the demo's start until it converges, and
 b_d,kj = ∫ γ_k B_j(L_d(t)) dt over the demo until it converges (L_d(t) = max over t' ≥ t of its
-log V: the highest level still to come). c solves a small quadratic programme (cvxpy, Clarabel):
+log V: the highest level still to come). c solves a small quadratic programme (Clarabel, called directly):
 Σ a_d c ≈ D_d (the demo's total time) and a_d,kj c_kj ≈ b_d,kj (its pace at every level, weighted
 less), a smoothness term over j, subject to every rollout converging within ``target_ratio`` × its
 demo's time (a demo that never comes within the radius counts until it ends, as near as it came;
