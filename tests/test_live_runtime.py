@@ -81,33 +81,36 @@ class Lines:
             self.q.put(line.rstrip("\n"))
         self.q.put(None)
 
-    def wait(self, pattern: str, timeout: float = 60.0) -> re.Match:
-        rx, deadline = re.compile(pattern), time.monotonic() + timeout
+    def _lines(self, timeout: float):
+        """The lines still to come, until the output ends or ``timeout`` [s] passes."""
+        deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:
             try:
                 line = self.q.get(timeout=0.2)
             except queue.Empty:
                 continue
             if line is None:
-                break
+                return
+            yield line
+
+    def _fail(self, what: str):
+        raise AssertionError(f"no line matching {what} (exit {self.proc.poll()}):\n" + "\n".join(self.seen[-40:]))
+
+    def wait(self, pattern: str, timeout: float = 60.0) -> re.Match:
+        rx = re.compile(pattern)
+        for line in self._lines(timeout):
             if m := rx.search(line):
                 return m
-        raise AssertionError(f"no line matching {pattern!r} (exit {self.proc.poll()}):\n" + "\n".join(self.seen[-40:]))
+        self._fail(repr(pattern))
 
     def wait_all(self, patterns: list[str], timeout: float = 60.0) -> None:
         """Lines matching every pattern, in any order (messages on different keys are not ordered)."""
-        todo, deadline = [re.compile(p) for p in patterns], time.monotonic() + timeout
-        while todo and time.monotonic() < deadline:
-            try:
-                line = self.q.get(timeout=0.2)
-            except queue.Empty:
-                continue
-            if line is None:
-                break
+        todo = [re.compile(p) for p in patterns]
+        for line in self._lines(timeout):
             todo = [rx for rx in todo if not rx.search(line)]
-        if todo:
-            raise AssertionError(f"no lines matching {[rx.pattern for rx in todo]} (exit {self.proc.poll()}):\n"
-                                 + "\n".join(self.seen[-40:]))
+            if not todo:
+                return
+        self._fail(str([rx.pattern for rx in todo]))
 
 
 def start(procs, cmd: str, cwd: Path) -> Lines:
