@@ -14,6 +14,7 @@ import stat
 import subprocess
 import sys
 import threading
+import time
 from pathlib import Path
 
 import numpy as np
@@ -180,7 +181,11 @@ def test_shipped_acl_refuses_a_non_worker_identity_queryable(procs, certs, data,
         watch = coord.liveliness().declare_subscriber("lpvds/worker/worker-1", lambda _: seen.set(), history=True)
         assert seen.wait(30), "worker-1's liveliness token never reached the coordinator"
         watch.undeclare()
-        live = sorted(str(r.ok.key_expr) for r in coord.liveliness().get("lpvds/worker/*", timeout=2) if r.ok)
+        deadline = time.monotonic() + 30
+        while True:   # a liveliness query through the router can come back empty while routes settle: ask again
+            live = sorted(str(r.ok.key_expr) for r in coord.liveliness().get("lpvds/worker/*", timeout=2) if r.ok)
+            if live or time.monotonic() > deadline:
+                break
         assert live == ["lpvds/worker/worker-1"]   # the fake's token, declared before it, is not let through
         assert list(coord.get("lpvds/worker/x/rpc", payload=b"junk", timeout=2)) == []
         replies = list(coord.get("lpvds/worker/worker-1/rpc", payload=b"junk", target=zenoh.QueryTarget.ALL,
