@@ -158,7 +158,8 @@ def negotiate(layout: Layout, solve_subsystems: SolveSubsystems, *, rate: float 
         refined = list(solve_subsystems([SolveRequest(i, r + 1, result.budgets[i], result.budgets[i],
                                                       result.solutions[i].P, True) for i in range(N)]))
         fit = float(sum(s.fit for s in refined))
-        rep = RoundReport(r + 1, fit, fit, 0.0, 0.0, result.rounds[-1].margin, time.perf_counter() - t0,
+        margin = -float(np.linalg.eigvalsh(composition_matrix(layout, result.budgets, np.ones(N))).max())
+        rep = RoundReport(r + 1, fit, fit, 0.0, 0.0, margin, time.perf_counter() - t0,
                           tuple(s.solve_s for s in refined), tuple(s.fit for s in refined))
         result.rounds.append(rep)
         if on_round:

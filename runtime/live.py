@@ -40,6 +40,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from lpvds import wire
+from lpvds.certificate import CHECK_SAMPLES
 from lpvds.errors import LPVDSError, WireError
 
 MODEL_KEY = "lpvds/model/{name}"
@@ -53,7 +54,6 @@ LOG_RATE = 100.0             # [Hz] joint series and torques in Rerun
 MESH_EVERY = 3               # of the LOG_RATE samples: meshes at ~33 Hz
 STATUS_S = 0.2               # [s] between status messages
 SAY_EVERY_S = 10.0           # [s] between status lines on the terminal
-CHECK_SAMPLES = 100_000      # states sampled by the certificate check (as lpvds check)
 RING = 1 << 16               # step times kept for p50/p99 (the last 65 s at 1 kHz)
 
 

@@ -329,9 +329,8 @@ def _assert_composes(result):
 A_COUPLED = np.array([[0.2, 2.0, 0.0], [-2.0, -1.0, 0.3], [0.0, -0.3, -1.0]])
 
 
-@pytest.fixture(scope="module")
-def coupled_case():
-    """Four demos of ẋ = A_COUPLED x + 0.1 sin x, per-joint solvers (K = 2) and the data's rate."""
+def _coupled_training_set():
+    """Four demos of ẋ = A_COUPLED x + 0.1 sin x, as a training set."""
     rng = np.random.default_rng(0)
     t = np.arange(0.0, 12.0 + 0.01, 0.02)
     xs, xds = [], []
@@ -341,7 +340,13 @@ def coupled_case():
                       t_eval=t, rtol=1e-9, atol=1e-11).y.T
         xs.append(x)
         xds.append(x @ A_COUPLED.T + 0.1 * np.sin(x))
-    ts = training_set(from_arrays(np.array(xs), np.array(xds), t=t, target=np.zeros(3)))
+    return training_set(from_arrays(np.array(xs), np.array(xds), t=t, target=np.zeros(3)))
+
+
+@pytest.fixture(scope="module")
+def coupled_case():
+    """Per-joint solvers (K = 2) of the four A_COUPLED demos, and the data's rate."""
+    ts = _coupled_training_set()
     solvers = [SubsystemSolver(d, SolverSettings(n_components=2, rho=RHO)) for d in subsystem_slices(LAYOUT, ts)]
     return solvers, float(np.sqrt(np.mean(ts.x_dot ** 2)))
 
@@ -423,3 +428,173 @@ def test_negotiation_stops_once_a_certification_gains_less_than_tol(coupled_case
     result = negotiate(LAYOUT, _serve(solvers), rate=rate, settings=settings)
     assert [r.round for r in result.rounds] == [0, 1, 2]
     assert [r.certified_fit is not None for r in result.rounds] == [False, True, True]
+
+
+# -- what the check reports, and where it samples --------------------------------------------------
+
+
+def test_the_margin_is_the_smallest_slack_of_everything_checked(model, data_q):
+    """margin = min(−λ_max of every LMI, −λ_max of the μ-LMI, λ_min(P_i), μ_min, −(V̇ + ξV)/V on
+    the data and on the samples): no checked quantity may be left out of it."""
+    cert = check(model, data_q, n_samples=500)
+    slacks = [-max(cert.lmi_max), -cert.composition_max, min(cert.p_min), cert.mu_min,
+              -cert.vdot_data_max, -cert.vdot_sample_max]
+    assert np.isfinite(slacks).all()
+    assert cert.margin == min(slacks)
+
+
+def test_a_decrease_barely_held_on_the_data_sets_the_margin(model, data_q):
+    """f slowed, state by state, until (V̇ + ξV)/V = −δ on every state (δ far below the LMIs'
+    slack): with no sampled states, the margin is exactly the data's −ratio = δ."""
+    from lpvds.certificate import vdot_ratio
+    delta = 1e-5
+
+    def barely(m, q):
+        r = vdot_ratio(m, q)
+        alpha = np.where(np.isfinite(r), (-delta - m.xi) / (np.nan_to_num(r) - m.xi), 1.0)
+        return alpha[:, None] * m.f(q)
+
+    cert = check(_Wrapped(model, barely), data_q, n_samples=0)
+    assert cert.certified and -max(cert.lmi_max) > 10 * delta
+    assert cert.vdot_data_max == pytest.approx(-delta, rel=1e-6)
+    assert cert.margin == pytest.approx(delta, rel=1e-6)
+
+
+def test_a_certificate_and_a_request_cannot_be_altered_after_the_fact(model, data_q):
+    import dataclasses
+    cert = check(model, data_q, n_samples=100)
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        cert.certified = not cert.certified
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        SolveRequest(0, 0, -np.eye(2), None).cap = -np.eye(2)
+
+
+def test_the_mixture_box_covers_every_component_and_the_attractor(model):
+    """A model without a recorded box is sampled over every component's mean ± 3σ and the target:
+    the box must contain them all and have width in every coordinate."""
+    from lpvds.certificate import mixture_box
+    lo, hi = mixture_box(model)
+    assert (hi - lo > 0).all()
+    target = model.scaling.from_scaled(np.zeros(model.n))
+    assert (lo <= target).all() and (target <= hi).all()
+    for sub, part in zip(model.layout.subsystems, model.parts):
+        z = np.zeros((len(part.mixture.means), model.n))
+        z[:, list(sub.owns)] = part.mixture.means[:, :len(sub.owns)]
+        means = model.scaling.from_scaled(z)[:, list(sub.owns)]
+        assert (lo[list(sub.owns)] <= means).all() and (means <= hi[list(sub.owns)]).all()
+
+
+# -- the choice of the coordinator's form ----------------------------------------------------------
+
+
+def test_the_clique_form_is_used_exactly_when_asked_or_when_there_are_several_cliques():
+    from lpvds.composition import use_chordal
+    from lpvds.layout import Layout, Subsystem, monolithic
+    chain = Layout(4, tuple(Subsystem((i,), tuple(j for j in (i - 1, i + 1) if 0 <= j < 4)) for i in range(4)))
+    dense = per_joint(3)                                       # everyone reads everyone: one clique
+    assert use_chordal(monolithic(3), True) is None            # one subsystem: nothing to compose
+    assert use_chordal(chain, False) is None
+    assert use_chordal(dense, None) is None and use_chordal(dense, True) is not None
+    dec = use_chordal(chain, None)
+    assert dec is not None and not dec.dense and len(dec.cliques) > 1
+
+
+# -- the subsystem's initial P ---------------------------------------------------------------------
+
+#: stable but far from normal: A + Aᵀ is indefinite, so P = I is no Lyapunov matrix for it
+A_SHEAR = np.array([[-1.0, 6.0], [0.0, -1.0]])
+
+
+@pytest.fixture(scope="module")
+def shear_data():
+    t = np.linspace(0.0, 8.0, 400)
+    x = np.concatenate([np.stack([sla_expm(A_SHEAR * s) @ x0 for s in t])
+                        for x0 in ([1.0, 1.0], [-1.0, 0.5], [0.3, -1.0], [-0.5, -1.0])])
+    return x, x @ A_SHEAR.T
+
+
+def sla_expm(M):
+    from scipy.linalg import expm
+    return expm(M)
+
+
+def test_the_lyapunov_start_is_a_lyapunov_matrix_of_the_fitted_dynamics(shear_data):
+    from lpvds.subsystem import lyapunov_init
+    x, x_dot = shear_data
+    assert np.linalg.eigvalsh(A_SHEAR + A_SHEAR.T).max() > 0   # the premise: I is not one
+    P = lyapunov_init(x, np.zeros((len(x), 0)), x_dot, kappa=1e3)
+    assert np.linalg.eigvalsh(P).min() > 0
+    assert np.linalg.eigvalsh(A_SHEAR.T @ P + P @ A_SHEAR).max() < 0
+
+
+def test_the_data_start_makes_the_demonstrations_climb_v_less_than_the_identity(shear_data):
+    from lpvds.subsystem import data_p_init
+    x, x_dot = shear_data
+
+    def climbs(P):    # fraction of samples where V = xᵀPx increases
+        return float(np.mean(np.einsum("mi,ij,mj->m", x_dot, P, x) > 0))
+
+    P = data_p_init(x, x_dot, kappa=1e3)
+    assert climbs(np.eye(2)) > 0.1 and climbs(P) < 0.5 * climbs(np.eye(2))
+
+
+#: joints 0 and 1 shear as A_SHEAR does, joint 2 turns with joint 1, and a mild nonlinearity: in
+#: the layout {0, 1}, {2} the two initial P of subsystem 0 fit differently, and refining P helps
+A_SHEAR3 = np.array([[-1.0, 6.0, 0.0], [0.0, -1.0, 0.5], [0.0, -0.5, -1.0]])
+SHEAR3_LAYOUT = [[0, 1], [2]]
+
+
+@pytest.fixture(scope="module")
+def shear3():
+    """Four demos of ẋ = A_SHEAR3 x + 0.3 sin 2x, as a training set."""
+    def f(x):
+        return x @ A_SHEAR3.T + 0.3 * np.sin(2 * x)
+    rng = np.random.default_rng(0)
+    t = np.arange(0.0, 12.0 + 0.01, 0.02)
+    xs = []
+    for _ in range(4):
+        x0 = rng.uniform(-1.0, 1.0, 3)
+        xs.append(solve_ivp(lambda _, x: f(x), (0.0, t[-1]), x0 / np.linalg.norm(x0), t_eval=t,
+                            rtol=1e-9, atol=1e-11).y.T)
+    return training_set(from_arrays(np.array(xs), np.array([f(x) for x in xs]), t=t, target=np.zeros(3)))
+
+
+@pytest.mark.parametrize("p_init", ["lyapunov", "data"])
+def test_the_solver_starts_from_the_p_it_was_asked_for(shear3, p_init):
+    from lpvds.layout import groups
+    from lpvds.subsystem import data_p_init, lyapunov_init
+    data = subsystem_slices(groups(3, SHEAR3_LAYOUT), shear3)[0]
+    settings = SolverSettings(n_components=2, p_init=p_init)
+    lyap = lyapunov_init(data.x, data.w, data.x_dot, settings.kappa)
+    from_data = data_p_init(data.x, data.x_dot, settings.kappa)
+    assert not np.allclose(lyap, from_data, rtol=1e-3)            # the premise: two different starts
+    expected = lyap if p_init == "lyapunov" else from_data
+    assert np.allclose(SubsystemSolver(data, settings).P_init, expected, rtol=1e-6, atol=1e-9)
+
+
+# -- the round with P refined ----------------------------------------------------------------------
+
+
+def test_the_refined_round_is_kept_only_when_it_fits_better(shear3):
+    """refine_p: a last round re-solves every subsystem with P refined under the best budgets; the
+    result keeps whichever of the two is better, and that round reports the margin it composed at.
+    Here (P from the Lyapunov start) refining helps, so the refined round must be the one kept."""
+    from lpvds.layout import groups
+    layout = groups(3, SHEAR3_LAYOUT)
+    settings = SolverSettings(n_components=2, rho=RHO, p_init="lyapunov")
+    solvers = [SubsystemSolver(d, settings) for d in subsystem_slices(layout, shear3)]
+    rate = float(np.sqrt(np.mean(shear3.x_dot ** 2)))
+
+    def solve(requests):
+        return [solvers[r.subsystem].solve_refined(r.center, r.P, r.cap) if r.refine_p
+                else solvers[r.subsystem].solve(r.center, r.P, r.cap) for r in requests]
+
+    result = negotiate(layout, solve, rate=rate, settings=NegotiationSettings(refine_p=True))
+    refined = result.rounds[-1]
+    assert refined.round == result.rounds[-2].round + 1
+    best = min((r for r in result.rounds[:-1] if r.certified_fit is not None), key=lambda r: r.certified_fit)
+    assert refined.margin == best.margin          # it composes at the best round's budgets
+    assert refined.certified_fit < (1 - 1e-3) * best.certified_fit      # the premise: refining helps
+    assert result.fit == pytest.approx(refined.certified_fit, rel=1e-12)
+    assert result.fit == pytest.approx(sum(s.fit for s in result.solutions), rel=1e-12)
+    assert np.linalg.eigvalsh(composition_matrix(layout, result.budgets, np.ones(2))).max() < 0
