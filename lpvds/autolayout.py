@@ -14,7 +14,12 @@ an arm runs early, late, wide or slow, all its joints do. Coordinates of indepen
    against its null (the demos of one cluster permuted as a block), while z ≥ ``z_merge`` (3: one
    arm's joints end up together, two arms doing their own tasks never do), and never into a
    subsystem of more than ``max_block`` coordinates (7, one arm: a subsystem's problem stays the
-   size of one arm's whatever n is, and two coupled arms stay two subsystems that read each other);
+   size of one arm's whatever n is, and two coupled arms stay two subsystems that read each other).
+   The threshold is lowered where z_merge asks more than the data can say: with few demos (the
+   permutation null of 6 demos is so wide that a coordinate against itself scores z ≈ 4.5, so the
+   threshold is a third of that score) and when few pairs are left to compare (3 is the chance
+   maximum of many pairs; the last pair of two clusters is one comparison, merged from z ≈ 1.9),
+   never below z = 1.5;
 4. a subsystem reads a coordinate of another when their z-score is ≥ ``z_read`` (the sparsity
    threshold for who reads whom);
 5. a subsystem also reads what it needs to explain its own velocity: demos that do not differ
@@ -34,6 +39,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from itertools import permutations
+from statistics import NormalDist
 
 import numpy as np
 
@@ -44,11 +50,13 @@ from lpvds.layout import Layout, Subsystem, coordinate_runs
 
 @dataclass(frozen=True)
 class AutoLayout:
-    """layout: the proposal; merges: (z, owns after the merge) in order; z: (n, n) coordinate z-scores."""
+    """layout: the proposal; merges: (z, owns after the merge) in order; z: (n, n) coordinate z-scores;
+    z_perfect: the median z-score of a coordinate against itself (the largest z these demos can give)."""
 
     layout: Layout
     merges: tuple[tuple[float, tuple[int, ...]], ...]
     z: np.ndarray
+    z_perfect: float = float("nan")
 
     def describe(self, names: tuple[str, ...] = ()) -> str:
         """One line per subsystem: the coordinates it owns and reads, numbered from 1, with names."""
@@ -177,11 +185,21 @@ def explaining_reads(demos: Demos, layout: Layout, *, read_gain: float = 0.15, m
 
 def propose_layout(demos: Demos, *, z_merge: float = 3.0, z_read: float = 4.0, pairings: int = 200,
                    samples: int = 50, seed: int = 0, read_gain: float | None = 0.15,
-                   max_block: int | None = 7) -> AutoLayout:
+                   max_block: int | None = 7, z_relative: float | None = 1 / 3,
+                   family_rate: float | None = 0.03, z_floor: float = 1.5) -> AutoLayout:
     """The decomposition of the module docstring. z_merge, z_read: thresholds (null standard
     deviations); pairings: random demo pairings for the null; read_gain: step 5's threshold (None:
     no step 5); max_block: no merge makes a subsystem own more coordinates than this (None: no
-    bound)."""
+    bound).
+
+    The merge threshold of a step is the smallest of three (step 3 of the module docstring):
+    z_merge; z_relative × z_perfect, z_perfect the median z-score of a coordinate against itself
+    (the largest z these demos can give: about 4.5 from 6 demos, 11-13 from 9, 13-15 from 16; with few
+    demos even a perfectly coupled pair cannot reach z_merge; None: not applied); and the z that m
+    chance z-scores exceed with probability ``family_rate`` (one-sided normal tail family_rate / m,
+    m the pairs that may still merge: 2.9 for the 15 pairs of 6 coordinates, 1.9 for the last pair
+    of two clusters; None: not applied); neither lowers it below ``z_floor`` (1.5: from 4 demos a
+    third of z_perfect is under 1, noise)."""
     D, n = demos.n_demos, demos.x[0].shape[1]
     if D < 4:
         raise LayoutError(f"--layout auto compares how demonstrations differ: it needs at least 4, got {D}")
@@ -203,6 +221,9 @@ def propose_layout(demos: Demos, *, z_merge: float = 3.0, z_read: float = 4.0, p
 
     null = stats[:, :, 1:]
     z = (stats[:, :, 0] - null.mean(axis=2)) / np.maximum(null.std(axis=2), 1e-12)   # zscore of every pair
+    moving = np.any(R != 0.0, axis=(0, 1))           # a coordinate that never deviates scores 0 against itself
+    z_perfect = float(np.median(np.diagonal(z)[moving])) if moving.any() else float("inf")   # the largest z they give
+    threshold = z_merge if z_relative is None else min(z_merge, max(z_floor, z_relative * z_perfect))
     np.fill_diagonal(z, np.inf)
     # clusters by a fixed id (their first coordinate's index); the pairs that may still merge (at most
     # max_block coordinates together: a pair too big stays too big), their sums and z-scores kept up
@@ -214,7 +235,10 @@ def propose_layout(demos: Demos, *, z_merge: float = 3.0, z_read: float = 4.0, p
     merges = []
     while pair_z:
         (a, b), zb = max(pair_z.items(), key=lambda kv: kv[1])
-        if zb < z_merge:
+        step = threshold   # the best of m = len(pair_z) chance z-scores passes family_rate / m's tail
+        if family_rate is not None:
+            step = min(threshold, max(z_floor, NormalDist().inv_cdf(1.0 - family_rate / len(pair_z))))
+        if zb < step:
             break
         # merge b into a; cluster-pair sums add up
         del sums[a, b], pair_z[a, b]
@@ -244,4 +268,4 @@ def propose_layout(demos: Demos, *, z_merge: float = 3.0, z_read: float = 4.0, p
     layout = Layout(n, tuple(subs), "auto")
     if read_gain is not None and len(subs) > 1:
         layout = explaining_reads(demos, layout, read_gain=read_gain)
-    return AutoLayout(layout, tuple(merges), z)
+    return AutoLayout(layout, tuple(merges), z, z_perfect)

@@ -215,3 +215,62 @@ def test_the_explaining_read_is_found_among_many_candidates():
     assert 0 in screened.subsystems[1].reads
     full = explaining_reads(demos, singles, screen=None)
     assert screened.subsystems[1] == full.subsystems[1]
+
+
+def shared_timing_demos(sizes, share: float, seed: int, demos: int):
+    """Mechanisms of the given sizes, each following its own random cubic path to the origin, whose
+    delay and duration in a demo are share × a draw common to all of them + (1 − share) × their own:
+    mechanisms coupled through part of their timing, as the limbs of one body are."""
+    rng = np.random.default_rng(seed)
+    t = np.arange(0.0, 8.0, 0.02)
+    paths = [rng.normal(size=(3, k)) for k in sizes]
+    xs, vs = [], []
+    for _ in range(demos):
+        common = rng.uniform(0, 1, size=2)
+        cols, dcols = [], []
+        for c in paths:
+            u_delay, u_duration = share * common + (1 - share) * rng.uniform(0, 1, size=2)
+            delay, duration, width = 1.5 * u_delay, 3 + 2 * u_duration, rng.uniform(0.8, 1.2)
+            u = np.clip((t - delay) / duration, 0, 1)
+            s, ds = u * u * (3 - 2 * u), 6 * u * (1 - u) / duration
+            cols.append(width * sum(np.outer((1 - s) ** (m + 1), c[m]) for m in range(3)))
+            dcols.append(-width * sum(np.outer((m + 1) * (1 - s) ** m * ds, c[m]) for m in range(3)))
+        xs.append(np.concatenate(cols, axis=1))
+        vs.append(np.concatenate(dcols, axis=1))
+    return from_arrays(np.array(xs), np.array(vs), t=t, target=np.zeros(sum(sizes)))
+
+
+def test_few_demos_cannot_reach_z_merge_so_the_threshold_follows_them():
+    """Three 2-D mechanisms sharing 70 % of their timing, 6 demos: the permutation null of 6 demos is
+    so wide that even a coordinate against itself scores z ≈ 4.5, and the pairs' z stay below 3. With
+    the threshold at a third of that score they are one subsystem; at z_merge alone they split."""
+    demos = shared_timing_demos([2, 2, 2], 0.7, seed=0, demos=6)
+    auto = propose_layout(demos, read_gain=None)
+    assert 3.0 < auto.z_perfect < 6.0
+    assert owners(auto.layout) == [set(range(6))]
+    assert len(propose_layout(demos, read_gain=None, z_relative=None).layout.subsystems) > 1
+    assert min(z for z, _ in auto.merges) < 3.0
+
+
+def test_the_last_pair_is_one_comparison():
+    """Two 2-D mechanisms sharing half of their timing, 16 demos: each is found at once (z ≫ 3); the
+    two then score z below 3 (the chance maximum of the many pairs at the start), but as the only
+    pair left they are one comparison, whose threshold is 1.9: merged. Without that (family_rate
+    None) they stay two subsystems."""
+    demos = shared_timing_demos([2, 2], 0.5, seed=1, demos=16)
+    auto = propose_layout(demos, read_gain=None)
+    assert owners(auto.layout) == [set(range(4))]
+    assert 1.9 < auto.merges[-1][0] < 3.0 and all(z > 3.0 for z, _ in auto.merges[:-1])
+    assert owners(propose_layout(demos, read_gain=None, family_rate=None).layout) == [{0, 1}, {2, 3}]
+
+
+def test_no_merge_below_the_floor_however_few_the_demos():
+    """4 demos: a coordinate against itself scores only z ≈ 2-3, so a third of it would merge at z
+    below 1 (noise: 4 Baxter carry demos merged into 4 mixed subsystems whose field the arm could
+    not follow). No merge is taken below z_floor = 1.5; with the floor at 0 more are."""
+    demos = shared_timing_demos([2, 2, 2], 0.3, seed=2, demos=4)
+    auto = propose_layout(demos, read_gain=None)
+    assert all(z >= 1.5 for z, _ in auto.merges)
+    assert auto.z_perfect / 3 < 1.5                            # the premise: the relative bar is below it
+    loose = propose_layout(demos, read_gain=None, z_floor=0.0)
+    assert len(loose.merges) > len(auto.merges)

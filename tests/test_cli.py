@@ -31,7 +31,8 @@ def test_learn_json_then_check(tmp_path, small_file):
     out = json.loads(r.stdout)
     for key in ("certified", "fit_rel_error", "mse", "margin", "wall_s", "rounds", "n", "subsystems"):
         assert key in out
-    assert out["certified"] is True and out["n"] == 3 and len(out["subsystems"]) == 3
+    assert out["certified"] is True and out["n"] == 3
+    assert sorted(c for s in out["subsystems"] for c in s["owns"]) == [0, 1, 2]   # every coordinate owned once
     assert "round" in r.stderr  # progress and the table go to stderr with --json
     c = lpvds("check", model, small_file, "--json", "--samples", "5000")
     assert c.returncode == 0, c.stderr
