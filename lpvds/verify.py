@@ -76,7 +76,8 @@ def slice_scale(data: SubsystemData) -> float:
 def subsystem_fit(data: SubsystemData, mixture: Mixture, A: np.ndarray, B: np.ndarray, ridge: float,
                   gamma: np.ndarray | None = None) -> float:
     """Σ_m Σ_j w_j (ẋ_mj − f_mj)² / M + ridge Σ_k Σ_j w_j (‖A_k[j]‖² + ‖B_k[j]‖²): the solver's
-    objective (``SubsystemSolver.fit_residual``) evaluated directly from the slice. gamma (M, K):
+    objective (``SubsystemSolver.fit_residual``) evaluated directly from the slice, for A (K, n, n),
+    B (K, n, p). gamma (M, K):
     the mixture's activations on the slice, when already computed."""
     w = np.ones(data.x.shape[1]) if data.weight is None else np.asarray(data.weight, float)
     if gamma is None:
@@ -180,12 +181,10 @@ def _verify(sol, data, settings, request, reference) -> float:
 
 
 def max_components(settings: SolverSettings, samples: int) -> int:
-    """The most mixture components a worker may fit: n_components, or the top of
-    :func:`lpvds.mixture.fit_mixture`'s BIC range for "auto"; never more than the samples."""
-    import inspect
-    from lpvds.mixture import fit_mixture
-    top = inspect.signature(fit_mixture).parameters["k_range"].default[1]
-    k = top if settings.n_components == "auto" else int(settings.n_components)
+    """The most mixture components a worker may fit: n_components, or the top of the BIC range
+    for "auto" (``settings.k_max``, what ``subsystem.fit_gating`` passes to
+    :func:`lpvds.mixture.fit_mixture`); never more than the samples."""
+    k = settings.k_max if settings.n_components == "auto" else int(settings.n_components)
     return max(1, min(k, samples))
 
 

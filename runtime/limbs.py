@@ -253,6 +253,7 @@ class Visuals:
 
     @classmethod
     def of(cls, robot) -> Visuals:
+        """The robot's visuals, built once per (URDF, joints, reference posture) and then cached."""
         key = (str(Path(robot.urdf).resolve()), tuple(robot.joint_names),
                None if robot.q_reference is None else tuple(np.round(robot.q_reference, 12)))
         if key not in _VISUALS:
@@ -295,7 +296,8 @@ class Visuals:
 
 
 def log_robot(rec, robot, t: np.ndarray, q: np.ndarray, *, rate: float = 30.0) -> None:
-    """The robot's meshes (static) and its joints' placements at ``rate`` [Hz] on sim_time."""
+    """The robot's meshes (static) and its joints' placements at ``rate`` [Hz] on sim_time, for
+    times t (T,) [s] and joint states q (T, nq) [rad]."""
     vis = Visuals.of(robot)
     vis.log_static(rec)
     step = max(1, int(round(1.0 / (rate * max(1e-9, float(np.median(np.diff(t))) if len(t) > 1 else 1.0)))))
@@ -420,7 +422,8 @@ class RobotLog:
 
     def plan(self, t: float, field, q: np.ndarray, v_max: np.ndarray, seconds: float = 30.0) -> None:
         """The DS plan from q (the field integrated, velocities clipped to v_max, until it converges or
-        ``seconds``): every end effector's path on world/paths/{limb}/ds from time t [s] on."""
+        ``seconds``): every end effector's path on world/paths/{limb}/ds from time t [s] on; q (nq,)
+        [rad], v_max (nq,) [rad/s]."""
         import rerun as rr
 
         from lpvds.runtime.simulation import plan_trajectory

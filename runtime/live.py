@@ -88,6 +88,7 @@ class Swap:
     done: bool = False
 
     def to_dict(self) -> dict:
+        """JSON form: t [s], speed_rad_s [rad/s], distance_rad [rad], torques [N·m], blend_s [s]."""
         return {"what": self.what, "seq": self.seq, "t": self.t, "speed_rad_s": self.speed,
                 "distance_rad": self.distance, "torque_jump_nm": self.jump, "torque_step_before_nm": self.before,
                 "instant_swap_nm": self.instant, "blend_s": self.blend_s}
@@ -95,12 +96,15 @@ class Swap:
 
 @dataclass
 class Stats:
+    """The loop's timing: steps, deadline misses, the worst lateness [s] and the last RING step times [s]."""
+
     steps: int = 0
     misses: int = 0
     worst_late_s: float = 0.0
     times: np.ndarray = field(default_factory=lambda: np.zeros(RING))
 
     def record(self, k: int, seconds: float) -> None:
+        """Keep step k's duration [s] (a ring of RING)."""
         self.times[k % RING] = seconds
 
     def percentiles(self) -> tuple[float, float]:
@@ -131,7 +135,7 @@ def runtime_robot(robot=None, joints=None):
 
 
 def certify(model, box, n_samples: int = CHECK_SAMPLES):
-    """The certificate check ``lpvds check`` runs (no data: states sampled in ``box``)."""
+    """The certificate check ``lpvds check`` runs (no data: states sampled in ``box`` = (lo, hi), each (n,) [rad])."""
     from lpvds.certificate import check
     return check(model, None, n_samples=n_samples, box=box)
 
@@ -144,9 +148,7 @@ class Runtime:
 
     def __init__(self, robot, q0: np.ndarray, first: Field, *, dt: float = 1e-3, ds_rate: float = 200.0,
                  blend_s: float = BLEND_S, say=print, tol: float = 1e-3):
-        from lpvds.runtime.simulation import _gains
         self.robot, self.dt, self.blend_s, self.say, self.tol = robot, dt, blend_s, say, tol
-        self.D = _gains(robot)[1]
         self.q, self.v = np.array(q0, float), np.zeros(len(q0))
         self.tau = np.zeros(len(q0))
         self.field, self.old, self.blend_t0, self.blend_T = first, None, 0.0, blend_s
@@ -169,11 +171,14 @@ class Runtime:
 
     @property
     def target(self) -> np.ndarray:
+        """The attractor of the field in use, (n,) [rad]."""
         return self.field.target
 
     def _begin_swap(self, new: Field, what: str) -> None:
+        from lpvds.runtime.simulation import REACTIVE_RATE, mass_matrix
         old = self.field
-        inst = float(np.max(2.0 * self.D * np.abs(np.clip(new(self.q), -self.robot.v_max, self.robot.v_max) - self.vd)))
+        jump = np.clip(new(self.q), -self.robot.v_max, self.robot.v_max) - self.vd   # the command's change [rad/s]
+        inst = float(np.max(np.abs(mass_matrix(self.robot, self.q) @ (REACTIVE_RATE * jump))))   # its torque [N·m]
         # the C¹ ramp's steepest step is (π/2)·dt/T of the whole change: T long enough for STEP_BUDGET_NM
         self.blend_T = min(BLEND_MAX_S, max(self.blend_s, 0.5 * np.pi * self.dt * inst / STEP_BUDGET_NM))
         self.old, self.field, self.blend_t0 = old, new, self.t
@@ -269,6 +274,7 @@ class Runtime:
                 deadline += dt
 
     def status(self, name: str, state: str = "running") -> dict:
+        """The status message's fields: sim_time [s], step_p50_us/p99_us [µs], q, target (n,) [rad], distance [rad]."""
         p50, p99 = self.stats.percentiles()
         return {"name": name, "state": state, "model_seq": self.field.seq, "model_source": self.field.source[-200:],
                 "accepted": self.accepted, "refused": self.refused, "sim_time": self.t, "steps": self.stats.steps,
@@ -276,6 +282,8 @@ class Runtime:
                 "target": self.target.copy(), "distance": float(np.linalg.norm(self.q - self.target))}
 
     def summary(self) -> dict:
+        """The run's summary (JSON): sim_seconds [s], worst_late_ms [ms], step times [µs], swaps,
+        distance_rad [rad]."""
         p50, p99 = self.stats.percentiles()
         return {"steps": self.stats.steps, "sim_seconds": self.t, "deadline_misses": self.stats.misses,
                 "worst_late_ms": self.stats.worst_late_s * 1e3, "step_p50_us": p50, "step_p99_us": p99,
@@ -347,9 +355,11 @@ class LiveLogger:
                 self.joints.append((j, Rotation.from_euler("xyz", j.origin_rpy)))
 
     def event(self, line: str) -> None:
+        """Queue an event line for the recording's log."""
         self.events.append(line)
 
     def start(self, runtime: Runtime) -> None:
+        """Start logging ``runtime`` from a thread of its own (every ``every`` [s])."""
         self.runtime = runtime
         runtime.sampling = True
         if self.limbs is not None:   # the first field's plan from the start, before the loop runs
@@ -363,6 +373,7 @@ class LiveLogger:
             self.send()
 
     def send(self) -> None:
+        """Send the samples and events gathered since the last call (columns on the duration timeline [s])."""
         from scipy.spatial.transform import Rotation
         rr, rec = self.rr, self.rec
         rt = self.runtime
@@ -415,6 +426,7 @@ class LiveLogger:
                 rec.log("runtime/log", rr.TextLog(line))
 
     def stop(self) -> None:
+        """Stop the logging thread (waits up to 5 s for it)."""
         self._stop.set()
         if self._thread is not None:
             self._thread.join(5)
@@ -573,6 +585,7 @@ class Link:
                          f"{p50:.0f} µs, p99 {p99:.0f} µs")
 
     def publish_status(self, state: str | None = None) -> None:
+        """Put the runtime's status (:meth:`Runtime.status`; "waiting" before the first model), best effort."""
         rt = self.runtime
         if rt is None:
             n = self.robot.nq
@@ -589,6 +602,7 @@ class Link:
             pass
 
     def close(self) -> None:
+        """Stop the checker and status threads and undeclare every subscriber and the publisher."""
         self.stop.set()
         self._checker.join(5)
         self._status.join(2)
@@ -608,7 +622,7 @@ def printer(file=None):
 
 
 def publish_model(session, name: str, model, *, seq: int, source: str, wait_s: float = 5.0, say=None) -> bool:
-    """Publish ``model`` on lpvds/model/NAME (after waiting up to wait_s for a subscriber to match,
+    """Publish ``model`` on lpvds/model/NAME (after waiting up to wait_s [s] for a subscriber to match,
     so that a runtime that is up receives it); True when one matched."""
     pub = session.declare_publisher(MODEL_KEY.format(name=name))
     try:
@@ -632,8 +646,9 @@ def run(session, name: str, robot, stop: threading.Event, *, start=None, seconds
         ds_rate: float = 200.0, blend_s: float = BLEND_S, allow_uncertified: bool = False) -> dict | None:
     """The runtime process's work: wait for a first certified model on lpvds/model/NAME, start the
     robot at rest at ``start`` (an int: that demo start of the first model; an array: a joint
-    configuration [rad]; None: demo start 0), and run the loop until ``stop`` or ``seconds``.
-    Returns Runtime.summary() (None when stopped before a model came)."""
+    configuration (n,) [rad]; None: demo start 0), and run the loop until ``stop`` or ``seconds`` [s]
+    of simulated time; ds_rate [Hz], blend_s [s] as :class:`Runtime`. Returns Runtime.summary()
+    (None when stopped before a model came)."""
     first: queue.Queue = queue.Queue()
     logger = LiveLogger(rec, robot, robot.nq, meshes=meshes) if rec is not None else None
     out = say

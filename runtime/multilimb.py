@@ -129,6 +129,8 @@ class WholeBodyIK:
         return v
 
     def step(self, q, E, J, v0=None):
+        """One damped least-squares step from q (nq,) for errors E (m,) [m, rad] and Jacobian J (m, nv):
+        dq = Jᵀ(J Jᵀ + λI)⁻¹(E − J v0) + v0 (v0 (nv,) or None), at most MAX_STEP [rad] a joint; clipped to the limits."""
         A = J @ J.T + DAMPING * np.eye(len(E))
         rhs = E if v0 is None else E - J @ v0
         dq = J.T @ np.linalg.solve(A, rhs)
@@ -207,6 +209,14 @@ def _rot_angle(Ra, Rb):
 BAXTER_UNTUCK = np.array([-0.08, -1.0, -1.19, 1.94, 0.67, 1.03, -0.50, 0.08, -1.0, 1.19, 1.94, -0.67, 1.03, 0.50])
 BOX_FINAL = np.array([0.65, 0.0, 0.10])   # [m] the box centre's final position in Baxter's base frame
 BOX_WIDTH = 0.40                          # [m] distance between the gripper frames across the box
+#: a carry demo's variation: the box's start offset from BOX_FINAL [m] (lower, upper corner), its start
+#: rotation (roll, pitch, yaw) [°] at most, the via point's offset from the path's middle [m] and the
+#: rotation bump at the middle [°] at most (per axis, uniform), and the durations [s]
+CARRY_START = (np.array([-0.15, -0.20, -0.05]), np.array([0.10, 0.20, 0.25]))
+CARRY_START_ROT = np.array([15.0, 15.0, 30.0])
+CARRY_VIA = 0.08
+CARRY_VIA_ROT = 10.0
+CARRY_DURATION = (3.0, 5.0)
 
 
 def _carry_grasps():
@@ -236,11 +246,11 @@ def carry_demos(n_demos: int = 6, seed: int = 0, samples: int = 300) -> dict:
     ik.posture = qf.copy()
 
     def draw(d):
-        p0 = BOX_FINAL + rng.uniform([-0.15, -0.20, -0.05], [0.10, 0.20, 0.25])
-        w0 = rng.uniform(-1, 1, 3) * np.radians([15.0, 15.0, 30.0])   # start rotation (roll, pitch, yaw) [rad]
-        via = 0.5 * (p0 + BOX_FINAL) + rng.uniform(-0.08, 0.08, 3)
-        w_via = rng.uniform(-1, 1, 3) * np.radians(10.0)
-        duration = rng.uniform(3.0, 5.0)
+        p0 = BOX_FINAL + rng.uniform(*CARRY_START)
+        w0 = rng.uniform(-1, 1, 3) * np.radians(CARRY_START_ROT)   # start rotation (roll, pitch, yaw) [rad]
+        via = 0.5 * (p0 + BOX_FINAL) + rng.uniform(-CARRY_VIA, CARRY_VIA, 3)
+        w_via = rng.uniform(-1, 1, 3) * np.radians(CARRY_VIA_ROT)
+        duration = rng.uniform(*CARRY_DURATION)
         s = min_jerk(samples)
         pos = via_path(p0, via, BOX_FINAL, s)
         rotvec = (1 - s)[:, None] * w0 + 4 * (s * (1 - s))[:, None] * w_via

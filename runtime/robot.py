@@ -52,6 +52,9 @@ LIMBS = {
 #: D_i = 2 M̄_ii ω (critically damped on each joint's lightest effective inertia M̄_ii, armature included;
 #: see ``impedance_gains``)
 IMPEDANCE_OMEGA = 30.0
+#: [1/s] the reactive mode's velocity-error decay rate λ: computed torque, q̈ = λ (q̇_d − q̇), on every
+#: robot (4ω: the bandwidth 2D/M̄ of the diagonal velocity gain it replaced)
+REACTIVE_RATE = 4.0 * IMPEDANCE_OMEGA
 #: postures (the middle of the limits and this many more, uniform in the limits, seed 0) over which the
 #: gains are chosen and their 1 kHz loops checked
 GAIN_POSTURES = 64
@@ -60,13 +63,14 @@ GAIN_POSTURES = 64
 def _closed_loop_radii(M: np.ndarray, K: np.ndarray, D: np.ndarray, dt: float) -> tuple[float, float]:
     """Spectral radii of the two 1 kHz loops of ``runtime.simulation`` linearised at joint-space inertia M
     (semi-implicit Euler over dt, zero-order hold): plan mode (q̈ = M⁻¹(−K q − D q̇)) and reactive mode
-    (velocity tracking, q̈ = M⁻¹ 2D (q̇_d − q̇)). Below 1: the discrete loop is stable there."""
+    (computed-torque velocity tracking, q̈ = λ (q̇_d − q̇): |1 − λ dt| at every posture). Below 1: the
+    discrete loop is stable there."""
     n = len(K)
     Minv = np.linalg.inv(M)
     Av = np.hstack([-dt * Minv * K, np.eye(n) - dt * Minv * D])          # v+ = v + dt q̈(q, v)
     Aq = np.hstack([np.eye(n), np.zeros((n, n))]) + dt * Av              # q+ = q + dt v+
     plan = float(np.abs(np.linalg.eigvals(np.vstack([Aq, Av]))).max())
-    reactive = float(np.abs(np.linalg.eigvals(np.eye(n) - dt * Minv * (2.0 * D))).max())
+    reactive = abs(1.0 - dt * REACTIVE_RATE)
     return plan, reactive
 
 
@@ -78,8 +82,9 @@ def impedance_gains(model, data, q_min: np.ndarray, q_max: np.ndarray, *, omega:
     the middle of the limits and ``postures`` configurations drawn uniformly inside them; then
     K_i = M̄_ii ω² [N·m/rad], D_i = 2 M̄_ii ω [N·m·s/rad]: each joint critically damped at ω where it is
     lightest, so that no posture makes it stiffer than ω. The two loops of ``runtime.simulation``
-    (plan: K, D; reactive: 2D on the velocity error), linearised at every one of those postures, must
+    (plan: K, D; reactive: computed torque on the velocity error), linearised at every one of those postures, must
     have spectral radius < 1 at dt; if one does not, ω is lowered by 20 % until they do.
+    q_min, q_max (nq,) [rad]; omega [rad/s]; dt [s].
     Returns {stiffness, damping, omega, postures, rho_plan, rho_reactive} (the largest radii)."""
     import pinocchio as pin
     lo, hi = np.asarray(q_min, float), np.asarray(q_max, float)
@@ -154,6 +159,7 @@ class Robot:
 
     @property
     def nq(self) -> int:
+        """The number of joints driven (the configuration's dimension)."""
         return int(self.model.nq)
 
     def ee_pose(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -264,6 +270,7 @@ def load_robot(robot: str | Path, *, ee: str | None = None, lock: tuple[str, ...
 
 
 def load_panda(armature: float = ARMATURE) -> Panda:
+    """The Franka Panda's 7 arm joints (fingers locked), TCP panda_hand_tcp; armature [kg·m²] per joint."""
     import pinocchio as pin
     urdf = panda_urdf()
     full = pin.buildModelFromUrdf(str(urdf))

@@ -76,10 +76,12 @@ class WebViewer:
 
     @property
     def grpc_url(self) -> str:
+        """Where a recording streams to (rerun+http on 127.0.0.1)."""
         return f"rerun+http://127.0.0.1:{self.grpc_port}/proxy"
 
     @property
     def web_url(self) -> str:
+        """The web viewer's address for a browser (http on 127.0.0.1)."""
         return f"http://127.0.0.1:{self.web_port}/?url={self.grpc_url}"
 
     def terminate(self) -> None:

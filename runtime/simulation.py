@@ -1,11 +1,26 @@
 """The 1 kHz loop: the learned DS gives the desired motion, a joint impedance controller follows it.
 
-    τ = K (q_d − q) + D (q̇_d − q̇) + g(q) + C(q, q̇) q̇,   clipped to the effort limits,
+    τ = K (q_d − q) + D (q̇_d − q̇) + M(q) q̈_d + C(q, q̇) q̇ + g(q),   clipped to the effort limits,
     q̈ = ABA(q, q̇, τ + τ_push),   semi-implicit Euler on simulated time (dt = 1 ms).
+
+The feed-forward M(q) q̈_d + C q̇ + g is the model's inverse dynamics (RNEA at the robot's state with
+the plan's acceleration), so the error e = q_d − q obeys M ë + D ė + K e = 0: the loop
+``runtime.robot.impedance_gains`` checks stable at 1 kHz, driven by nothing but the start (the plan
+starts moving while the robot is at rest) and the effort limits. ``feedforward="gravity"`` drops
+M q̈_d (the error is then driven by M q̈_d: about q̈_d / ω² at the gains' ω).
 
 Modes: ``plan`` integrates the DS from the start state and tracks that trajectory (the paper's
 experiments); ``reactive`` asks the DS for a velocity at the robot's own state, q̇_d = f(q),
-with q_d = q (velocity tracking), so that a push is absorbed and the arm still converges.
+and tracks that velocity by computed torque,
+
+    τ = M(q) λ (q̇_d − q̇) + C(q, q̇) q̇ + g(q)   (RNEA with the acceleration λ (q̇_d − q̇)),
+
+(the correction shortened as a whole where it would exceed an effort limit: ``reactive_torque``),
+so that every joint's velocity error decays as e^(−λt) whatever the arm's inertia couples, with
+λ = ``REACTIVE_RATE`` (4ω = 120 1/s: the bandwidth of the diagonal 2D/M̄ it replaces; λ·dt = 0.12,
+a stable 1 kHz loop); a push is absorbed and the arm still converges. A diagonal 2D (q̇_d − q̇)
+let heavy, coupled arms (Baxter, with its shoulder's gravity at 64 % of its effort limit) saturate
+and wander instead of converging.
 """
 
 from __future__ import annotations
@@ -15,7 +30,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from lpvds.runtime.robot import DAMPING, STIFFNESS, Panda
+from lpvds.runtime.robot import DAMPING, REACTIVE_RATE, STIFFNESS, Panda
 
 
 @dataclass(frozen=True)
@@ -48,9 +63,12 @@ class SimResult:
 
     @property
     def realtime_factor(self) -> float:
+        """Simulated seconds per wall-clock second (dimensionless; inf when no wall time was counted)."""
         return float(self.t[-1] / self.wall_s) if self.wall_s > 0 else float("inf")
 
     def summary(self) -> dict:
+        """The run's figures for JSON: final_error_rad, tracking_rms_rad [rad], sim_seconds, wall_s [s],
+        realtime_factor, max_torque_ratio (dimensionless), converged."""
         return {"final_error_rad": self.final_error_rad, "tracking_rms_rad": self.tracking_rms_rad,
                 "realtime_factor": self.realtime_factor, "max_torque_ratio": self.max_torque_ratio,
                 "converged": self.converged, "sim_seconds": float(self.t[-1]), "wall_s": self.wall_s}
@@ -90,17 +108,22 @@ def _gains(robot) -> tuple[np.ndarray, np.ndarray]:
 
 def simulate(robot: Panda, f, q0: np.ndarray, target: np.ndarray, *, mode: str = "plan", seconds: float = 10.0,
              dt: float = 1e-3, push: Push | None = None, tol: float = 1e-3, ds_rate: float = 200.0,
-             settle: float = 0.2) -> SimResult:
+             settle: float = 0.2, feedforward: str = "dynamics") -> SimResult:
     """Run the loop from rest at q0; stops ``settle`` s after ‖q − q*‖ ≤ tol, or at ``seconds``.
 
     robot: a ``runtime.robot.Robot`` (the Panda, or any robot of ``load_robot``: its n joints).
     f: q (n,) -> q̇ (n,) in rad/s. In reactive mode the DS is asked at ``ds_rate`` [Hz] (zero-order
-    hold in between); in plan mode the plan (100 Hz samples of the DS rollout) is interpolated.
+    hold in between); in plan mode the plan (100 Hz samples of the DS rollout) is interpolated, and
+    ``feedforward`` says what the torque adds to the impedance: "dynamics" (default) the inverse dynamics
+    of the plan's acceleration, M(q) q̈_d + C(q, q̇) q̇ + g(q), or "gravity" C(q, q̇) q̇ + g(q) alone
+    (the reactive mode always adds the latter).
     wall_s counts the plan's integration and the loop."""
     import pinocchio as pin
 
     if mode not in ("plan", "reactive"):
         raise ValueError(f"mode must be plan or reactive, got {mode!r}")
+    if feedforward not in ("dynamics", "gravity"):
+        raise ValueError(f"feedforward must be dynamics or gravity, got {feedforward!r}")
     model, data = robot.model, robot.data
     n_steps = int(round(seconds / dt))
     q, v = np.array(q0, dtype=float), np.zeros(len(q0))
@@ -116,10 +139,15 @@ def simulate(robot: Panda, f, q0: np.ndarray, target: np.ndarray, *, mode: str =
     Q, V, TAU = (np.empty((n_steps + 1, len(q0))) for _ in range(3))
     if mode == "plan":
         QD = _interpolate(plan_t, plan, T)
-        VD = _interpolate(plan_t, np.gradient(plan, plan_dt, axis=0) if len(plan) > 1 else 0 * plan, T)
+        v_plan = np.gradient(plan, plan_dt, axis=0) if len(plan) > 1 else 0 * plan
+        VD = _interpolate(plan_t, v_plan, T)
         VD[T > plan_t[-1]] = 0.0
+        AD = np.zeros_like(QD)
+        if feedforward == "dynamics" and len(plan) > 2:
+            AD = _interpolate(plan_t, np.gradient(v_plan, plan_dt, axis=0), T)
+            AD[T > plan_t[-1]] = 0.0
         plan_inside = np.sum((QD - target) ** 2, axis=1) <= tol ** 2
-        feedforward = K * QD + Dg * VD                                 # τ = K q_d + D q̇_d − (K q + D q̇)
+        impedance = K * QD + Dg * VD                                   # τ = K q_d + D q̇_d − (K q + D q̇) + ...
     else:
         QD, VD = Q, np.empty((n_steps + 1, len(q0)))
     push_steps = (int(round(push.t_start / dt)), int(round((push.t_start + push.duration) / dt))) if push else (-1, -1)
@@ -131,13 +159,13 @@ def simulate(robot: Panda, f, q0: np.ndarray, target: np.ndarray, *, mode: str =
     vd = zeros
     for k in range(n_steps + 1):
         if mode == "plan":
-            tau = feedforward[k] - (K * q + Dg * v)
+            tau = impedance[k] - (K * q + Dg * v) + pin.rnea(model, data, q, v, AD[k])
         else:
             if k % ds_every == 0:
                 vd = np.minimum(np.maximum(f(q), -v_max), v_max)
             VD[k] = vd
-            tau = 2.0 * Dg * (vd - v)
-        tau = np.minimum(np.maximum(tau + pin.rnea(model, data, q, v, zeros), lo), hi)
+            tau = reactive_torque(robot, q, v, vd)
+        tau = np.minimum(np.maximum(tau, lo), hi)
         Q[k], V[k], TAU[k] = q, v, tau
         if k % 10 == 0:   # convergence is checked every 10 ms
             e = q - target
@@ -160,12 +188,28 @@ def simulate(robot: Panda, f, q0: np.ndarray, target: np.ndarray, *, mode: str =
     return SimResult(T, Q, V, QD, VD, TAU, plan_t, plan, wall, final <= tol, final, track, float(g_free.max()))
 
 
-def reactive_torque(robot: Panda, q: np.ndarray, v: np.ndarray, vd: np.ndarray) -> np.ndarray:
-    """The reactive mode's command, one step: τ = 2D (q̇_d − q̇) + g(q) + C(q, q̇) q̇ [N·m], clipped
-    to the effort limits (what ``simulate`` applies in reactive mode; the live runtime calls it)."""
+def mass_matrix(robot, q: np.ndarray) -> np.ndarray:
+    """The joint-space inertia M(q), (n, n) [kg·m²], armature included, at q (n,) [rad]."""
     import pinocchio as pin
-    tau = 2.0 * _gains(robot)[1] * (vd - v) + pin.rnea(robot.model, robot.data, q, v, np.zeros(len(q)))
-    return np.minimum(np.maximum(tau, -robot.tau_max), robot.tau_max)
+    M = pin.crba(robot.model, robot.data, q)
+    return np.triu(M) + np.triu(M, 1).T      # CRBA fills the upper triangle
+
+
+def reactive_torque(robot: Panda, q: np.ndarray, v: np.ndarray, vd: np.ndarray) -> np.ndarray:
+    """The reactive mode's command, one step [N·m]: τ = g(q) + C(q, q̇) q̇ + s M(q) λ (q̇_d − q̇) (λ =
+    ``REACTIVE_RATE``), s ≤ 1 the largest that keeps every joint within its effort limit: near a limit
+    the decoupled correction is shortened, not bent (clipping joints one by one would turn it, and
+    the arm's coupling then makes it chatter), and τ is clipped only where g + C q̇ alone exceeds the
+    limit (what ``simulate`` applies in reactive mode; the live runtime calls it).
+    q, v, vd: (n,) [rad], [rad/s], [rad/s]."""
+    import pinocchio as pin
+    base = pin.rnea(robot.model, robot.data, q, v, np.zeros(len(q)))
+    correction = mass_matrix(robot, q) @ (REACTIVE_RATE * (vd - v))
+    room = np.where(correction > 0, robot.tau_max - base, -robot.tau_max - base)   # the correction's headroom
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ratios = np.where(np.abs(correction) > 1e-12, room / correction, np.inf)
+    scale = float(np.clip(ratios.min(initial=1.0), 0.0, 1.0))
+    return np.minimum(np.maximum(base + scale * correction, -robot.tau_max), robot.tau_max)
 
 
 def advance(robot: Panda, q: np.ndarray, v: np.ndarray, tau: np.ndarray, dt: float = 1e-3,

@@ -138,6 +138,7 @@ def open_recording(*, rrd: Path | None = None, connect: str | None = None, app_i
 
 
 def close_recording(rec) -> Path | None:
+    """Flush and disconnect ``rec``; a recording to a file is renamed into place: its .rrd path, else None."""
     rec.flush()
     paths = getattr(rec, "_lpvds_paths", None)
     rec.disconnect()
@@ -199,7 +200,8 @@ def _triads(rec, path, pos, rot, every, length=0.04):
 
 
 def log_task_space(rec, robot, demos, result, *, robot_rate: float = 30.0, meshes: str = "light") -> None:
-    """TCP paths of demos, DS and robot with orientation triads, and the robot's meshes moving."""
+    """TCP paths of demos, DS and robot with orientation triads, and the robot's meshes moving
+    (at robot_rate [Hz]); positions in [m]."""
     import rerun as rr
     rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
     if demos is not None:
@@ -344,6 +346,7 @@ class RoundLogger:
         self._flush()
 
     def final(self, certificate) -> None:
+        """Log the final certificate: each subsystem's LMI margin −λ_max and one line certified or not."""
         rr, rec = self.rr, self.rec
         for i, v in enumerate(certificate.lmi_max):
             self._style(f"solve/margin/lmi_s{i}", i, f"LMI s{i} (final)", points=True)

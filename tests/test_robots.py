@@ -51,7 +51,7 @@ SIMULATE_URDF = ["lpvds learn lpvds/examples/openbox.npz --workers 0 --out box.n
 
 def test_gains_stable_at_postures_they_were_not_chosen_at(tmp_path):
     """K = M̄ ω², D = 2 M̄ ω, M̄_ii the lightest diagonal inertia over the sampled postures: both 1 kHz
-    loops (plan: K, D; reactive: 2D on the velocity error), linearised at 40 fresh postures, have
+    loops (plan: K, D; reactive: computed torque on the velocity error), linearised at 40 fresh postures, have
     every eigenvalue inside the unit circle; for a URDF file too."""
     urdf = tmp_path / "myarm.urdf"
     urdf.write_text(robot_urdf("panda").read_text())
@@ -334,3 +334,29 @@ def test_runtime_robot_flags_refused_before_any_work(capsys):
     arms = [j for j in load_robot("g1").joint_names if "shoulder" in j or "elbow" in j or "wrist" in j]
     upper = runtime_robot("g1", ",".join(arms))
     assert list(upper.joint_names) == arms and upper.nq == 14 and set(upper.limbs) == {"left arm", "right arm"}
+
+
+@pytest.mark.parametrize("name", ["baxter", "panda"])
+def test_the_reactive_loop_drives_every_velocity_error_down_at_its_rate(name):
+    """Computed-torque velocity tracking: from rest, a constant q̇_d is reached with the error of every
+    joint decaying as (1 − λ dt)^k, whatever the posture's inertia couples (checked at 4 postures
+    whose gravity leaves room, the command kept inside the effort limits)."""
+    from lpvds.runtime.robot import REACTIVE_RATE, robot_for
+    from lpvds.runtime.simulation import advance, reactive_torque
+    robot = robot_for(name, 14 if name == "baxter" else 7)
+    rng = np.random.default_rng(0)
+    lo, hi = robot.q_min, robot.q_max
+    import pinocchio as pin
+    held = 0
+    while held < 4:     # postures the arm can hold with room to spare (Baxter's URDF has no shoulder springs)
+        q = rng.uniform(lo + 0.2 * (hi - lo), hi - 0.2 * (hi - lo))
+        if (np.abs(pin.computeGeneralizedGravity(robot.model, robot.data, q)) > 0.7 * robot.tau_max).any():
+            continue
+        held += 1
+        v, vd = np.zeros(len(q)), rng.uniform(-0.02, 0.02, len(q))
+        for _ in range(20):
+            tau = reactive_torque(robot, q, v, vd)
+            assert (np.abs(tau) < robot.tau_max).all()
+            q, v = advance(robot, q, v, tau)
+        expected = (1.0 - 1e-3 * REACTIVE_RATE) ** 20 * np.abs(vd)
+        assert np.allclose(np.abs(vd - v), expected, rtol=0.05, atol=1e-6)

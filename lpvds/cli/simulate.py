@@ -28,6 +28,30 @@ def check_limits(robot, q: np.ndarray, what: str, dt: float | None = None) -> No
                      f"{len(q)} states outside); not simulated")
 
 
+def drift_figures(robot, result, limb_figures: dict) -> dict:
+    """The relative-pose drifts in the units they are judged in, for robots with two arms (the hands)
+    and with two legs (the feet): the largest change from the start along the executed run
+    (``limb_figures``' relative_drift_m / _rad, every 10 ms: relative_drift_mm, relative_drift_deg) and
+    along the DS rollout the run tracks, before any controller (every 10 ms sample of the plan:
+    plan_relative_drift_mm, plan_relative_drift_deg); feet_drift_* and plan_feet_drift_* likewise.
+    Also tracking_max_rad: the largest ‖q − q_plan‖ over the run."""
+    from lpvds.runtime.limbs import _two_arms, _two_legs, relative_drift
+    out = {}
+    if len(result.plan):
+        ref = np.array([np.interp(result.t, result.plan_t, result.plan[:, k]) for k in range(result.q.shape[1])]).T
+        out["tracking_max_rad"] = float(np.linalg.norm(ref - result.q, axis=1).max())
+    for key, pair, wanted in (("relative", None, _two_arms(robot)), ("feet", ("left leg", "right leg"), _two_legs(robot))):
+        executed = "relative_drift" if key == "relative" else "feet_drift"
+        if not wanted or f"{executed}_m" not in limb_figures:
+            continue
+        out[f"{executed}_mm"] = limb_figures[f"{executed}_m"] * 1e3
+        out[f"{executed}_deg"] = float(np.degrees(limb_figures[f"{executed}_rad"]))
+        if len(result.plan):
+            dp, ang = relative_drift(robot, result.plan, pair=pair)
+            out[f"plan_{executed}_mm"], out[f"plan_{executed}_deg"] = float(dp.max() * 1e3), float(np.degrees(ang.max()))
+    return out
+
+
 def simulated_robot(args, model):
     """simulate's robot: --robot, else the one the model's data declared, else the Panda for a 7-D model."""
     from lpvds.runtime.robot import robot_for
@@ -40,6 +64,8 @@ def simulated_robot(args, model):
 
 @stoppable
 def cmd_simulate(args) -> int:
+    """``lpvds simulate MODEL``: drive the simulated robot with a certified model (1 kHz), write the
+    Rerun recording; the exit code (3: an uncertified model refused)."""
     extras.require("simulate", "runtime", ("pinocchio", "rerun"))
     from lpvds.model import Model
     from lpvds.runtime import viz
@@ -73,7 +99,8 @@ def cmd_simulate(args) -> int:
         tau = np.zeros(robot.nq)
         tau[[k for k in (1, 3) if k < robot.nq]] = args.push_torque   # joints 2 and 4 (those there are)
         push = Push(args.push, tau, args.push_duration)
-    result = simulate(robot, model.f, q0, model.target, mode=args.mode, seconds=args.seconds, push=push)
+    result = simulate(robot, model.f, q0, model.target, mode=args.mode, seconds=args.seconds, push=push,
+                      feedforward=args.feedforward)
     rec, viewer = rerun_target(args, Path(args.model).with_suffix(".sim.rrd"), kind=viz.recording_blueprint(robot))
     limb_figures = {}
     try:
@@ -86,10 +113,14 @@ def cmd_simulate(args) -> int:
     except BaseException:
         abandon_rerun(rec, viewer)
         raise
-    summary = {**result.summary(), "robot": robot.name, **limb_figures}
+    summary = {**result.summary(), "robot": robot.name, **limb_figures, **drift_figures(robot, result, limb_figures)}
     say(args, f"{args.mode}: {'converged' if result.converged else 'NOT converged'} after {summary['sim_seconds']:.2f} s "
                f"simulated; final error {result.final_error_rad:.2e} rad, tracking RMS {result.tracking_rms_rad:.2e} rad, "
                f"max |τ|/τ_max {result.max_torque_ratio:.2f}, realtime factor {result.realtime_factor:.0f}")
+    if "relative_drift_mm" in summary:
+        say(args, f"hands' relative pose drift along the run: {summary['relative_drift_mm']:.1f} mm, "
+                   f"{summary['relative_drift_deg']:.2f}° (the DS rollout alone, no controller: "
+                   f"{summary['plan_relative_drift_mm']:.1f} mm, {summary['plan_relative_drift_deg']:.2f}°)")
     if args.json:
         print(to_json({**summary, "certified": certified, "mode": args.mode, "rrd": str(args.rrd or Path(args.model).with_suffix(".sim.rrd"))
                      if not (args.serve or args.rerun_url) else None}))
@@ -98,6 +129,7 @@ def cmd_simulate(args) -> int:
 
 
 def register(sub) -> None:
+    """Add ``simulate`` and its flags to the subparsers ``sub``."""
     sp = sub.add_parser("simulate", help="drive a simulated Franka Panda with the learned DS (Rerun output)")
     sp.add_argument("model", type=Path)
     sp.add_argument("--data", type=Path, help="demonstrations: start state and the demos shown")
@@ -120,6 +152,9 @@ def register(sub) -> None:
     sp.add_argument("--allow-uncertified", action="store_true",
                     help="run a model whose certificate does not hold (learned with --method lstsq, or failing "
                          "`lpvds check`), with a warning; without it such a model is refused (exit 3)")
+    sp.add_argument("--feedforward", default="dynamics", choices=["dynamics", "gravity"],
+                    help="plan mode's torque feed-forward beside the joint impedance: the model's inverse dynamics "
+                         "of the plan (M q̈_d + C q̇ + g) or gravity and Coriolis alone (C q̇ + g) (default: dynamics)")
     sp.add_argument("--json", action="store_true")
     sp.add_argument("--quiet", action="store_true")
     sp.set_defaults(run=cmd_simulate)
