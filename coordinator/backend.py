@@ -205,6 +205,7 @@ class ZenohSubsystems:
         return self._run([(r.subsystem, r) for r in requests])
 
     def close(self) -> None:
+        """Undeclare the reply and heartbeat subscribers (the session stays the caller's)."""
         self._subscriber.undeclare()
         self._heartbeat_sub.undeclare()
 

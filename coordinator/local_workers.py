@@ -115,6 +115,7 @@ class LocalWorkers:
                 pass
 
     def stop(self, timeout: float = 5.0) -> None:
+        """SIGTERM to every worker, then wait up to ``timeout`` [s] each before SIGKILL."""
         self.terminate()
         for p in self.procs:
             try:

@@ -287,14 +287,17 @@ class TlsFiles:
 
     @property
     def ca(self) -> Path:
+        """DIR/ca.pem, the CA certificate."""
         return Path(self.folder) / "ca.pem"
 
     @property
     def cert(self) -> Path | None:
+        """DIR/NAME.pem, this process's certificate (None without a name)."""
         return None if self.name is None else Path(self.folder) / f"{self.name}.pem"
 
     @property
     def key(self) -> Path | None:
+        """DIR/NAME-key.pem, its private key (None without a name)."""
         return None if self.name is None else Path(self.folder) / f"{self.name}-key.pem"
 
     def check(self) -> "TlsFiles":

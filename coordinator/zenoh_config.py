@@ -164,7 +164,7 @@ def _tls_refused(message: str) -> bool:
 def open_session(conf, *, say: Callable[[str], None] = lambda msg: None, stop: threading.Event | None = None,
                  retry_s: float = 0.5, wait: bool = True, timeout: float | None = None):
     """zenoh.open(conf); while its connect endpoints are not reachable yet, say so once (and again
-    when the reason changes) and retry every retry_s until they are, or until stop is set
+    when the reason changes) and retry every retry_s [s] until they are, or until stop is set
     (then None), or for at most timeout [s] (then ZenohUnreachable). A TLS handshake that the other side refuses (or this side refuses: another CA,
     a name that the certificate does not carry), any other failure, and with wait=False an
     unreachable endpoint too, raise ZenohConfigError.

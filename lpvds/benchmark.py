@@ -32,6 +32,8 @@ OFFSET_S = 2.0
 
 
 def dataset(tasks: list[Demos], n: int) -> Demos:
+    """The n-D data set (n a multiple of 7): the first task at n = 7, else n / 7 stacked arms, each
+    up to OFFSET_S [s] late."""
     if n % 7:
         raise ValueError(f"n must be a multiple of 7 (arms of a Panda), got {n}")
     if n == 7:
@@ -53,6 +55,8 @@ def series(row: dict) -> str:
 
 
 def run_row(demos: Demos, name: str, layout, method: str, *, workers: int = 1) -> dict:
+    """Learn ``demos`` with one layout and method and score its rollouts: one row of COLUMNS
+    (rmse, dtw [data unit]; wall_s, makespan_s [s])."""
     t0 = time.perf_counter()
     est = LPVDS(layout, method).fit_demos(demos)
     wall = time.perf_counter() - t0
@@ -88,6 +92,7 @@ def fitted_exponents(rows: list[dict]) -> dict:
 
 
 def table(rows: list[dict]) -> str:
+    """The rows as a fixed-width text table, one line each (times in [s])."""
     head = (f"{'data':<18} {'n':>3} {'layout':<12} {'method':<13} {'K':>2} {'fit':>7} {'RMSE':>7} {'DTW':>7} "
             f"{'cert':>4} {'margin':>8} {'wall s':>8} {'makespan s':>10} {'workers':>7}")
     lines = [head, "-" * len(head)]

@@ -45,11 +45,13 @@ class Certificate:
     speed_min: float = 1.0
 
     def to_dict(self) -> dict:
+        """Every field, as a plain dict (for JSON)."""
         return asdict(self)
 
 
 def vdot_ratio(model, q: np.ndarray) -> np.ndarray:
-    """(V̇ + ξV)/V at states q (M, n); ≤ 0 where the decrease condition holds (nan at q*)."""
+    """(V̇ + ξV)/V, shape (M,) [1/s], at states q (M, n) in data units; ≤ 0 where the decrease
+    condition holds (nan at q*)."""
     v = model.V(q)
     vdot = np.einsum("mi,mi->m", model.dV(q), model.f(q))
     with np.errstate(invalid="ignore", divide="ignore"):
@@ -63,7 +65,8 @@ CHECK_SAMPLES = 100_000
 def check(model, data_q: np.ndarray | None = None, *, n_samples: int = CHECK_SAMPLES, seed: int = 0,
           box: tuple[np.ndarray, np.ndarray] | None = None) -> Certificate:
     """Check ``model`` (a :class:`lpvds.model.Model`). data_q: (M, n) states in data units;
-    samples are drawn uniformly in ``box`` (lo, hi), by default the bounding box of data_q."""
+    samples are drawn uniformly in ``box`` (lo, hi), each (n,) in data units, by default the bounding
+    box of data_q."""
     failures = []
     lmi_max = []
     for i, (sub, part) in enumerate(zip(model.layout.subsystems, model.parts)):

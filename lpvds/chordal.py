@@ -52,8 +52,9 @@ def subsystem_graph(layout: Layout) -> np.ndarray:
 
 
 def minimum_degree_order(adj: np.ndarray) -> tuple[list[int], np.ndarray]:
-    """An elimination ordering by minimum degree (ties: smallest index) and the filled graph
-    (adjacency of the chordal extension: the input plus the fill-in edges of that elimination)."""
+    """An elimination ordering (n indices) by minimum degree (ties: smallest index) of the graph adj
+    (n, n) bool, and the filled graph (n, n) bool (adjacency of the chordal extension: the input plus
+    the fill-in edges of that elimination)."""
     n = len(adj)
     nbrs = [set(np.flatnonzero(adj[v]).tolist()) for v in range(n)]
     filled = adj.copy()
@@ -74,7 +75,7 @@ def minimum_degree_order(adj: np.ndarray) -> tuple[list[int], np.ndarray]:
 
 
 def maximal_cliques(filled: np.ndarray, order: list[int]) -> list[tuple[int, ...]]:
-    """Maximal cliques of a chordal graph from a perfect elimination ordering of it: each vertex
+    """Maximal cliques of a chordal graph filled (n, n) bool from a perfect elimination ordering of it: each vertex
     with its neighbours eliminated after it, kept when no other such set contains it."""
     pos = np.empty(len(order), dtype=int)
     pos[order] = np.arange(len(order))
@@ -88,7 +89,7 @@ def maximal_cliques(filled: np.ndarray, order: list[int]) -> list[tuple[int, ...
 
 
 def is_chordal(adj: np.ndarray) -> bool:
-    """Whether the graph is chordal, checked independently of the elimination above: the reverse of
+    """Whether the graph adj (n, n) bool is chordal, checked independently of the elimination above: the reverse of
     a maximum-cardinality-search order is a perfect elimination ordering iff the graph is chordal
     (Tarjan and Yannakakis 1984)."""
     n = len(adj)
@@ -124,6 +125,7 @@ class Decomposition:
 
     @property
     def largest(self) -> int:
+        """The size of the largest clique (coordinates)."""
         return max(len(c) for c in self.cliques)
 
     @property
@@ -132,6 +134,7 @@ class Decomposition:
         return len(self.cliques) == 1 and len(self.cliques[0]) == self.n
 
     def summary(self) -> str:
+        """One line: the number of cliques, their sizes and the fill-in."""
         sizes = sorted((len(c) for c in self.cliques), reverse=True)
         return (f"{len(self.cliques)} cliques (largest {self.largest} of n = {self.n}; sizes "
                 f"{', '.join(map(str, sizes[:8]))}{', …' if len(sizes) > 8 else ''}), {self.fill} fill-in edges")

@@ -24,13 +24,15 @@ from lpvds.sdp import solve as solve_sdp
 
 
 def embed(layout: Layout, i: int, D: np.ndarray) -> np.ndarray:
-    """T_iᵀ D T_i, shape (n, n): subsystem i's supply rate as a quadratic form in x."""
+    """T_iᵀ D T_i, shape (n, n): subsystem i's supply rate D (p_i + n_i, p_i + n_i) as a quadratic form in x."""
     T = layout.selection(i)
     return T.T @ D @ T
 
 
 def composition_matrix(layout: Layout, Ds, mu) -> np.ndarray:
-    """Σ_i μ_i T_iᵀ D_i T_i, shape (n, n); ⪯ 0 certifies V = Σ μ_i V_i."""
+    """Σ_i μ_i T_iᵀ D_i T_i, shape (n, n); ⪯ 0 certifies V = Σ μ_i V_i.
+
+    Ds: N arrays D_i (p_i + n_i, p_i + n_i) as (w, x); mu: (N,), dimensionless."""
     return sum(m * embed(layout, i, D) for i, (D, m) in enumerate(zip(Ds, mu)))
 
 
@@ -47,6 +49,7 @@ def use_chordal(layout: Layout, chordal: bool | None) -> Decomposition | None:
 def solve_mu(layout: Layout, Ds, *, mu_min: float = 1e-2, chordal: bool | None = None) -> tuple[np.ndarray, float]:
     """μ (N,) with Σ μ_i = N, μ_i ≥ mu_min, maximising the margin t in Σ μ_i T_iᵀD_iT_i ⪯ −t I.
 
+    Ds: N arrays D_i (p_i + n_i, p_i + n_i) as (w, x).
     Returns (μ, t); t ≥ 0 means the composition holds. A single subsystem gets μ = 1. ``chordal``:
     see :func:`use_chordal` (the clique form has the same optimum; t is always the margin of the
     assembled n × n matrix, by numpy eigenvalues)."""
@@ -101,6 +104,7 @@ class BudgetProjection:
         self._problem = cp.Problem(cp.Minimize(cost), cons)
 
     def __call__(self, proposals) -> list[np.ndarray]:
+        """The budgets S_i, each (p_i + n_i, p_i + n_i), nearest to the proposals S̃_i (same shapes)."""
         for par, S in zip(self._target, proposals):
             par.value = (S + S.T) / 2
         solve_sdp(self._problem, "budget projection")
@@ -108,7 +112,8 @@ class BudgetProjection:
 
 
 def small_gain_budgets(layout: Layout, scale: float = 1.0) -> list[np.ndarray]:
-    """Starting proposals D_i = diag(α I_p, −scale I_n), α = scale / (most readers of a coordinate)."""
+    """Starting proposals D_i = diag(α I_p, −scale I_n), each (p_i + n_i, p_i + n_i), α = scale / (most
+    readers of a coordinate)."""
     readers = np.zeros(layout.n)
     for s in layout.subsystems:
         readers[list(s.reads)] += 1

@@ -18,7 +18,8 @@ from lpvds.subsystem import SubsystemSolution, SubsystemSolver, dissipativity_lm
 
 def solve_coupled(layout: Layout, solvers: list[SubsystemSolver], *, eps: float = 1e-3,
                   alternations: int = 0) -> list[SubsystemSolution]:
-    """Joint fit of all subsystems (their Gram factors and mixtures taken from ``solvers``)."""
+    """Joint fit of all subsystems (their Gram factors and mixtures taken from ``solvers``); one
+    :class:`SubsystemSolution` per subsystem (A (K, n_i, n_i), B (K, n_i, p_i), D (p_i + n_i, p_i + n_i))."""
     import cvxpy as cp
     Ps = [sv.P_init for sv in solvers]
     for it in range(alternations + 1):

@@ -522,7 +522,7 @@ def load_demos(path, *, q_min=None, q_max=None, robot: str | None = None, **kw) 
     """Load demos by suffix: .npz, .mat (LASA), .csv or a directory of CSVs (libfranka).
 
     Keyword arguments (``end_tolerance``, and ``target``, ``repair`` for CSVs) go to the loader.
-    q_min, q_max [rad], robot: the joint limits the repair of raw recordings (CSV) applies (see
+    q_min, q_max (n,) [rad], robot: the joint limits the repair of raw recordings (CSV) applies (see
     `load_franka_csv`); the other formats are not repaired, and a note says the limits went unused.
     """
     path = _exists(path)

@@ -30,7 +30,8 @@ class RolloutScores:
 
 
 def score_rollouts(model, demos, *, tol: float = 1e-3, t_max: float | None = None) -> RolloutScores:
-    """Roll ``model`` out from each demo's first sample and compare with that demo."""
+    """Roll ``model`` out from each demo's first sample and compare with that demo; tol [data unit],
+    t_max [s] (default: the longer of 120 s and 10× the longest demo)."""
     duration = max(float(t[-1] - t[0]) for t in demos.t)
     dt = float(np.median(np.diff(demos.t[0])))
     t_max = t_max if t_max is not None else max(120.0, 10 * duration)

@@ -78,6 +78,7 @@ class ExactResult:
     seconds: float = 0.0
 
     def to_dict(self) -> dict:
+        """Every field as a plain dict (failures as a list), for JSON."""
         d = asdict(self)
         d["failures"] = list(self.failures)
         return d
@@ -149,6 +150,7 @@ class Dyadic:
 
     @property
     def T(self) -> "Dyadic":
+        """The transpose, (c, r) for a matrix (r, c)."""
         return Dyadic(self.Z.transpose(), self.e)
 
     def block(self, rows: slice, cols: slice) -> "Dyadic":
@@ -158,6 +160,7 @@ class Dyadic:
         return Dyadic(fmpz_mat(nr, nc, [v for r in sub for v in r]), self.e)
 
     def half(self) -> "Dyadic":
+        """The matrix divided by two (same shape), exactly."""
         return Dyadic(self.Z, self.e - 1)
 
     def sym(self) -> "Dyadic":
@@ -165,6 +168,7 @@ class Dyadic:
         return Dyadic(self.Z + self.Z.transpose(), self.e - 1)
 
     def to_fmpq(self) -> fmpq_mat:
+        """The same value as an exact rational matrix (same shape)."""
         two = fmpq(2) ** self.e
         return fmpq_mat(self.Z.nrows(), self.Z.ncols(), [fmpq(v) * two for v in self.Z.entries()])
 
@@ -176,7 +180,7 @@ def _integer(M) -> fmpz_mat:
 
 # -- definiteness -------------------------------------------------------------------------------
 def ldl_pivots_positive(M) -> int | None:
-    """None when every pivot of the LDLᵀ of the symmetric M (fmpq_mat or fmpz_mat; no pivoting) is
+    """None when every pivot of the LDLᵀ of the symmetric M (n, n) (fmpq_mat or fmpz_mat; no pivoting) is
     > 0, i.e. M ≻ 0; else the index (0-based) of the first pivot that is not."""
     Z = _integer(M)
     n = Z.nrows()
@@ -230,7 +234,7 @@ def positive_definite(M, approx: np.ndarray | None = None) -> tuple[bool, str, i
 
 
 def positive_semidefinite(M) -> int | None:
-    """None when the symmetric M (fmpq_mat or fmpz_mat) is ⪰ 0 (exact LDLᵀ: every pivot ≥ 0, a
+    """None when the symmetric M (n, n) (fmpq_mat or fmpz_mat) is ⪰ 0 (exact LDLᵀ: every pivot ≥ 0, a
     zero pivot only with the rest of its row zero); else the index of the pivot where that fails."""
     n = M.nrows()
     a = [[fmpq(M[i, j]) for j in range(n)] for i in range(n)]
@@ -330,6 +334,7 @@ def theorem2_blocks(part, xi: float, p: int, D: "Dyadic | None" = None
                     ) -> tuple[fmpz_mat, fmpz_mat | None, list[fmpz_mat], list[fmpz_mat]]:
     """(P_s, D11, [E_k], [H_k]) of one subsystem (a :class:`lpvds.model.SubsystemModel`), exactly:
     −L_k = [[D11, E_kᵀ], [E_k, H_k]] (ordered (w, x) as the model stores D; D11 None when p = 0),
+    P_s (n, n), D11 (p, p), E_k (n, p), H_k (n, n); xi: ξ [1/s];
     with P_s = (P + Pᵀ)/2, D_s = (D + Dᵀ)/2, E_k = D21 − P_s B_k, H_k = −(ξP_s + A_kᵀP_s + P_sA_k − D22).
     Every block is an integer matrix on one scale 2^e (a positive factor, dropped), so that the
     blocks assemble into −L_k times 2^−e; P_s on its own scale. D: part.D as a Dyadic, when
@@ -352,7 +357,7 @@ def theorem2_blocks(part, xi: float, p: int, D: "Dyadic | None" = None
 
 
 def assemble(D11: fmpz_mat | None, E: fmpz_mat | None, H: fmpz_mat) -> fmpz_mat:
-    """[[D11, Eᵀ], [E, H]] (H alone when D11 is None)."""
+    """[[D11, Eᵀ], [E, H]], (p + n, p + n) for D11 (p, p), E (n, p), H (n, n) (H alone when D11 is None)."""
     if D11 is None:
         return H
     r11, r12, r21, r22 = D11.tolist(), E.transpose().tolist(), E.tolist(), H.tolist()
@@ -360,7 +365,8 @@ def assemble(D11: fmpz_mat | None, E: fmpz_mat | None, H: fmpz_mat) -> fmpz_mat:
 
 
 def theorem2_lmis(part, xi: float, p: int) -> tuple[fmpz_mat, list[fmpz_mat]]:
-    """(P_s, [−L_k for every component k]) as integer matrices (each times a positive power of two)."""
+    """(P_s (n, n), [−L_k (p + n, p + n) for every component k]) as integer matrices (each times a
+    positive power of two); xi: ξ [1/s], p: the subsystem's input dimension."""
     P, D11, Es, Hs = theorem2_blocks(part, xi, p)
     return P, [assemble(D11, Es[k] if p else None, Hs[k]) for k in range(len(Hs))]
 
@@ -380,7 +386,8 @@ def composition(model, Ds: "list[Dyadic] | None" = None) -> fmpz_mat:
 
 
 def prove(model) -> ExactResult:
-    """Prove ``model``'s certificate (a :class:`lpvds.model.Model`) exactly; see the module docstring."""
+    """Prove ``model``'s certificate (a :class:`lpvds.model.Model`) exactly: every −L_k (p_i + n_i, p_i + n_i),
+    every P_i (n_i, n_i), the μ-LMI (n, n), μ and the speed factor; see the module docstring."""
     from lpvds.composition import composition_matrix
     from lpvds.subsystem import lmi_stack
 

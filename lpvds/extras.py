@@ -26,10 +26,12 @@ class MissingExtra(LPVDSError):
 
 
 def message(command: str, extra: str) -> str:
+    """The one line that says ``lpvds COMMAND`` needs ``extra`` and how to install it."""
     return f"lpvds {command} needs the {extra} extra: pip install 'lpvds-compose[{extra}]'"
 
 
 def installed(module: str) -> bool:
+    """Whether the top-level ``module`` can be imported (found, not imported)."""
     try:
         return importlib.util.find_spec(module) is not None
     except (ImportError, ValueError):

@@ -20,15 +20,19 @@ from lpvds.errors import LayoutError
 
 @dataclass(frozen=True)
 class Subsystem:
+    """One subsystem: the coordinates it owns (x_i, n of them) and reads (w_i, p of them), 0-based."""
+
     owns: tuple[int, ...]
     reads: tuple[int, ...] = ()
 
     @property
     def n(self) -> int:
+        """n_i, the number of coordinates owned."""
         return len(self.owns)
 
     @property
     def p(self) -> int:
+        """p_i, the number of coordinates read."""
         return len(self.reads)
 
     @property
@@ -39,6 +43,9 @@ class Subsystem:
 
 @dataclass(frozen=True)
 class Layout:
+    """A decomposition of the n coordinates into subsystems: each coordinate owned by exactly one
+    (checked on construction, LayoutError otherwise)."""
+
     n: int
     subsystems: tuple[Subsystem, ...]
     name: str = "custom"
@@ -77,11 +84,14 @@ class Layout:
         return np.eye(self.n)[rows].reshape(len(rows), self.n)
 
     def to_dict(self) -> dict:
+        """{name, n, subsystems: [{owns, reads}, ...]} (0-based), as layout files and the wire hold it."""
         return {"name": self.name, "n": self.n,
                 "subsystems": [{"owns": list(s.owns), "reads": list(s.reads)} for s in self.subsystems]}
 
     @classmethod
     def from_dict(cls, d: dict, n: int | None = None) -> "Layout":
+        """The layout of :meth:`to_dict`'s dict, for n coordinates (None: the dict's n, else the largest
+        index + 1); LayoutError when it is malformed or for another n."""
         try:
             subs = tuple(Subsystem(tuple(int(c) for c in s["owns"]), tuple(int(c) for c in s.get("reads", ())))
                          for s in d["subsystems"])

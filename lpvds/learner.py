@@ -40,8 +40,8 @@ METHODS = ("compositional", "monolithic", "coupled", "lstsq")
 
 
 def subsystem_slices(layout: Layout, ts: TrainingSet) -> list[SubsystemData]:
-    """Each subsystem's data: its own coordinates, those it reads, its velocities, and error
-    weights scale² / mean(scale²) so that every fit is measured in data units."""
+    """Each subsystem's data: its own coordinates x (M, n_i), those it reads w (M, p_i), its velocities
+    x_dot (M, n_i), and error weights scale² / mean(scale²) (n_i,) so that every fit is measured in data units."""
     w = ts.scaling.scale ** 2 / np.mean(ts.scaling.scale ** 2)
     return [SubsystemData(ts.x[:, s.owns], ts.x[:, s.reads], ts.x_dot[:, s.owns], w[list(s.owns)])
             for s in layout.subsystems]
@@ -61,6 +61,7 @@ class SolveProgress:
     busy: tuple = ()
 
     def describe(self) -> str:
+        """One line for a progress display, e.g. "round  3: 5/7 subsystems done after 12 s"."""
         what = "setup" if self.phase == "setup" else f"round {self.round:2d}"
         busy = f" ({'; '.join(self.busy)})" if self.busy else ""
         return f"{what}: {self.done}/{self.total} subsystems done after {self.elapsed_s:.0f} s{busy}"
@@ -77,6 +78,7 @@ class LocalSubsystems:
         self.on_progress, self.progress_every = on_progress, progress_every
 
     def start(self, slices: Sequence[SubsystemData], settings: SolverSettings, layout: Layout | None = None) -> None:
+        """Fit every subsystem's mixture and Gram factor (one SubsystemSolver per slice); setup_s [s] per subsystem."""
         # serially: the mixture fits hold the GIL, threads would only add contention. Subsystems
         # gated on the same coordinates (per-joint, gating "inputs": all of them) share one fit.
         cache: dict = {}
@@ -121,6 +123,7 @@ class LocalSubsystems:
         return answers
 
     def close(self) -> None:
+        """Shut the thread pool down (waits for running solves)."""
         self._pool.shutdown()
 
 
@@ -159,6 +162,7 @@ class Timings:
 
     @property
     def total_s(self) -> float:
+        """The fit's stages together [s], without imports_s."""
         return self.data_s + self.mixtures_s + self.solves_s + self.composition_s + self.check_s
 
 

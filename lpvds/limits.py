@@ -17,7 +17,7 @@ NO_LIMITS = ("joint limits: none applied (give --robot panda|NAME|URDF, or q_min
 
 
 def joint_limits(n: int, *, q_min=None, q_max=None, robot: str | None = None, source: str = "<arrays>"):
-    """(q_min, q_max, note) for n joints: the given arrays, the Panda's for robot="panda", or
+    """(q_min, q_max, note), each limit (n,) [rad], for n joints: the given arrays, the Panda's for robot="panda", or
     (None, None, NO_LIMITS). Raises DataError when they do not fit the data."""
     if q_min is None and q_max is None:
         if robot is None or str(robot).lower() == "none":

@@ -14,7 +14,7 @@ class Mixture:
     """K Gaussian components on d coordinates.
 
     weights: (K,), means: (K, d), precisions_cholesky: (K, d, d) with precision = U Uᵀ
-    (scikit-learn's convention, full covariance).
+    (scikit-learn's convention, full covariance); on scaled coordinates (dimensionless).
     """
 
     weights: np.ndarray
@@ -23,6 +23,7 @@ class Mixture:
 
     @property
     def n_components(self) -> int:
+        """K, the number of components."""
         return len(self.weights)
 
     def _log_p(self, x: np.ndarray) -> np.ndarray:
@@ -41,12 +42,12 @@ class Mixture:
         return log_p
 
     def log_gamma(self, x: np.ndarray) -> np.ndarray:
-        """log γ_k(x), shape (M, K), by log-sum-exp."""
+        """log γ_k(x), shape (M, K), for x (M, d), by log-sum-exp."""
         log_p = self._log_p(x)
         return (log_p - np.log(np.exp(log_p).sum(axis=0))).T
 
     def gamma(self, x: np.ndarray) -> np.ndarray:
-        """γ_k(x), shape (M, K) (a transposed view); finite and summing to one even far from the data."""
+        """γ_k(x), shape (M, K) (a transposed view), for x (M, d); finite and summing to one even far from the data."""
         p = np.exp(self._log_p(x))
         p /= p.sum(axis=0)
         return p.T

@@ -66,7 +66,7 @@ class SubsystemModel:
         return self.f_gamma(x_own, w, self.mixture.gamma(gate_input(self.mixture, x_own, w)))
 
     def f_gamma(self, x_own: np.ndarray, w: np.ndarray, gamma: np.ndarray) -> np.ndarray:
-        """Σ_k γ_k (A_k x_i + B_k w_i) for given activations gamma (M, K)."""
+        """Σ_k γ_k (A_k x_i + B_k w_i), shape (M, n), for x_i (M, n), w_i (M, p) and activations gamma (M, K)."""
         K, n = self.A.shape[:2]
         z = (np.hstack([x_own, w]) @ self._W).reshape(-1, K, n)
         return np.einsum("mk,mki->mi", gamma, z)
@@ -79,7 +79,9 @@ class SubsystemModel:
 
 @dataclass
 class Model:
-    """A learned LPV-DS and its Lyapunov function; ``certificate`` holds the independent check."""
+    """A learned LPV-DS and its Lyapunov function; ``certificate`` holds the independent check.
+
+    mu: (N,) weights of V = Σ μ_i V_i (dimensionless); xi: the certified decay rate ξ [1/s]."""
 
     scaling: Scaling
     layout: Layout
@@ -94,14 +96,17 @@ class Model:
 
     @property
     def n(self) -> int:
+        """The state's dimension."""
         return self.layout.n
 
     @property
     def target(self) -> np.ndarray:
+        """The attractor q*, shape (n,), in data units (e.g. [rad])."""
         return self.scaling.target
 
     @property
     def certified(self) -> bool:
+        """Whether the recorded independent check certified the model."""
         return bool(self.certificate.get("certified", False))
 
     # -- evaluation (vectorised over rows) ---------------------------------------------------
@@ -171,6 +176,7 @@ class Model:
         return v[0] if q.ndim == 1 else v
 
     def V_scaled(self, x: np.ndarray) -> np.ndarray:
+        """V = Σ μ_i x_iᵀ P_i x_i (dimensionless), shape (M,), for scaled states x (M, n)."""
         out = np.zeros(len(x))
         for sub, part, m in zip(self.layout.subsystems, self.parts, self.mu):
             xi = x[:, sub.owns]
@@ -178,7 +184,7 @@ class Model:
         return out
 
     def V(self, q: np.ndarray) -> np.ndarray:
-        """V(q) = Σ μ_i x_iᵀ P_i x_i (dimensionless), shape (M,) or scalar."""
+        """V(q) = Σ μ_i x_iᵀ P_i x_i (dimensionless), shape (M,) for q (M, n), a scalar for q (n,) (data units)."""
         q = np.asarray(q, dtype=float)
         v = self.V_scaled(self.scaling.to_scaled(np.atleast_2d(q)))
         return v[0] if q.ndim == 1 else v
@@ -194,6 +200,7 @@ class Model:
         return g[0] if q.ndim == 1 else g
 
     def predict(self, q: np.ndarray) -> np.ndarray:
+        """q̇ = f(q) [data unit/s] for q (n,) or (M, n) in data units (:meth:`f`; scikit-learn's name)."""
         return self.f(q)
 
     # -- file --------------------------------------------------------------------------------
@@ -221,6 +228,7 @@ class Model:
 
     @classmethod
     def load(cls, path: str | os.PathLike) -> "Model":
+        """Read a model file (see the module docstring); every shape and value checked (ModelFileError)."""
         path = Path(path)
         if not path.is_file():
             raise ModelFileError(f"{path}: no such model file")

@@ -32,7 +32,8 @@ from lpvds.subsystem import SolverSettings, SubsystemSolution
 @dataclass(frozen=True)
 class SolveRequest:
     """Fit subsystem ``subsystem`` for fit + ρ/2‖D − center‖², D ⪯ cap (None: free, a proposal;
-    a composing budget: a certified answer), with Lyapunov matrix P (None: its own initial P)."""
+    a composing budget: a certified answer), with Lyapunov matrix P (None: its own initial P).
+    center, cap: (p + n, p + n) as (w, x); P: (n, n)."""
 
     subsystem: int
     round: int
@@ -43,6 +44,7 @@ class SolveRequest:
 
     @property
     def certify(self) -> bool:
+        """Whether this is a capped (certifying) solve."""
         return self.cap is not None
 
 
@@ -71,12 +73,16 @@ class RoundReport:
 
 @dataclass
 class NegotiationResult:
+    """The best certified round: its N capped solutions, their budgets Z_i (p_i + n_i, p_i + n_i) and
+    every round's report."""
+
     solutions: list[SubsystemSolution]      # the best certified round's capped answers
     budgets: list[np.ndarray]               # their composing budgets Z_i
     rounds: list[RoundReport] = field(default_factory=list)
 
     @property
     def fit(self) -> float:
+        """Σ_i fit_i of the kept solutions [(data unit/s)²]."""
         return float(sum(s.fit for s in self.solutions))
 
 

@@ -147,6 +147,7 @@ def draw_field_2d(ax, model, demos, scores=None, *, unit: str | None = None, tit
 
 
 def field_title(model, scores=None, unit: str = "") -> str:
+    """A panel title: layout, certified or not, and with ``scores`` the converged fraction and DTW [unit]."""
     state = "certified" if model.certified else "NOT certified"
     text = f"{model.layout.name} · {state}"
     if scores is not None:

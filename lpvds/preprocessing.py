@@ -18,9 +18,11 @@ class Scaling:
     scale: np.ndarray
 
     def to_scaled(self, q: np.ndarray) -> np.ndarray:
+        """x (dimensionless), same shape as q: (n,) or (M, n) in data units."""
         return (np.asarray(q, dtype=float) - self.target) / self.scale
 
     def from_scaled(self, x: np.ndarray) -> np.ndarray:
+        """q in data units, same shape as the scaled x: (n,) or (M, n)."""
         return np.asarray(x, dtype=float) * self.scale + self.target
 
 

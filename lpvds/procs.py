@@ -121,10 +121,12 @@ class Stopped(BaseException):
 
     @property
     def name(self) -> str:
+        """The signal's name, e.g. "SIGTERM"."""
         return signal.Signals(self.signum).name
 
     @property
     def exit_code(self) -> int:
+        """128 + the signal's number (the shell's convention)."""
         return 128 + self.signum
 
 

@@ -18,8 +18,9 @@ class Rollout:
 
 def rollout(f, starts: np.ndarray, target: np.ndarray, *, t_max: float = 120.0, dt: float = 0.01,
             tol: float = 1e-3, escape: float | None = None) -> list[Rollout]:
-    """Integrate q̇ = f(q) (f vectorised over rows) from each row of ``starts`` (D, n).
+    """Integrate q̇ = f(q) (f vectorised over rows, (D, n) → (D, n)) from each row of ``starts`` (D, n).
 
+    target (n,); tol, escape [data unit]; dt, t_max [s]. One :class:`Rollout` per start.
     Stops when every rollout is within tol/2 of ``target``, when one is farther than ``escape``
     from it (default 10× the farthest start: an unstable model), or at t_max [s]."""
     starts = np.atleast_2d(np.asarray(starts, dtype=float))

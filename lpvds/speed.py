@@ -82,6 +82,7 @@ class SpeedFactor:
 
     @property
     def m(self) -> int:
+        """The spline's number of intervals (pace has m + 2 columns)."""
         return self.pace.shape[1] - 2
 
     @property
@@ -130,7 +131,7 @@ class SpeedFactor:
         return 1.0 / self.pace_of(v, x)
 
     def basis(self, v: np.ndarray) -> np.ndarray:
-        """B (M, m + 2): the level features; u = Σ_k γ_k (B @ pace_k)."""
+        """B (M, m + 2): the level features at V values v (M,); u = Σ_k γ_k (B @ pace_k)."""
         t, i = self._cell(v)
         r = t - i
         B = np.zeros((len(t), self.m + 2))
@@ -148,6 +149,8 @@ class SpeedFactor:
         return t, np.minimum(t.astype(np.intp), self.m - 1)
 
     def to_arrays(self) -> dict:
+        """The arrays a model file stores: speed.range (2,), speed.pace (m + 2,) or (K, m + 2), and with a
+        gate speed.gate.weights (K,), .means (K, n), .precisions_cholesky (K, n, n)."""
         out = {"speed.range": np.array([self.lo, self.hi]),
                "speed.pace": self.pace[0].copy() if self.gate is None else self.pace.copy()}
         if self.gate is not None:
@@ -157,6 +160,7 @@ class SpeedFactor:
 
     @classmethod
     def from_arrays(cls, arrays: dict) -> "SpeedFactor":
+        """The factor from :meth:`to_arrays`'s arrays, shapes checked (ValueError naming the field)."""
         r = np.asarray(arrays["speed.range"], dtype=float)
         if r.shape != (2,):
             raise ValueError(f"field speed.range has shape {r.shape}, expected (2,)")
@@ -226,8 +230,8 @@ class SpeedSettings:
 class SpeedFit:
     """The fitted factor (None when f alone is within ``target_ratio`` of every demo: σ ≡ 1) and
     what it predicts per demo: base_s (rollout of f), demo_s (the demo), fitted_s (rollout of s f,
-    computed along f's rollout), in seconds (to the demo's own radius: tol, or where it ends when it
-    never gets within tol)."""
+    computed along f's rollout), each (D,) in seconds [s] (to the demo's own radius: tol, or where it
+    ends when it never gets within tol)."""
 
     speed: SpeedFactor | None
     base_s: np.ndarray
@@ -243,6 +247,7 @@ class SpeedFit:
         return float(np.max(self.times @ speed.pace.ravel() / self.demo_s))
 
     def summary(self) -> dict:
+        """{s_min, s_max (dimensionless), ratio_before, ratio_after (rollout / demo time), gate_components}."""
         lo, hi = (1.0, 1.0) if self.speed is None else (self.speed.s_min, self.speed.s_max)
         return {"s_min": lo, "s_max": hi,
                 "ratio_before": float(np.max(self.base_s / self.demo_s)),

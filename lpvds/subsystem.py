@@ -111,13 +111,13 @@ class SubsystemSolution:
 
 
 def features(gamma: np.ndarray, x: np.ndarray, w: np.ndarray) -> np.ndarray:
-    """Φ of shape (M, K (n + p)): block k is γ_k · [x, w]."""
+    """Φ of shape (M, K (n + p)): block k is γ_k · [x, w], for γ (M, K), x (M, n), w (M, p)."""
     z = np.hstack([x, w])
     return (gamma[:, :, None] * z[:, None, :]).reshape(len(z), -1)
 
 
 def fit_gating(data: SubsystemData, settings: SolverSettings, cache: dict | None = None) -> Mixture:
-    """γ_k for one subsystem's slice: on x alone (gating "own"), or on [x, w] (gating "inputs"),
+    """γ_k for one subsystem's slice: on x (M, n) alone (gating "own"), or on [x, w] (M, n + p) (gating "inputs"),
     then fitted on the columns in a canonical order so that subsystems that see the same
     coordinates in another order share one fit (``cache``) and a worker fits the same γ."""
     k_range = (2, settings.k_max)
@@ -133,7 +133,8 @@ def fit_gating(data: SubsystemData, settings: SolverSettings, cache: dict | None
 def gram_factor(mixture: Mixture, x: np.ndarray, w: np.ndarray, y: np.ndarray, ridge: float,
                 chunk: int = 2048) -> tuple[np.ndarray, np.ndarray, float]:
     """(R, C, c0) with Σ‖y − Φ Θ‖²/M + ridge‖Θ‖² = ‖Rᵀ Θ − C‖² + c0 for every Θ, where
-    Φ = features(γ(z), x, w) (z = :func:`gate_input`) (M, K (n + p)) and y (M, n). Φ is built ``chunk`` rows at a time, so
+    Φ = features(γ(z), x, w) (z = :func:`gate_input`) (M, K (n + p)) and y (M, n); R (d, d) lower triangular and
+    C (d, n), d = K (n + p); c0 a float. Φ is built ``chunk`` rows at a time, so
     the memory needed stays a few chunks whatever M is (a slice may be large)."""
     m = len(x)
     G = ridge * m * np.eye(mixture.n_components * (x.shape[1] + w.shape[1]))
@@ -155,7 +156,9 @@ def split_theta(theta: np.ndarray, K: int, n: int) -> tuple[np.ndarray, np.ndarr
 
 
 def dissipativity_lmi(A, B, P, D, xi: float, p: int):
-    """L_k of the module docstring, for numpy arrays or cvxpy expressions (symmetrised)."""
+    """L_k of the module docstring, (p + n, p + n), for numpy arrays or cvxpy expressions (symmetrised).
+
+    A (n, n), B (n, p), P (n, n), D (p + n, p + n) as (w, x); xi: ξ [1/s]; p: the input dimension."""
     PB = P @ B if p else None
     PA = P @ A
     L22 = xi * P + PA.T + PA - D[p:, p:]
@@ -170,7 +173,7 @@ def dissipativity_lmi(A, B, P, D, xi: float, p: int):
 
 def lmi_stack(A: np.ndarray, B: np.ndarray, P: np.ndarray, D: np.ndarray, xis: np.ndarray) -> np.ndarray:
     """Every L_k of the module docstring at once, numpy only: (K, p + n, p + n) for A (K, n, n),
-    B (K, n, p), P (n, n), D (p + n, p + n), ξ_k (K,); the same matrices as dissipativity_lmi."""
+    B (K, n, p), P (n, n), D (p + n, p + n), ξ_k (K,) [1/s]; the same matrices as dissipativity_lmi."""
     K, n = A.shape[:2]
     p = D.shape[0] - n
     PA = P @ A                                                    # (K, n, n)
@@ -185,15 +188,18 @@ def lmi_stack(A: np.ndarray, B: np.ndarray, P: np.ndarray, D: np.ndarray, xis: n
 
 
 def lmi_max_eig(A, B, P, D, xi) -> float:
-    """Largest eigenvalue over k of L_k (numpy, independent of any solver); xi: ξ, or ξ_k (K,)."""
+    """Largest eigenvalue over k of L_k (numpy, independent of any solver); xi: ξ, or ξ_k (K,) [1/s].
+
+    A (K, n, n), B (K, n, p), P (n, n), D (p + n, p + n), as in :func:`lmi_stack`."""
     xis = np.broadcast_to(np.asarray(xi, dtype=float), (len(A),))
     return float(np.linalg.eigvalsh(lmi_stack(A, B, P, D, xis)).max())
 
 
 def lyapunov_init(x: np.ndarray, w: np.ndarray, x_dot: np.ndarray, kappa: float) -> np.ndarray:
-    """P from AᵀP + PA = −I for the least-squares linear fit ẋ ≈ A x + B w, λ_min = 1, cond ≤ kappa.
+    """P (n, n) from AᵀP + PA = −I for the least-squares linear fit ẋ ≈ A x + B w, λ_min = 1, cond ≤ kappa.
 
-    Falls back to the identity when the fitted A is not Hurwitz."""
+    x (M, n), w (M, p), x_dot (M, n), scaled (dimensionless, x_dot [1/s]). Falls back to the
+    identity when the fitted A is not Hurwitz."""
     n = x.shape[1]
     if n == 1:
         return np.ones((1, 1))
@@ -210,9 +216,9 @@ def lyapunov_init(x: np.ndarray, w: np.ndarray, x_dot: np.ndarray, kappa: float)
 
 
 def data_p_init(x: np.ndarray, x_dot: np.ndarray, kappa: float) -> np.ndarray:
-    """P (n, n), λ_min = 1, cond ≤ kappa, along which the demonstrations climb V = xᵀPx least: the
-    minimiser of Σ_m max(0, ẋ_mᵀ P x_m / (‖ẋ_m‖ ‖x_m‖)) (the normalised V̇/2 wherever it is
-    positive, i.e. where a sample climbs V) over tr P = n, P ⪰ I/kappa. Convex (linear in P), so
+    """P (n, n), λ_min = 1, cond ≤ kappa, along which the demonstrations x (M, n), x_dot (M, n)
+    climb V = xᵀPx least: the minimiser of Σ_m max(0, ẋ_mᵀ P x_m / (‖ẋ_m‖ ‖x_m‖)) (the normalised
+    V̇/2 wherever it is positive, i.e. where a sample climbs V) over tr P = n, P ⪰ I/kappa. Convex (linear in P), so
     it is the global optimum of that criterion; it plays the part of the estimated P of the
     physically-consistent LPV-DS (Figueroa & Billard 2018), whose criterion is not convex. P is
     then fixed: the fit is solved for it (any P ≻ 0 gives a valid certificate). Falls back to the
@@ -279,6 +285,7 @@ class SubsystemSolver:
 
     @property
     def K(self) -> int:
+        """The number of mixture components."""
         return self.mixture.n_components
 
     def decay_rates(self) -> np.ndarray:
@@ -351,7 +358,8 @@ class SubsystemSolver:
                                  mixture=self.mixture)
 
     def solve_refined(self, center, P=None, cap=None, alternations: int = 1) -> SubsystemSolution:
-        """``solve``, then alternate P-step and re-fit, keeping the best fit (monotone)."""
+        """``solve``, then alternate P-step and re-fit, keeping the best fit (monotone); center, cap
+        (p+n, p+n) and P (n, n) as in ``solve``."""
         best = self.solve(center, P, cap)
         for _ in range(alternations if self.n > 1 else 0):
             P2 = self.refine_p(best.A, best.B, best.D, best.P)
@@ -394,7 +402,7 @@ class SubsystemSolver:
         return self.R.T @ theta * self.sqrt_w - self.C
 
     def fit_residual(self, theta: np.ndarray) -> float:
-        """Weighted Σ‖ẋ−f‖²/M (+ ridge term) for stacked parameters Θ (K (n+p), n)."""
+        """Weighted Σ‖ẋ−f‖²/M (+ ridge term) for stacked parameters Θ of shape (K (n+p), n)."""
         return float(np.sum(self._residual(theta) ** 2) + self.c0)
 
     def least_squares(self) -> SubsystemSolution:

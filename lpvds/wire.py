@@ -206,6 +206,7 @@ def decode(payload: bytes, expected: str | tuple[str, ...] | None = None, *, wri
 
 # -- typed helpers --------------------------------------------------------------------------------
 def encode_setup(job: str, subsystem: int, data: SubsystemData, settings: SolverSettings, secret: str = "") -> bytes:
+    """A setup message: the subsystem's slice x (M, n), w (M, p), x_dot (M, n), weight (n,) and its settings."""
     weight = np.ones(data.x.shape[1]) if data.weight is None else data.weight
     return encode("setup", job=job, secret=secret, subsystem=subsystem, x=data.x, w=data.w, x_dot=data.x_dot,
                   weight=weight, settings=json.loads(json.dumps(asdict(settings))))
@@ -244,10 +245,12 @@ def setup_fields(m: dict) -> tuple[str, int, SubsystemData, SolverSettings, str]
 
 
 def decode_setup(payload: bytes) -> tuple[str, int, SubsystemData, SolverSettings, str]:
+    """A setup message → (job, subsystem, data, settings, secret), checked (:func:`setup_fields`)."""
     return setup_fields(decode(payload, "setup"))
 
 
 def encode_request(job: str, attempt: int, r: SolveRequest, secret: str = "") -> bytes:
+    """A solve message for request r: center, cap (p + n, p + n), P (n, n) or None."""
     return encode("solve", job=job, secret=secret, attempt=attempt, subsystem=r.subsystem, round=r.round,
                   center=r.center, cap=r.cap, P=r.P, refine_p=r.refine_p)
 
@@ -266,10 +269,12 @@ def request_fields(m: dict) -> tuple[str, int, SolveRequest, str]:
 
 
 def decode_request(payload: bytes) -> tuple[str, int, SolveRequest, str]:
+    """A solve message → (job, attempt, request, secret), checked (:func:`request_fields`)."""
     return request_fields(decode(payload, "solve"))
 
 
 def encode_solution(job: str, attempt: int, subsystem: int, round_: int, s: SubsystemSolution) -> bytes:
+    """A reply: A (K, n, n), B (K, n, p), P (n, n), D (p + n, p + n), fit, lmi_max, solve_s [s] and the mixture."""
     mx = s.mixture
     return encode("reply", job=job, attempt=attempt, subsystem=subsystem, round=round_, status="optimal",
                   A=s.A, B=s.B, P=s.P, D=s.D,
@@ -305,6 +310,7 @@ def encode_decomposition(job: str, layout) -> bytes:
 
 
 def decode_decomposition(payload: bytes):
+    """A decomposition message → (job, Layout); a layout that is not valid is a WireError."""
     from lpvds.errors import LayoutError
     from lpvds.layout import Layout
     m = decode(payload, "decomposition")
@@ -315,6 +321,7 @@ def decode_decomposition(payload: bytes):
 
 
 def encode_ready(job: str, subsystem: int, K: int, setup_s: float) -> bytes:
+    """A worker's "set up" message: the subsystem's K components, fitted in setup_s [s]."""
     return encode("ready", job=job, subsystem=subsystem, K=K, setup_s=setup_s)
 
 
@@ -449,7 +456,8 @@ def encode_push(name: str, tau, duration: float) -> bytes:
 
 
 def decode_push(payload: bytes, n: int) -> tuple[str, np.ndarray, float]:
-    """A push message → (name, tau (n,), duration); |tau| ≤ MAX_PUSH_TORQUE, 0 < duration ≤ MAX_PUSH_S."""
+    """A push message → (name, tau (n,) [N·m], duration [s]); |tau| ≤ MAX_PUSH_TORQUE,
+    0 < duration ≤ MAX_PUSH_S."""
     m = decode(payload, "push")
     tau, dur = m["tau"], m["duration"]
     if tau.shape != (n,) or not np.isfinite(tau).all() or np.abs(tau).max(initial=0) > MAX_PUSH_TORQUE:
@@ -466,6 +474,7 @@ def encode_status(**fields) -> bytes:
 
 
 def decode_status(payload: bytes) -> dict:
+    """A status message → its fields (see SCHEMA["status"])."""
     return decode(payload, "status")
 
 

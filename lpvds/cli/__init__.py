@@ -54,6 +54,7 @@ def show_defaults(parser: argparse.ArgumentParser) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    """The ``lpvds`` parser: one subcommand per module of COMMANDS (each module's ``register``)."""
     p = argparse.ArgumentParser(prog="lpvds", description="Certified compositional LPV-DS learning.")
     p.add_argument("--version", action="version", version=f"lpvds {version()}")
     sub = p.add_subparsers(dest="command", required=True)
@@ -72,6 +73,7 @@ class ReaderMayLeave(io.TextIOBase):
         self._stream = stream
 
     def write(self, text: str) -> int:
+        """Write to the stream; once the reader has gone, drop the text (its length is returned)."""
         try:
             return self._stream.write(text)
         except BrokenPipeError:
@@ -79,6 +81,7 @@ class ReaderMayLeave(io.TextIOBase):
             return len(text)
 
     def flush(self) -> None:
+        """Flush the stream; a reader that has gone is not an error."""
         try:
             self._stream.flush()
         except BrokenPipeError:
@@ -90,17 +93,21 @@ class ReaderMayLeave(io.TextIOBase):
         os.close(null)
 
     def fileno(self) -> int:
+        """The wrapped stream's file descriptor."""
         return self._stream.fileno()
 
     def isatty(self) -> bool:
+        """Whether the wrapped stream is a terminal."""
         return self._stream.isatty()
 
     @property
     def encoding(self):
+        """The wrapped stream's encoding."""
         return self._stream.encoding
 
 
 def main(argv: list[str] | None = None) -> int:
+    """The ``lpvds`` entry point: parse argv (default sys.argv[1:]), run the command, return its exit code."""
     stdout = sys.stdout
     if hasattr(stdout, "fileno") and not isinstance(stdout, ReaderMayLeave):
         try:

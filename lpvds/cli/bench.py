@@ -13,6 +13,7 @@ from lpvds.cli.common import (EXIT_OK, say)
 
 
 def cmd_bench(args) -> int:
+    """``lpvds bench``: benchmark rows by n (or by file), a table, optionally JSON and PNG; the exit code."""
     if args.png:
         extras.require("bench --png", "runtime", ("matplotlib",))
     from lpvds import benchmark
@@ -66,6 +67,7 @@ def cmd_bench(args) -> int:
 
 
 def register(sub) -> None:
+    """Add ``bench`` and its flags to the subparsers ``sub``."""
     bp = sub.add_parser("bench", help="compositional vs monolithic vs least squares, by state dimension")
     bp.add_argument("--n", help="dimensions, multiples of 7: the --data tasks (7-joint) stacked into arms, e.g. "
                                 "7,14,28,56 (default 7,14,28; with --data and no --n, each file at its own n)")

@@ -12,6 +12,7 @@ from lpvds.cli.common import (EXIT_OK)
 
 
 def pairs(flag: str, values: list[str]) -> dict[str, str]:
+    """``NAME=VALUE`` flag values as {NAME: VALUE}; a value without "=" is an error naming ``flag``."""
     out = {}
     for v in values:
         name, sep, value = v.partition("=")
@@ -22,6 +23,7 @@ def pairs(flag: str, values: list[str]) -> dict[str, str]:
 
 
 def cmd_certs(args) -> int:
+    """``lpvds certs DIR``: a private CA, one certificate per host and the ACL, written to DIR; the exit code."""
     from lpvds.coordinator.tls import ROLES, acl_json5, acl_roles, make_certs, role_of
     extras.require("certs", "certs", ("cryptography",))
     hosts = {n: [a for a in v.split(",") if a] for n, v in pairs("--host", args.host).items()}
@@ -47,6 +49,7 @@ def cmd_certs(args) -> int:
 
 
 def register(sub) -> None:
+    """Add ``certs`` and its flags to the subparsers ``sub``."""
     tp = sub.add_parser("certs", help="a private CA and one TLS certificate per machine (for --tls DIR --tls-name NAME)")
     tp.add_argument("dir", type=Path, help="folder to write ca.pem, ca-key.pem, NAME.pem, NAME-key.pem and acl.json5 "
                                            "(an existing ca.pem and ca-key.pem there are reused)")

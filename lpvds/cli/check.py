@@ -20,7 +20,8 @@ BOX_SOURCES = {"data": "the bounding box of the data given",
 
 def sampling_box(model, q: np.ndarray | None) -> tuple[tuple[np.ndarray, np.ndarray], str]:
     """Where the V̇ check samples states, and why (a key of BOX_SOURCES): the data's bounding box,
-    else the one learn recorded, else the box of the model's own mixtures: never nowhere."""
+    else the one learn recorded, else the box of the model's own mixtures: never nowhere.
+    q: data states (M, n) or None; the box is (lo, hi), each (n,) in data units."""
     from lpvds.certificate import mixture_box
     if q is not None and len(q):
         return (np.min(q, axis=0), np.max(q, axis=0)), "data"
@@ -52,6 +53,8 @@ def certified_or_refuse(args, model, what: str) -> tuple[bool, str | None]:
 
 
 def cmd_check(args) -> int:
+    """``lpvds check MODEL [DATA]``: the independent (and with --exact the exact) certificate check;
+    exit 0 only when certified."""
     from lpvds.certificate import check
     from lpvds.model import Model, NonFiniteModelError
 
@@ -141,6 +144,7 @@ def check_exact(args, model, out: dict) -> str:
 
 
 def register(sub) -> None:
+    """Add ``check`` and its flags to the subparsers ``sub``."""
     cp = sub.add_parser("check", help="independent certificate check; exit 0 only when certified")
     cp.add_argument("model", type=Path)
     cp.add_argument("data", type=Path, nargs="?", help="demonstrations: also roll out from every demo start")

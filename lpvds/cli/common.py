@@ -28,6 +28,7 @@ def stoppable(cmd):
 
 
 def to_json(obj) -> str:
+    """obj as strict JSON (numpy scalars and arrays as numbers and lists; NaN or inf is an error)."""
     def default(o):
         if isinstance(o, np.generic):
             return o.item()
@@ -38,10 +39,12 @@ def to_json(obj) -> str:
 
 
 def finite_or_none(x):
+    """x as a float, or None when it is None or not finite (JSON has no inf or NaN)."""
     return None if x is None or not np.isfinite(x) else float(x)
 
 
 def say(args, *lines):
+    """Print lines for a person (stdout, or stderr with --json; nothing with --quiet)."""
     if not getattr(args, "quiet", False):
         print(*lines, sep="\n", file=sys.stderr if args.json else sys.stdout)
     ticker = getattr(args, "ticker", None)
@@ -63,9 +66,11 @@ class Ticker:
         self._thread = threading.Thread(target=self._run, name="lpvds-ticker", daemon=True)
 
     def said(self) -> None:
+        """Something was printed: the ``every`` [s] clock starts again."""
         self.last = time.monotonic()
 
     def at(self, stage: str) -> None:
+        """The stage the next "still working" line names."""
         self.stage = stage
 
     def _run(self) -> None:
@@ -96,6 +101,7 @@ def ticking(cmd):
 
 
 def add_tls_flags(parser) -> None:
+    """Add --tls DIR and --tls-name NAME (mutual TLS) to ``parser``."""
     parser.add_argument("--tls", type=Path, metavar="DIR",
                         help="mutual TLS for tls/HOST:PORT endpoints with the certificates in DIR (from `lpvds certs`)")
     parser.add_argument("--tls-name", metavar="NAME",

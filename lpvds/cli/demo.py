@@ -38,6 +38,7 @@ def cmd_demo(args) -> int:
 
 
 def register(sub) -> None:
+    """Add ``demo`` and its flags to the subparsers ``sub``."""
     dp = sub.add_parser("demo", help="learn, check, plot and simulate the built-in openbox example")
     dp.add_argument("--out", type=Path, default=Path("lpvds-demo"), help="folder for the outputs")
     dp.add_argument("--layout", default=None, help="as learn's --layout (default: learn's default, auto)")

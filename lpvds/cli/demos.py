@@ -30,6 +30,7 @@ def cmd_demos(args) -> int:
 
 
 def register(sub) -> None:
+    """Add ``demos`` and its flags to the subparsers ``sub``."""
     mp = sub.add_parser("demos", help="coupled demonstrations on a multi-limb robot by whole-body IK "
                                       "(carry: Baxter's two arms hold one box; reach: G1 whole-body, feet fixed)")
     mp.add_argument("task", help="carry (--robot baxter) or reach (--robot g1)")

@@ -35,6 +35,7 @@ def deploy_files() -> dict[str, object]:
 
 
 def cmd_deploy_files(args) -> int:
+    """``lpvds deploy-files [DIR]``: list the shipped deployment files, print one, or copy them to DIR."""
     files = deploy_files()
     if not files:
         raise LPVDSError("no deployment files found in this install (lpvds.deploy)")
@@ -61,6 +62,7 @@ def cmd_deploy_files(args) -> int:
 
 
 def register(sub) -> None:
+    """Add ``deploy-files`` and its flags to the subparsers ``sub``."""
     fp = sub.add_parser("deploy-files", help="the shipped deployment files (Zenoh configurations, ACL, systemd "
                                              "units): list them, print one, or copy them all to DIR")
     fp.add_argument("dir", type=Path, nargs="?", help="copy every file here (folders as shipped, e.g. systemd/)")

@@ -19,6 +19,7 @@ def example_files() -> dict[str, object]:
 
 
 def cmd_examples(args) -> int:
+    """``lpvds examples [DIR]``: list the built-in example data, or copy it to DIR."""
     files = example_files()
     if not files:
         raise LPVDSError("no example files found in this install (lpvds.examples)")
@@ -41,6 +42,7 @@ def cmd_examples(args) -> int:
 
 
 def register(sub) -> None:
+    """Add ``examples`` and its flags to the subparsers ``sub``."""
     ep = sub.add_parser("examples", help="the built-in example data (the Panda openbox demonstrations): list "
                                          "them, or copy them to DIR (from an installed wheel too)")
     ep.add_argument("dir", type=Path, nargs="?", help="folder to copy them to (made if missing)")

@@ -59,6 +59,7 @@ def cmd_ik_demos(args) -> int:
 
 
 def register(sub) -> None:
+    """Add ``ik-demos`` and its flags to the subparsers ``sub``."""
     ip = sub.add_parser("ik-demos", help="task-space pose recordings -> Panda joint demonstrations (IK)")
     ip.add_argument("poses", type=Path, help="npz with ee_pos (D, T, 3) [m], ee_quat (D, T, 4) (w, x, y, z), t")
     ip.add_argument("--out", type=Path, required=True, help="joint demonstrations (.npz: q, dq, t, q_target)")

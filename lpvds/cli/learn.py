@@ -41,6 +41,7 @@ def robot_limits(robot: str | None) -> dict:
 
 
 def speed_line(sp: dict, fitted: bool) -> str:
+    """One line on the speed factor from its summary ``sp`` (s_min, s_max dimensionless; ratios rollout / demo time)."""
     if sp.get("limited_by_fit"):
         return (f"speed factor {'pulled toward' if fitted else 'left at'} σ ≡ 1: the one fitted to the demos' "
                 f"timing ({sp['ratio_before']:.2f} × → {sp['ratio_after']:.2f} ×) made the velocity error "
@@ -52,6 +53,7 @@ def speed_line(sp: dict, fitted: bool) -> str:
 
 
 def uncertified_line(args) -> str:
+    """The warning printed when an uncertified model is written (--allow-uncertified)."""
     lstsq = " (--method lstsq has no stability constraint)" if args.method == "lstsq" else ""
     return (f"{args.out} is NOT CERTIFIED{lstsq}: written because you asked for it, but nothing proves that "
             f"its motions converge; `lpvds simulate` refuses it (exit 3) unless given --allow-uncertified")
@@ -60,6 +62,8 @@ def uncertified_line(args) -> str:
 @stoppable
 @ticking
 def cmd_learn(args) -> int:
+    """``lpvds learn DATA --out MODEL``: learn, check (and prove exactly), write the model; exit 0
+    certified, 3 not certified, 2 bad input, 4 worker time-out."""
     from lpvds.data import load_demos
     from lpvds.learner import LPVDS
 
@@ -234,6 +238,7 @@ def fit_distributed(args, learner, demos) -> None:
 
 
 def check_publish(args) -> None:
+    """Check --publish NAME and its endpoint flags before any work (LPVDSError, exit 2)."""
     if not args.publish or len(args.publish) > 200 or any(c in args.publish for c in "/*$?#"):
         raise LPVDSError(f"--publish {args.publish!r}: a name of 1-200 characters without / * $ ? #")
     if not (args.connect or args.zenoh_config or getattr(args, "listen", None)):
@@ -261,6 +266,7 @@ def publish(args, model, cert) -> dict:
 
 
 def register(sub) -> None:
+    """Add ``learn`` and its flags to the subparsers ``sub``."""
     lp = sub.add_parser("learn", help="learn a certified DS from demonstrations",
                         epilog="exit status: 0 certified; 3 not certified; 2 bad input (data, flags, files; "
                                "also no worker at all within --worker-timeout); 4 worker time-out: a worker "

@@ -11,6 +11,7 @@ from lpvds.cli.common import (EXIT_OK)
 
 
 def cmd_plot(args) -> int:
+    """``lpvds plot MODEL DATA``: a PNG of the demos against the model's rollouts (2-D: streamlines)."""
     extras.require("plot", "runtime", ("matplotlib",))
     from lpvds.data import load_demos
     from lpvds.evaluation import score_rollouts
@@ -27,6 +28,7 @@ def cmd_plot(args) -> int:
 
 
 def register(sub) -> None:
+    """Add ``plot`` and its flags to the subparsers ``sub``."""
     pp = sub.add_parser("plot", help="per-joint plot of demonstrations vs DS rollouts "
                                      "(2-D: the field's streamlines over the demonstrations)")
     pp.add_argument("model", type=Path)

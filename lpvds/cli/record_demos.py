@@ -29,6 +29,7 @@ def cmd_record_demos(args) -> int:
 
 
 def register(sub) -> None:
+    """Add ``record-demos`` and its flags to the subparsers ``sub``."""
     gp = sub.add_parser("record-demos", help="realistic raw kinesthetic recordings of a task (libfranka-style CSVs "
                                              "with rests, jitter, noise, limit stretches) for lpvds learn FOLDER")
     gp.add_argument("robot", help="ur5, panda or xarm7 (arms of example-robot-data)")

@@ -10,6 +10,7 @@ from lpvds.cli.common import (EXIT_OK, add_tls_flags, zenoh_conf, zenoh_errors)
 
 @zenoh_errors
 def cmd_router(args) -> int:
+    """``lpvds router``: a Zenoh router in this process until SIGTERM or SIGINT; the exit code."""
     import signal
     import threading
     from lpvds.coordinator.router import run_router
@@ -29,6 +30,7 @@ def cmd_router(args) -> int:
 
 
 def register(sub) -> None:
+    """Add ``router`` and its flags to the subparsers ``sub``."""
     rp = sub.add_parser("router", help="a Zenoh router (a Python session in router mode)")
     rp.add_argument("--listen", action="append", default=None, help="endpoint (default tcp/127.0.0.1:7447)")
     rp.add_argument("--connect", action="append", help="other routers to connect to")

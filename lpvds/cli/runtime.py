@@ -17,6 +17,7 @@ from lpvds.cli.viewer import rerun_target
 
 
 def parse_start(text: str | None):
+    """--start: None, a demo index (int), or joint values q (n,) [rad] from "v1,v2,..."."""
     if text is None:
         return None
     try:
@@ -92,6 +93,7 @@ def cmd_runtime(args) -> int:
 
 
 def register(sub) -> None:
+    """Add ``runtime`` and its flags to the subparsers ``sub``."""
     up = sub.add_parser("runtime", help="a long-running process: the simulated robot (the Panda, or --robot) at "
                                         "1 kHz, driven by the certified models `lpvds learn --publish NAME` sends "
                                         "over Zenoh")

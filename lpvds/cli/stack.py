@@ -35,6 +35,7 @@ def cmd_stack(args) -> int:
 
 
 def register(sub) -> None:
+    """Add ``stack`` and its flags to the subparsers ``sub``."""
     kp = sub.add_parser("stack", help="several arms side by side: one (7·arms)-D data set from task demos")
     kp.add_argument("tasks", type=Path, nargs="+", help="demonstrations of each task (arm a does task a mod T)")
     kp.add_argument("--arms", type=int, required=True)

@@ -55,6 +55,7 @@ def abandon_rerun(rec, viewer, wait: bool = True) -> None:
 
 
 def finish_rerun(args, rec, viewer) -> Path | None:
+    """Close the recording (its .rrd path, or None) and, with a web viewer, serve it until Ctrl-C."""
     from lpvds.runtime import viz
     if getattr(rec, "_lpvds_abandon", None) in on_stop:
         on_stop.remove(rec._lpvds_abandon)

@@ -10,6 +10,7 @@ from lpvds.cli.common import (EXIT_OK, add_tls_flags, zenoh_conf, zenoh_errors)
 
 @zenoh_errors
 def cmd_worker(args) -> int:
+    """``lpvds worker``: serve subsystem solves to coordinators over Zenoh until stopped."""
     from lpvds.subsystem_worker.worker import serve
     conf = zenoh_conf(args.mode, args.listen or [], args.connect or [], args.config, role="worker", args=args)
     serve(conf, worker_id=args.id, log=(lambda *a, **k: None) if args.quiet else print, threads=args.threads)
@@ -17,6 +18,7 @@ def cmd_worker(args) -> int:
 
 
 def register(sub) -> None:
+    """Add ``worker`` and its flags to the subparsers ``sub``."""
     wp = sub.add_parser("worker", help="a subsystem worker: solves subsystems for coordinators over Zenoh")
     wp.add_argument("--connect", action="append", help="Zenoh endpoint to connect to (repeatable)")
     wp.add_argument("--listen", action="append", help="Zenoh endpoint to listen on, e.g. tcp/127.0.0.1:7448")
