@@ -598,3 +598,16 @@ def test_the_refined_round_is_kept_only_when_it_fits_better(shear3):
     assert result.fit == pytest.approx(refined.certified_fit, rel=1e-12)
     assert result.fit == pytest.approx(sum(s.fit for s in result.solutions), rel=1e-12)
     assert np.linalg.eigvalsh(composition_matrix(layout, result.budgets, np.ones(2))).max() < 0
+
+
+@pytest.mark.parametrize("mixture", ["position", "direction"])
+@pytest.mark.parametrize("gating", ["own", "inputs"])
+def test_the_gating_reads_what_it_is_told_to(shear3, mixture, gating):
+    """γ_k of a subsystem with inputs: on its own coordinates ("own") or on (x, w) ("inputs"),
+    whichever mixture is fitted."""
+    from lpvds.layout import groups
+    from lpvds.subsystem import fit_gating
+    data = subsystem_slices(groups(3, SHEAR3_LAYOUT), shear3)[0]
+    assert data.w.shape[1] > 0
+    mix = fit_gating(data, SolverSettings(n_components=2, gating=gating, mixture=mixture))
+    assert mix.means.shape[1] == (data.x.shape[1] if gating == "own" else data.x.shape[1] + data.w.shape[1])
