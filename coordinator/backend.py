@@ -115,6 +115,7 @@ class ZenohSubsystems:
         self.silenced: set[str] = set()           # workers that went silent holding a query (until they re-announce)
         self.rejections = 0
         self._lock = threading.Lock()
+        self._presence = threading.Condition(self._lock)   # notified whenever a worker comes or goes
         self._heard: dict[str, float] = {}       # worker -> when its last counted heartbeat came (monotonic)
         self._delivered: dict[str, float] = {}   # worker -> when it last delivered a verified answer
         self._status: dict[str, dict] = {}       # worker -> its last counted heartbeat
@@ -140,6 +141,7 @@ class ZenohSubsystems:
     def _add(self, key: str):
         with self._lock:
             self.alive.add(key.rsplit("/", 1)[-1])
+            self._presence.notify_all()
 
     def _on_liveliness(self, sample):
         import zenoh
@@ -150,6 +152,7 @@ class ZenohSubsystems:
                 self.silenced.discard(wid)   # a worker that announces itself anew is heard again
             else:
                 self.alive.discard(wid)
+            self._presence.notify_all()
 
     def _on_progress(self, sample) -> None:
         """A heartbeat (on a Zenoh thread): counted only when it decodes, names the worker whose key it
@@ -177,16 +180,22 @@ class ZenohSubsystems:
         with self._lock:
             return sorted(self.alive - self.excluded)
 
+    def wait_until(self, ready: Callable[[set[str]], bool], timeout: float) -> list[str]:
+        """Block until ``ready(live workers)`` holds, woken by every liveliness change (no polling), or
+        ``timeout`` [s] passes; returns the live workers then (sorted), ready or not."""
+        deadline = time.monotonic() + timeout
+        with self._presence:
+            while not ready(live := self.alive - self.excluded) and (left := deadline - time.monotonic()) > 0:
+                self._presence.wait(left)
+            return sorted(live)
+
     def _wait_for_workers(self) -> list[str]:
-        deadline = time.monotonic() + self.wait_s
-        while not (workers := self.live_workers()):
-            if time.monotonic() > deadline:
-                if self.excluded:
-                    raise LPVDSError(f"no worker left whose replies pass verification (excluded for this job: "
-                                     f"{', '.join(sorted(self.excluded))}); no model is written")
-                raise LPVDSError(f"no subsystem workers answered on {KEY_PREFIX}/* within {self.wait_s:g} s: "
-                                 f"start some with `lpvds worker --connect ENDPOINT`, or learn with --workers N")
-            time.sleep(0.02)
+        if not (workers := self.wait_until(bool, self.wait_s)):
+            if self.excluded:
+                raise LPVDSError(f"no worker left whose replies pass verification (excluded for this job: "
+                                 f"{', '.join(sorted(self.excluded))}); no model is written")
+            raise LPVDSError(f"no subsystem workers answered on {KEY_PREFIX}/* within {self.wait_s:g} s: "
+                             f"start some with `lpvds worker --connect ENDPOINT`, or learn with --workers N")
         return workers
 
     # -- the backend protocol ------------------------------------------------------------------

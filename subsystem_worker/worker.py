@@ -190,8 +190,9 @@ def serve(conf, *, worker_id: str | None = None, stop: threading.Event | None = 
         inbox.put((job, query))
 
     with session:
-        token = session.liveliness().declare_token(f"{KEY_PREFIX}/{worker.id}")
+        # the queryable first: a coordinator that sees the token may query at once
         queryable = session.declare_queryable(f"{KEY_PREFIX}/{worker.id}/rpc", arrive)
+        token = session.liveliness().declare_token(f"{KEY_PREFIX}/{worker.id}")
         beating = threading.Event()
         heart = threading.Thread(target=_heartbeats, args=(session, worker, holding, beating, heartbeat_s),
                                  name="lpvds-heartbeat", daemon=True)

@@ -71,10 +71,8 @@ def router():
 def session(router):
     with zenoh.open(client_conf(router)) as s:
         probe = ZenohSubsystems(s, wait_for_workers=60)
-        deadline = time.monotonic() + 60
-        while not {"w0", "w1"} <= set(probe.live_workers()):
-            assert time.monotonic() < deadline, probe.live_workers()
-            time.sleep(0.05)
+        live = probe.wait_until(lambda live: {"w0", "w1"} <= live, timeout=60)
+        assert {"w0", "w1"} <= set(live), live
         probe.close()
         yield s
 
@@ -89,8 +87,8 @@ class FakeWorker:
         self.session = zenoh.open(client_conf(endpoint))
         self.forge, self.solvers, self.slices = forge, {}, []
         self.inbox: queue.Queue = queue.Queue()
-        self.token = self.session.liveliness().declare_token(f"lpvds/worker/{wid}") if token else None
         self.queryable = self.session.declare_queryable(f"lpvds/worker/{wid}/rpc", self.inbox.put)
+        self.token = self.session.liveliness().declare_token(f"lpvds/worker/{wid}") if token else None
         self.stop = threading.Event()
         self.thread = threading.Thread(target=self._serve, daemon=True)
         self.thread.start()
@@ -139,10 +137,9 @@ def nan(sol):
 def learn(session, demos, *, wait=60.0, require=("w0", "w1"), extra=()):
     events = []
     backend = ZenohSubsystems(session, wait_for_workers=wait, on_event=events.append)
-    deadline = time.monotonic() + 30
-    while not set(require) | set(extra) <= set(backend.live_workers()):
-        assert time.monotonic() < deadline, backend.live_workers()
-        time.sleep(0.05)
+    wanted = set(require) | set(extra)
+    live = backend.wait_until(lambda live: wanted <= live, timeout=30)
+    assert wanted <= set(live), live
     try:
         est = LPVDS(**KW, backend=backend).fit_demos(demos)
     finally:
@@ -252,10 +249,8 @@ def test_only_fake_workers_means_no_model(router, demos):
         try:
             backend = ZenohSubsystems(s, wait_for_workers=1.0)
             backend.excluded |= {"w0", "w1"}      # ignore the real workers for this job
-            deadline = time.monotonic() + 30
-            while set(backend.live_workers()) != {"fake0", "fake1"}:
-                assert time.monotonic() < deadline, backend.live_workers()
-                time.sleep(0.05)
+            live = backend.wait_until(lambda live: live == {"fake0", "fake1"}, timeout=30)
+            assert live == ["fake0", "fake1"], live
             with pytest.raises(LPVDSError, match="verification"):
                 LPVDS(**KW, backend=backend).fit_demos(demos)
             backend.close()

@@ -49,10 +49,8 @@ def workers(coordinator_session):
 
 
 def wait_for(backend, n, timeout=60.0):
-    deadline = time.monotonic() + timeout
-    while len(backend.live_workers()) < n:
-        assert time.monotonic() < deadline, f"only {backend.live_workers()} of {n} workers came up"
-        time.sleep(0.05)
+    live = backend.wait_until(lambda live: len(live) >= n, timeout)   # woken by each liveliness change
+    assert len(live) >= n, f"only {live} of {n} workers came up"
 
 
 @pytest.fixture(scope="module")

@@ -7,7 +7,6 @@ import json
 import signal
 import subprocess
 import sys
-import time
 
 import numpy as np
 import pytest
@@ -258,10 +257,7 @@ def test_distributed_learn_equals_in_process(openbox):
                                   stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL) for k in range(3)]
         try:
             backend = ZenohSubsystems(session, wait_for_workers=60)
-            deadline = time.monotonic() + 60
-            while len(backend.live_workers()) < 3:
-                assert time.monotonic() < deadline, "workers did not come up"
-                time.sleep(0.05)
+            assert len(backend.wait_until(lambda live: len(live) >= 3, timeout=60)) >= 3, "workers did not come up"
             dist = LPVDS("per-joint", n_components=3, check_samples=2000, gating="inputs",
                          backend=backend).fit_demos(openbox)
             backend.close()

@@ -60,8 +60,8 @@ from lpvds.coordinator.zenoh_config import zenoh_config
 held, stop = [], threading.Event()
 signal.signal(signal.SIGTERM, lambda *_: stop.set())
 with zenoh.open(zenoh_config(listen=[sys.argv[1]], role="worker")) as s:
-    token = s.liveliness().declare_token("lpvds/worker/silent")
     q = s.declare_queryable("lpvds/worker/silent/rpc", held.append)
+    token = s.liveliness().declare_token("lpvds/worker/silent")
     print("ready", flush=True)
     stop.wait()
 """
