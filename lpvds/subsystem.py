@@ -198,8 +198,11 @@ def lmi_max_eig(A, B, P, D, xi) -> float:
 def lyapunov_init(x: np.ndarray, w: np.ndarray, x_dot: np.ndarray, kappa: float) -> np.ndarray:
     """P (n, n) from AᵀP + PA = −I for the least-squares linear fit ẋ ≈ A x + B w, λ_min = 1, cond ≤ kappa.
 
-    x (M, n), w (M, p), x_dot (M, n), scaled (dimensionless, x_dot [1/s]). Falls back to the
-    identity when the fitted A is not Hurwitz."""
+    x (M, n), w (M, p), x_dot (M, n), scaled (dimensionless, x_dot [1/s]). When that A is not
+    Hurwitz, the A of the fit ẋ ≈ A x without the reads (the P the subsystem gets when it reads
+    nothing: on coupled data, e.g. two arms holding one box, the reads explain the motion and the
+    joint fit's A is often not Hurwitz, and the identity fitted Baxter carry 2-4× worse than the
+    no-read P); the identity when neither is."""
     n = x.shape[1]
     if n == 1:
         return np.ones((1, 1))
@@ -207,6 +210,8 @@ def lyapunov_init(x: np.ndarray, w: np.ndarray, x_dot: np.ndarray, kappa: float)
     G = np.block([[x.T @ x, x.T @ w], [w.T @ x, w.T @ w]])
     coef = np.linalg.lstsq(G, np.vstack([x.T @ x_dot, w.T @ x_dot]), rcond=None)[0]
     A = coef[:n].T
+    if np.linalg.eigvals(A).real.max() >= 0 and w.shape[1]:
+        A = np.linalg.lstsq(x.T @ x, x.T @ x_dot, rcond=None)[0].T
     if np.linalg.eigvals(A).real.max() >= 0:
         return np.eye(n)
     P = sla.solve_continuous_lyapunov(A.T, -np.eye(n))
