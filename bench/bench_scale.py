@@ -195,8 +195,8 @@ def coordinator_timings(layout, Ds, raw_dense: bool) -> dict:
             out[f"{name}_mu_s"] = _median_time(lambda r=mu_res, c=chordal: r.append(solve_mu(layout, Ds, chordal=c)),
                                                1 if not inner else 5)
             out[f"{name}_mu_margin"] = mu_res[-1][1]
-        except BaseException as e:   # Clarabel's Rust panics (pyo3 PanicException) are BaseExceptions
-            if type(e).__name__ != "PanicException":
+        except BaseException as e:   # a Clarabel panic: lpvds.sdp's SolverError, or pyo3's PanicException raw
+            if type(e).__name__ != "PanicException" and "panicked" not in str(e):
                 raise
             out[f"{name}_error"] = f"Clarabel panicked: {e}"
             where = Path(tempfile.gettempdir()) / f"bench-scale-panic-{layout.n}-{name}.npz"
