@@ -19,6 +19,7 @@ import numpy as np
 import scipy.io
 import scipy.signal
 
+from lpvds.chain import ChainSpec
 from lpvds.errors import DataError
 
 DEFAULT_DT = 0.01  # [s], when neither t nor dt is given
@@ -50,6 +51,9 @@ class Demos:
         What the loader did (estimated velocities, filter used, attractor chosen, ...).
     robot : str
         The robot the data declare (an .npz's ``robot`` field, e.g. "baxter"; names are its joints), or "".
+    chain : lpvds.chain.ChainSpec or None
+        The closed chain the coordinates are of (two hands holding one object: the joints the grasp leaves
+        free; :mod:`lpvds.chain`), or None (the coordinates are all the joints they name).
     """
 
     x: tuple[np.ndarray, ...]
@@ -60,6 +64,7 @@ class Demos:
     names: tuple[str, ...] = ()
     notes: tuple[str, ...] = ()
     robot: str = ""
+    chain: "ChainSpec | None" = None
 
     @property
     def n(self) -> int:
@@ -313,6 +318,10 @@ def load_npz(path, *, end_tolerance: float = 0.05) -> Demos:
         if robot.dtype.kind != "U" or robot.size != 1:
             raise DataError(f"{path}: field 'robot': expected a robot's name (a string), got {robot.dtype} {robot.shape}")
         demos = replace(demos, robot=str(robot))
+    chain = ChainSpec.from_npz(arrays, str(path))
+    if chain is not None:
+        chain.validate(str(path), demos.names, demos.target)
+        demos = replace(demos, chain=chain)
     return demos
 
 

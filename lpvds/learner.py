@@ -391,6 +391,8 @@ class LPVDS(RegressorMixin, BaseEstimator):
                                 starts=[x[0].tolist() for x in demos.x])   # where simulate and runtime start
         if getattr(demos, "robot", ""):   # the robot the data declare (lpvds demos): simulate drives it
             model.provenance["robot"] = demos.robot
+        if getattr(demos, "chain", None) is not None:   # the grasp's coordinates: simulate maps them to all joints
+            model.provenance["chain"] = demos.chain.to_dict()
         self.speed_fit_ = None
         t_speed0 = time.perf_counter()
         if self.speed and self.method != "lstsq":   # the unconstrained floor is left as it is

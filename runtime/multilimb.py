@@ -407,8 +407,13 @@ def reach_demos(n_demos: int = 6, seed: int = 0, samples: int = 250) -> dict:
             "ik_error": np.array(worst), "seed": np.array(seed)}
 
 
-def make_demos(task: str, robot: str, n_demos: int = 6, seed: int = 0) -> dict:
-    """The npz fields of ``lpvds demos TASK --robot ROBOT`` (adds dq by differentiation of q on t)."""
+def make_demos(task: str, robot: str, n_demos: int = 6, seed: int = 0, coordinates: str = "joints") -> dict:
+    """The npz fields of ``lpvds demos TASK --robot ROBOT`` (adds dq by differentiation of q on t);
+    coordinates "grasp" (carry only): in the grasp's coordinates (``grasp_coordinates``)."""
+    if coordinates not in COORDINATES:
+        raise LPVDSError(f"demos: --coordinates {coordinates!r}: one of {', '.join(COORDINATES)}")
+    if coordinates == "grasp" and task != "carry":
+        raise LPVDSError(f"demos: --coordinates grasp is for a task where two hands hold one object (carry), not {task}")
     if task not in TASKS:
         raise LPVDSError(f"demos: unknown task {task!r} (tasks: {', '.join(f'{k} (--robot {v})' for k, v in TASKS.items())})")
     if robot != TASKS[task]:
@@ -427,6 +432,32 @@ def make_demos(task: str, robot: str, n_demos: int = 6, seed: int = 0) -> dict:
     dq = np.stack([np.gradient(q[d], t[d], axis=0, edge_order=2) for d in range(len(q))])
     dq[:, [0, -1]] = 0.0     # the minimum-jerk paths start and end at rest
     out["dq"] = dq
+    return grasp_coordinates(out) if coordinates == "grasp" else out
+
+
+#: the coordinates ``lpvds demos`` writes: every joint, or the grasp's (carry: two hands hold one box)
+COORDINATES = ("joints", "grasp")
+#: carry's chain: the leader hand, then the follower's (the follower's joints the grasp determines)
+CARRY_CHAIN = ("right arm", "left arm")
+
+
+def grasp_coordinates(fields: dict) -> dict:
+    """Carry's fields in the grasp's coordinates (``lpvds.chain``): q, dq, q_target, names and limb_of_joint
+    of the chain's free joints (the right arm's and the one left joint whose freedom keeps the grasp's IK
+    best conditioned over the demos), the chain's fields (``ChainSpec.npz_fields``), and every joint's
+    demos kept as q_joints (D, T, 14) [rad]."""
+    from lpvds.runtime.chain import choose_free_joint, grasp_spec
+    from lpvds.runtime.robot import load_robot
+    robot = load_robot(str(fields["robot"]))
+    leader, follower = (robot.limbs[limb] for limb in CARRY_CHAIN)
+    frames = tuple(robot.model.frames[robot.ees[limb]].name for limb in CARRY_CHAIN)
+    Q, qf = fields["q"], fields["q_target"]
+    free = choose_free_joint(robot, frames, leader, follower, qf, Q)
+    spec = grasp_spec(robot, frames, [k for k in follower if k != free], qf)
+    keep = [robot.joint_names.index(j) for j in spec.state]
+    out = {k: v for k, v in fields.items() if k not in ("q", "dq", "q_target", "names", "limb_of_joint")}
+    out.update(q=Q[:, :, keep], dq=fields["dq"][:, :, keep], q_target=qf[keep], names=np.array(spec.state),
+               limb_of_joint=fields["limb_of_joint"][keep], q_joints=Q, **spec.npz_fields())
     return out
 
 
@@ -448,7 +479,7 @@ def relative_drift(pos: np.ndarray, quat: np.ndarray, ref: tuple | None = None) 
     return float(np.linalg.norm(dp - p0, axis=1).max()), float(_rot_angle(R0[None], R).max())
 
 
-def write_demos(task: str, robot: str, out, n_demos: int = 6, seed: int = 0) -> dict:
+def write_demos(task: str, robot: str, out, n_demos: int = 6, seed: int = 0, coordinates: str = "joints") -> dict:
     """Make the demos and write them atomically to ``out`` (.npz, loadable by ``lpvds learn``).
     Returns a summary: n, demos, samples, durations [s], IK error [m, rad], and the task's checks
     (carry: the hands' relative pose drift [m, rad]; reach: the CoM's smallest margin inside the
@@ -459,10 +490,11 @@ def write_demos(task: str, robot: str, out, n_demos: int = 6, seed: int = 0) -> 
         raise LPVDSError(f"--out {out}: the demos are written as .npz")
     if not out.parent.is_dir():
         raise LPVDSError(f"--out {out}: folder {out.parent} does not exist")
-    fields = make_demos(task, robot, n_demos, seed)
+    fields = make_demos(task, robot, n_demos, seed, coordinates)
     with atomic_path(out) as tmp, open(tmp, "wb") as fh:
         np.savez_compressed(fh, **fields)
-    summary = {"task": task, "robot": robot, "n": int(fields["q"].shape[-1]), "demos": int(len(fields["q"])),
+    summary = {"task": task, "robot": robot, "coordinates": coordinates, "names": [str(j) for j in fields["names"]],
+               "n": int(fields["q"].shape[-1]), "demos": int(len(fields["q"])),
                "samples": int(fields["q"].shape[1]), "durations_s": [float(t[-1]) for t in fields["t"]],
                "ik_error": [float(v) for v in fields["ik_error"]], "out": str(out)}
     if task == "carry":

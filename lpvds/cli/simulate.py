@@ -62,6 +62,30 @@ def simulated_robot(args, model):
     return robot_for(name, model.n, tuple(model.names), what=str(args.model))
 
 
+def closed_chain(args, model):
+    """The ``runtime.chain.ClosedChain`` of a model learned in a grasp's coordinates (its provenance's
+    chain), else None; LPVDSError when --robot names another robot."""
+    spec = (model.provenance or {}).get("chain")
+    if spec is None:
+        return None
+    from lpvds.chain import ChainSpec
+    from lpvds.runtime.chain import ClosedChain
+    spec = ChainSpec.from_dict(spec, str(args.model))
+    spec.validate(str(args.model), tuple(model.names), np.asarray(model.target))
+    if getattr(args, "robot", None) not in (None, spec.robot):
+        raise LPVDSError(f"{args.model} is learned in the grasp's coordinates of {spec.robot}'s hands, not of "
+                         f"--robot {args.robot}")
+    return ClosedChain(spec)
+
+
+def chain_demos(chain, demos):
+    """The demos (in the chain's state) on all the chain's joints (for the views)."""
+    from dataclasses import replace
+    xs = [chain.joints_along(x) for x in demos.x]
+    return replace(demos, x=tuple(xs), x_dot=tuple(np.gradient(x, t, axis=0) for x, t in zip(xs, demos.t)),
+                   target=chain.q_target, names=chain.spec.joints, chain=None)
+
+
 @stoppable
 def cmd_simulate(args) -> int:
     """``lpvds simulate MODEL``: drive the simulated robot with a certified model (1 kHz), write the
@@ -72,7 +96,8 @@ def cmd_simulate(args) -> int:
     from lpvds.runtime.simulation import Push, simulate
 
     model = Model.load(args.model)
-    robot = simulated_robot(args, model)
+    chain = closed_chain(args, model)
+    robot = chain.robot if chain is not None else simulated_robot(args, model)
     certified, refusal = certified_or_refuse(args, model, "simulate")
     if refusal:   # never an uncertified model by accident
         print(refusal, file=sys.stderr)
@@ -83,23 +108,30 @@ def cmd_simulate(args) -> int:
         demos = load_demos(args.data)
         if not 0 <= args.start < demos.n_demos:
             raise LPVDSError(f"--start {args.start}: {args.data} has demos 0..{demos.n_demos - 1}")
+        if demos.n != model.n:
+            raise LPVDSError(f"--data {args.data}: {demos.n}-D demos for a {model.n}-D model")
         q0 = demos.x[args.start][0]
     elif model.provenance.get("starts"):
         q0 = np.array(model.provenance["starts"][min(args.start, len(model.provenance["starts"]) - 1)])
     else:
         raise LPVDSError("give --data DEMOS: the model file does not record where its demonstrations start")
+    f, target = model.f, np.asarray(model.target)
+    if chain is not None:   # the grasp's coordinates: every joint, the follower's from the grasp
+        q0, target, f = chain.start_joints(q0), chain.q_target, chain.field(model.f, robot.v_max)
+        if demos is not None:
+            demos = chain_demos(chain, demos)
     check_limits(robot, q0[None], "the start configuration")
-    check_limits(robot, np.asarray(model.target)[None], "the model's target (its attractor)")
+    check_limits(robot, target[None], "the model's target (its attractor)")
     from lpvds.runtime.simulation import plan_trajectory   # the plan simulate() tracks, checked before the run
-    plan = plan_trajectory(lambda x: np.minimum(np.maximum(model.f(x), -robot.v_max), robot.v_max), q0,
-                           model.target, args.seconds, 0.01)
+    plan = plan_trajectory(lambda x: np.minimum(np.maximum(f(x), -robot.v_max), robot.v_max), q0,
+                           target, args.seconds, 0.01)
     check_limits(robot, plan, "the planned path (the DS integrated from the start)", dt=0.01)
     push = None
     if args.push is not None:
         tau = np.zeros(robot.nq)
         tau[[k for k in (1, 3) if k < robot.nq]] = args.push_torque   # joints 2 and 4 (those there are)
         push = Push(args.push, tau, args.push_duration)
-    result = simulate(robot, model.f, q0, model.target, mode=args.mode, seconds=args.seconds, push=push,
+    result = simulate(robot, f, q0, target, mode=args.mode, seconds=args.seconds, push=push,
                       feedforward=args.feedforward)
     rec, viewer = rerun_target(args, Path(args.model).with_suffix(".sim.rrd"), kind=viz.recording_blueprint(robot))
     limb_figures = {}

@@ -1,0 +1,165 @@
+"""The kinematics of a closed chain (``lpvds.chain``): from the grasp's coordinates to all the joints.
+
+The state z is the chain's free joints (the leader arm's and the follower joints the grasp leaves
+free); the follower's six other joints q_f solve c(q) = 0, where
+
+    c(q) = log₆(G⁻¹ · T_leader(q)⁻¹ · T_follower(q))   (6,) [m, rad]
+
+is the follower hand's pose error against the grasp G (its pose in the leader hand's frame). Given
+z, Newton's method on q_f finds the joints (``joints_of``); given ż, the joints' velocity keeps
+ċ = −k c (``velocity``: ċ = J_z ż + J_f q̇_f solved for q̇_f), so the grasp holds along any DS
+rollout and a controller's tracking error in the grasp decays at rate k. The map is a local
+diffeomorphism where J_f (6 × 6) is invertible; ``sigma_min`` is its distance from singular.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from lpvds.chain import ChainSpec
+from lpvds.errors import LPVDSError
+from lpvds.runtime.ik import quat_to_rot, rot_to_quat
+
+#: [1/s] the rate at which an error in the grasp decays (well below the 1 kHz loop's 120 1/s)
+GRASP_RATE = 10.0
+#: Newton's stopping residual ‖c‖ [m, rad], and the iterations allowed
+NEWTON_TOL, NEWTON_ITERS = 1e-10, 50
+#: the smallest singular value of J_f [m/rad] below which the grasp's inverse kinematics is refused
+SIGMA_MIN = 1e-3
+#: homotopy steps from the attractor to a start (``start_joints``)
+HOMOTOPY_STEPS = 20
+
+
+class ClosedChain:
+    """A chain on a robot of ``runtime.robot.load_robot(spec.robot, joints=spec.joints)``.
+
+    free (n,), follower (6,): indices into the robot's q of the state's joints and of those the
+    grasp determines; q_target (N,) [rad]: the attractor over all joints."""
+
+    def __init__(self, spec: ChainSpec, robot=None):
+        import pinocchio as pin
+        from lpvds.runtime.robot import load_robot
+        self.pin, self.spec = pin, spec
+        self.robot = robot if robot is not None else load_robot(spec.robot, joints=spec.joints)
+        if tuple(self.robot.joint_names) != tuple(spec.joints):
+            raise LPVDSError(f"closed chain: the robot's joints {list(self.robot.joint_names)} are not the "
+                             f"chain's {list(spec.joints)}")
+        model = self.robot.model
+        self.model, self.data = model, model.createData()
+        for frame in spec.frames:
+            if not model.existFrame(frame):
+                raise LPVDSError(f"closed chain: {spec.robot} has no frame {frame!r}")
+        self.leader, self.follower_frame = (model.getFrameId(f) for f in spec.frames)
+        self.free = np.array([spec.joints.index(j) for j in spec.state])
+        self.follower = np.array([spec.joints.index(j) for j in spec.follower])
+        self.q_target = np.asarray(spec.q_target, float)
+        self.grasp_inv = pin.SE3(quat_to_rot(spec.grasp_quat[None])[0], spec.grasp_pos).inverse()
+
+    @property
+    def target(self) -> np.ndarray:
+        """The attractor in the state's coordinates, (n,) [rad]."""
+        return self.q_target[self.free]
+
+    def residual(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """c(q) (6,) [m, rad] and its Jacobian dc/dq (6, N) at joints q (N,)."""
+        pin, model, data = self.pin, self.model, self.data
+        pin.computeJointJacobians(model, data, q)
+        pin.updateFramePlacements(model, data)
+        T_lead, T_fol = data.oMf[self.leader], data.oMf[self.follower_frame]
+        E = self.grasp_inv * T_lead.inverse() * T_fol
+        J_lead = pin.getFrameJacobian(model, data, self.leader, pin.LOCAL)
+        J_fol = pin.getFrameJacobian(model, data, self.follower_frame, pin.LOCAL)
+        # E's body velocity: the follower's, less the leader's carried into E's frame
+        V = J_fol - (E.inverse() * self.grasp_inv).action @ J_lead
+        return pin.log6(E).vector, pin.Jlog6(E) @ V
+
+    def sigma_min(self, q: np.ndarray) -> float:
+        """The smallest singular value of J_f at q (N,): how far the grasp's IK is from singular."""
+        return float(np.linalg.svd(self.residual(q)[1][:, self.follower], compute_uv=False)[-1])
+
+    def _solve_follower(self, J: np.ndarray, rhs: np.ndarray, q: np.ndarray) -> np.ndarray:
+        J_f = J[:, self.follower]
+        s = np.linalg.svd(J_f, compute_uv=False)
+        if s[-1] < SIGMA_MIN:
+            raise LPVDSError(f"closed chain: the grasp's inverse kinematics is singular at q = "
+                             f"{np.array2string(q, precision=3)} (σ_min {s[-1]:.2g} < {SIGMA_MIN})")
+        return np.linalg.solve(J_f, rhs)
+
+    def joints_of(self, z: np.ndarray, q_guess: np.ndarray) -> np.ndarray:
+        """All joints (N,) [rad] for state z (n,), by Newton on the follower joints from q_guess (N,).
+        Raises LPVDSError when it does not converge or the IK is singular."""
+        q = np.array(q_guess, float)
+        q[self.free] = z
+        for _ in range(NEWTON_ITERS):
+            c, J = self.residual(q)
+            if np.linalg.norm(c) <= NEWTON_TOL:
+                return q
+            q[self.follower] -= self._solve_follower(J, c, q)
+        c = self.residual(q)[0]
+        if np.linalg.norm(c) > 1e3 * NEWTON_TOL:
+            raise LPVDSError(f"closed chain: no joints hold the grasp at z = {np.array2string(z, precision=3)} "
+                             f"(residual {np.linalg.norm(c):.2g} after {NEWTON_ITERS} Newton steps)")
+        return q
+
+    def start_joints(self, z: np.ndarray) -> np.ndarray:
+        """All joints (N,) for state z (n,), continued from the attractor along the straight line in z
+        (the IK branch of the attractor's configuration)."""
+        q = self.q_target.copy()
+        for s in np.linspace(0.0, 1.0, HOMOTOPY_STEPS + 1)[1:]:
+            q = self.joints_of(self.target + s * (np.asarray(z, float) - self.target), q)
+        return q
+
+    def joints_along(self, Z: np.ndarray) -> np.ndarray:
+        """All joints (T, N) along states Z (T, n) that end at (or near) the attractor: backwards from the
+        last sample, each warm-started from the next."""
+        Q = np.empty((len(Z), len(self.q_target)))
+        q = self.start_joints(Z[-1])
+        for t in range(len(Z) - 1, -1, -1):
+            q = Q[t] = self.joints_of(Z[t], q)
+        return Q
+
+    def velocity(self, q: np.ndarray, z_dot: np.ndarray, rate: float = GRASP_RATE) -> np.ndarray:
+        """The joints' velocity (N,) [rad/s] at q (N,) for the state's ż (n,): q̇_free = ż and the
+        follower's q̇_f with ċ = −rate · c."""
+        c, J = self.residual(q)
+        v = np.zeros(len(q))
+        v[self.free] = z_dot
+        v[self.follower] = self._solve_follower(J, -J[:, self.free] @ z_dot - rate * c, q)
+        return v
+
+    def field(self, f, v_max: np.ndarray):
+        """q (N,) -> q̇ (N,): the DS f (state (n,) -> ż (n,)) on all the joints, scaled as a whole (not
+        clipped joint by joint, which would bend it off the grasp) to stay within v_max (N,) [rad/s]."""
+        def q_dot(q):
+            v = self.velocity(q, f(q[self.free]))
+            over = float(np.max(np.abs(v) / v_max))
+            return v / over if over > 1.0 else v
+        return q_dot
+
+
+def choose_free_joint(robot, frames: tuple[str, str], leader: list[int], follower_arm: list[int],
+                      q_target: np.ndarray, Q: np.ndarray, every: int = 10) -> int:
+    """The joint of the follower arm (an index of ``follower_arm``'s, into q) whose freedom leaves the grasp's
+    IK best conditioned over the samples Q (D, T, N) (the largest smallest σ_min of J_f)."""
+    best, best_s = None, -1.0
+    samples = Q.reshape(-1, Q.shape[-1])[::every]
+    for j in follower_arm:
+        spec = grasp_spec(robot, frames, [k for k in follower_arm if k != j], q_target)
+        chain = ClosedChain(spec, robot)
+        s = min(chain.sigma_min(q) for q in samples)
+        if s > best_s:
+            best, best_s = j, s
+    return best
+
+
+def grasp_spec(robot, frames: tuple[str, str], follower: list[int], q_target: np.ndarray) -> ChainSpec:
+    """The chain of ``robot``'s hands ``frames`` (leader, follower) holding the grasp they have at q_target (N,);
+    follower: the indices (into q) of the 6 joints the grasp determines."""
+    import pinocchio as pin
+    data = robot.model.createData()
+    pin.framesForwardKinematics(robot.model, data, q_target)
+    T_lead, T_fol = (data.oMf[robot.model.getFrameId(f)] for f in frames)
+    G = T_lead.inverse() * T_fol
+    return ChainSpec(robot.name, tuple(robot.joint_names), np.asarray(q_target, float), tuple(frames),
+                     tuple(robot.joint_names[k] for k in follower), G.translation.copy(),
+                     rot_to_quat(G.rotation[None])[0])

@@ -1,0 +1,155 @@
+"""Baxter carry in the grasp's coordinates (lpvds.chain, runtime.chain): the closed chain's kinematics
+checked against finite differences and forward kinematics computed here, the data fields' validation,
+and the README's commands as typed: the DS learned on the joints the grasp leaves free keeps the hands'
+relative pose along its rollout (to IK precision), and the executed run within the issue's 1 cm and 2°."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+pin = pytest.importorskip("pinocchio")
+
+from lpvds.chain import ChainSpec  # noqa: E402
+from lpvds.data import load_demos  # noqa: E402
+from lpvds.errors import DataError  # noqa: E402
+
+#: the README's block, as typed (four demos keep the test short; the README's default is six)
+NOTE = ["lpvds demos carry --robot baxter --coordinates grasp --demos 4 --out grasp.npz",
+        "lpvds learn grasp.npz --out grasp-model.npz",
+        "lpvds simulate grasp-model.npz --data grasp.npz --start 1 --json",
+        "lpvds check grasp-model.npz grasp.npz --json"]
+
+
+def typed(line: str, cwd, timeout=300):
+    assert line.startswith("lpvds ")
+    return subprocess.run([sys.executable, "-m", "lpvds.cli", *line.split()[1:]], capture_output=True, text=True,
+                          timeout=timeout, cwd=cwd)
+
+
+def last_json(stdout: str) -> dict:
+    return json.loads(stdout.strip().splitlines()[-1])
+
+
+@pytest.fixture(scope="module")
+def folder(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("grasp")
+    for line in NOTE[:2]:
+        r = typed(line, folder)
+        assert r.returncode == 0, line + "\n" + r.stdout + r.stderr
+    return folder
+
+
+@pytest.fixture(scope="module")
+def chain(folder):
+    from lpvds.runtime.chain import ClosedChain
+    return ClosedChain(load_demos(folder / "grasp.npz").chain)
+
+
+def hands_relative(robot, q: np.ndarray):
+    """The right gripper's pose in the left gripper's frame at q (14,), by forward kinematics here."""
+    data = robot.model.createData()
+    pin.framesForwardKinematics(robot.model, data, q)
+    L, R = data.oMf[robot.model.getFrameId("left_gripper")], data.oMf[robot.model.getFrameId("right_gripper")]
+    return L.inverse() * R
+
+
+def test_the_data_are_the_free_joints_and_map_back_to_every_joint(folder, chain):
+    demos = load_demos(folder / "grasp.npz")
+    raw = np.load(folder / "grasp.npz")
+    assert demos.n == 8 and demos.robot == "baxter" and demos.chain is not None
+    assert len(demos.chain.follower) == 6 and set(demos.names) == set(demos.chain.joints) - set(demos.chain.follower)
+    # the free state maps back to the demos' joints (the IK branch of the demos), to the demos' own IK
+    # tolerance (their grasp holds to 1e-6 m, 1e-5 rad: the joints agree to a few of that)
+    for d in range(demos.n_demos):
+        Q = chain.joints_along(demos.x[d])
+        assert np.abs(Q - raw["q_joints"][d]).max() < 1e-5
+    assert np.allclose(chain.q_target[chain.free], demos.target)
+
+
+def test_the_residual_jacobian_is_the_derivative(chain):
+    rng = np.random.default_rng(0)
+    q = chain.q_target + rng.uniform(-0.2, 0.2, len(chain.q_target))
+    c, J = chain.residual(q)
+    h = 1e-6
+    J_fd = np.array([(chain.residual(q + h * e)[0] - chain.residual(q - h * e)[0]) / (2 * h)
+                     for e in np.eye(len(q))]).T
+    assert np.abs(J - J_fd).max() < 1e-6 * max(1.0, np.abs(J).max())
+    assert np.linalg.norm(chain.residual(chain.q_target)[0]) < 1e-9     # the attractor holds the grasp
+
+
+def test_joints_of_holds_the_grasp_and_the_velocity_restores_it(chain):
+    rng = np.random.default_rng(1)
+    z = chain.target + rng.uniform(-0.15, 0.15, len(chain.target))
+    q = chain.start_joints(z)
+    assert np.allclose(q[chain.free], z)
+    G0, G = hands_relative(chain.robot, chain.q_target), hands_relative(chain.robot, q)
+    assert np.linalg.norm(G.translation - G0.translation) < 1e-8
+    assert np.linalg.norm(pin.log3(G0.rotation.T @ G.rotation)) < 1e-8
+    # off the grasp, the velocity makes the residual decay at the grasp rate, whatever ż is
+    q_off = q.copy()
+    q_off[chain.follower] += 0.01
+    z_dot = rng.normal(size=len(z))
+    v = chain.velocity(q_off, z_dot, rate=10.0)
+    c, J = chain.residual(q_off)
+    assert np.allclose(v[chain.free], z_dot)
+    assert np.abs(J @ v + 10.0 * c).max() < 1e-9
+
+
+def test_simulate_keeps_the_grip(folder, chain):
+    r = typed(NOTE[2], folder)
+    assert r.returncode == 0, r.stderr
+    out = last_json(r.stdout)
+    assert out["robot"] == "baxter" and out["converged"] and out["certified"]
+    assert out["plan_relative_drift_mm"] < 0.1 and out["plan_relative_drift_deg"] < 0.01   # the rollout: exact
+    assert out["relative_drift_mm"] < 10.0 and out["relative_drift_deg"] < 2.0              # the executed run
+    # the DS rollout on every joint, checked here by forward kinematics: the grasp holds along it
+    from lpvds.model import Model
+    from lpvds.runtime.simulation import plan_trajectory
+    model, demos = Model.load(folder / "grasp-model.npz"), load_demos(folder / "grasp.npz")
+    f = chain.field(model.f, chain.robot.v_max)
+    plan = plan_trajectory(f, chain.start_joints(demos.x[1][0]), chain.q_target, 20.0, 0.01)
+    assert np.linalg.norm(plan[-1] - chain.q_target) < 1e-3
+    G0 = hands_relative(chain.robot, plan[0])
+    worst = max(np.linalg.norm(hands_relative(chain.robot, q).translation - G0.translation) for q in plan[::10])
+    assert worst * 1e3 == pytest.approx(out["plan_relative_drift_mm"], abs=0.05) and worst < 1e-4
+
+
+def test_the_model_checks_against_its_data(folder):
+    r = typed(NOTE[3], folder)
+    assert r.returncode == 0, r.stdout + r.stderr
+    out = last_json(r.stdout)
+    assert out["certified"] and out["learned_from_data"], out
+
+
+def test_refusals_name_the_flag(folder):
+    r = typed("lpvds simulate grasp-model.npz --data grasp.npz --robot g1 --json", folder)
+    assert r.returncode == 2 and "grasp" in r.stderr and "g1" in r.stderr
+    r = typed("lpvds demos reach --robot g1 --coordinates grasp --out reach.npz", folder)
+    assert r.returncode == 2 and "--coordinates grasp" in r.stderr and not (folder / "reach.npz").exists()
+
+
+def test_a_chain_with_a_missing_or_wrong_field_is_refused(folder, tmp_path):
+    arrays = dict(np.load(folder / "grasp.npz"))
+    for field, value in (("chain_follower", None), ("chain_grasp_quat", np.array([1.0, 1.0, 0.0, 0.0])),
+                         ("chain_q_target", arrays["chain_q_target"][:5]),
+                         ("chain_follower", arrays["chain_joints"][:5])):
+        bad = dict(arrays)
+        if value is None:
+            del bad[field]
+        else:
+            bad[field] = value
+        path = tmp_path / f"bad-{field}.npz"
+        np.savez(path, **bad)
+        with pytest.raises(DataError, match=field):
+            load_demos(path)
+    bad = dict(arrays, q_target=arrays["q_target"] + 1e-3)   # the attractor is not the chain's
+    np.savez(tmp_path / "bad-target.npz", **bad)
+    with pytest.raises(DataError, match="q_target"):
+        load_demos(tmp_path / "bad-target.npz")
+    spec = load_demos(folder / "grasp.npz").chain
+    assert ChainSpec.from_dict(spec.to_dict()).state == spec.state
