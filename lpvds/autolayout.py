@@ -31,6 +31,10 @@ an arm runs early, late, wide or slow, all its joints do. Coordinates of indepen
    explain most of the held-out error on their own (a binned fit of the residual on each
    coordinate, numpy bincounts) are tried, so step 5 grows as n, not n².
 
+On a closed chain's data (two hands holding one object, learned on the joints the grasp leaves free:
+:mod:`lpvds.chain`) the arms are found among all the chain's joints, where they move, and the layout is
+projected onto the free ones (``project_onto_chain``).
+
 Steps 1-4 are numpy on the demos; step 5 uses scipy's k-d tree for the neighbours. No model of the
 DS is fitted.
 """
@@ -43,7 +47,8 @@ from statistics import NormalDist
 
 import numpy as np
 
-from lpvds.data import Demos
+from lpvds.chain import ChainSpec
+from lpvds.data import Demos, from_arrays
 from lpvds.errors import LayoutError
 from lpvds.layout import Layout, Subsystem, coordinate_runs
 
@@ -269,3 +274,29 @@ def propose_layout(demos: Demos, *, z_merge: float = 3.0, z_read: float = 4.0, p
     if read_gain is not None and len(subs) > 1:
         layout = explaining_reads(demos, layout, read_gain=read_gain)
     return AutoLayout(layout, tuple(merges), z, z_perfect)
+
+
+def project_onto_chain(layout: Layout, chain: ChainSpec) -> Layout:
+    """A layout of the chain's N joints on its n free ones (the state): each subsystem owns its free
+    joints (one with none is dropped) and reads the free joints it read; a read of a joint the grasp
+    determines, a function of the whole state, becomes reads of every free joint the subsystem does not own."""
+    free = {chain.joints.index(j): k for k, j in enumerate(chain.state)}
+    subs = []
+    for sub in layout.subsystems:
+        owns = tuple(sorted(free[j] for j in sub.owns if j in free))
+        if not owns:
+            continue
+        reads = {free[j] for j in sub.reads if j in free}
+        if any(j not in free for j in sub.reads):
+            reads |= set(range(len(free))) - set(owns)
+        subs.append(Subsystem(owns, tuple(sorted(reads))))
+    return Layout(len(free), tuple(subs), layout.name)
+
+
+def propose_chain_layout(demos: Demos, **kw) -> AutoLayout:
+    """``propose_layout`` on a closed chain's demos: on every joint (``demos.joints``), projected onto the
+    free ones (``project_onto_chain``); the merges and z-scores are the joints'."""
+    joints = from_arrays(list(demos.joints), None, list(demos.t), target=demos.chain.q_target,
+                         source=f"{demos.source} (q_joints)", names=demos.chain.joints)
+    auto = propose_layout(joints, **kw)
+    return AutoLayout(project_onto_chain(auto.layout, demos.chain), auto.merges, auto.z, auto.z_perfect)

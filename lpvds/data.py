@@ -65,6 +65,7 @@ class Demos:
     notes: tuple[str, ...] = ()
     robot: str = ""
     chain: "ChainSpec | None" = None
+    joints: tuple[np.ndarray, ...] = ()
 
     @property
     def n(self) -> int:
@@ -321,8 +322,27 @@ def load_npz(path, *, end_tolerance: float = 0.05) -> Demos:
     chain = ChainSpec.from_npz(arrays, str(path))
     if chain is not None:
         chain.validate(str(path), demos.names, demos.target)
-        demos = replace(demos, chain=chain)
+        demos = replace(demos, chain=chain, joints=_chain_joints(arrays.get("q_joints"), demos, chain, str(path)))
     return demos
+
+
+def _chain_joints(q, demos: Demos, chain: ChainSpec, source: str) -> tuple[np.ndarray, ...]:
+    """A closed chain's ``q_joints`` (D, T, N) checked against the demos (its free joints are theirs), as
+    one (T_d, N) array per demo; () when the field is absent."""
+    if q is None:
+        return ()
+    N, free = len(chain.joints), [chain.joints.index(j) for j in chain.state]
+    shapes = [(len(x), N) for x in demos.x]
+    if q.dtype.kind not in "iuf" or q.ndim != 3 or q.shape[0] != demos.n_demos or any(q.shape[1:] != s for s in shapes):
+        raise DataError(f"{source}: field 'q_joints': every chain joint along each demo, shape "
+                        f"({demos.n_demos}, {shapes[0][0]}, {N}), got {q.dtype} {q.shape}")
+    q = np.asarray(q, float)
+    for d, x in enumerate(demos.x):
+        if not np.all(np.isfinite(q[d])):
+            raise DataError(f"{source}: demo {d}: field 'q_joints': not finite")
+        if not np.allclose(q[d][:, free], x, atol=1e-9, rtol=0.0):
+            raise DataError(f"{source}: demo {d}: field 'q_joints': its free joints are not the demo's q")
+    return tuple(_readonly(qd) for qd in q)
 
 
 #: the PyPI distribution whose wheel holds the 30 LASA handwriting files (public domain; 0.1.1 ships

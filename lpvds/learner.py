@@ -26,7 +26,7 @@ from lpvds.composition import solve_mu
 from lpvds.coupled import solve_coupled
 from lpvds.data import Demos, validate
 from lpvds.errors import DataError
-from lpvds.autolayout import propose_layout
+from lpvds.autolayout import propose_chain_layout, propose_layout
 from lpvds.layout import Layout, default_layout, monolithic, parse_layout
 from lpvds.metrics import mse, relative_error
 from lpvds.model import Model, SubsystemModel
@@ -316,7 +316,8 @@ class LPVDS(RegressorMixin, BaseEstimator):
         spec = (default_layout(n, demos.n_demos) if isinstance(self.layout, str) and self.layout.strip() == "default"
                 else self.layout)
         if isinstance(spec, str) and spec.strip() == "auto":
-            self.auto_layout_ = propose_layout(demos)
+            self.auto_layout_ = (propose_chain_layout(demos) if demos.chain is not None and demos.joints
+                                 else propose_layout(demos))
             layout = self.auto_layout_.layout
         else:
             layout = spec if isinstance(spec, Layout) else parse_layout(spec, n)

@@ -42,6 +42,7 @@ import numpy as np
 from lpvds import wire
 from lpvds.certificate import CHECK_SAMPLES
 from lpvds.errors import LPVDSError, WireError
+from lpvds.runtime.simulation import trackable   # the DS no faster than the loop tracks
 
 MODEL_KEY = "lpvds/model/{name}"
 RUNTIME_KEY = "lpvds/runtime/{name}/{what}"
@@ -67,7 +68,7 @@ class Field:
     target: np.ndarray
 
     def __call__(self, q: np.ndarray) -> np.ndarray:
-        return self.model.f(q - self.target + self.model.target)
+        return trackable(self.model.f(q - self.target + self.model.target), q - self.target)
 
 
 @dataclass

@@ -21,6 +21,14 @@ so that every joint's velocity error decays as e^(−λt) whatever the arm's ine
 a stable 1 kHz loop); a push is absorbed and the arm still converges. A diagonal 2D (q̇_d − q̇)
 let heavy, coupled arms (Baxter, with its shoulder's gravity at 64 % of its effort limit) saturate
 and wander instead of converging.
+
+The reactive loop follows the DS no faster than it can track: where the DS's local rate ‖f(q)‖ / ‖q − q*‖
+exceeds ``TRACKABLE_RATE`` (λ/4 = 30 1/s) the velocity is scaled down to it (``trackable``). Near its
+target a learned DS can be far stiffer than that (the speed factor σ ≤ 10 and the terminal decay rate
+make its Jacobian's eigenvalues reach −220 1/s on Baxter's carry); a velocity loop of 120 1/s chasing
+it, with the shoulders' torque margin, fell into a limit cycle 0.02-0.1 rad from the target. A
+positive scalar on f keeps V̇ = α ∇V·f < 0, so the certificate's convergence holds (at a rate at
+least α ξ, α ≥ 30 / (f's largest local rate)).
 """
 
 from __future__ import annotations
@@ -31,6 +39,16 @@ from dataclasses import dataclass
 import numpy as np
 
 from lpvds.runtime.robot import DAMPING, REACTIVE_RATE, STIFFNESS, Panda
+
+#: [1/s] the largest local rate ‖f(q)‖ / ‖q − q*‖ of the DS the reactive loop follows (``trackable``)
+TRACKABLE_RATE = REACTIVE_RATE / 4.0
+
+
+def trackable(v: np.ndarray, e: np.ndarray, rate: float = TRACKABLE_RATE) -> np.ndarray:
+    """The DS's velocity v (n,) [rad/s] at the error e = q − q* (n,) [rad], scaled down (as a whole) to
+    the local rate ``rate`` [1/s] where ‖v‖ > rate · ‖e‖."""
+    speed, limit = float(np.linalg.norm(v)), rate * float(np.linalg.norm(e))
+    return v * (limit / speed) if speed > limit else v
 
 
 @dataclass(frozen=True)
@@ -162,7 +180,7 @@ def simulate(robot: Panda, f, q0: np.ndarray, target: np.ndarray, *, mode: str =
             tau = impedance[k] - (K * q + Dg * v) + pin.rnea(model, data, q, v, AD[k])
         else:
             if k % ds_every == 0:
-                vd = np.minimum(np.maximum(f(q), -v_max), v_max)
+                vd = np.minimum(np.maximum(trackable(f(q), q - target), -v_max), v_max)
             VD[k] = vd
             tau = reactive_torque(robot, q, v, vd)
         tau = np.minimum(np.maximum(tau, lo), hi)

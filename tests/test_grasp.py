@@ -18,10 +18,11 @@ from lpvds.chain import ChainSpec  # noqa: E402
 from lpvds.data import load_demos  # noqa: E402
 from lpvds.errors import DataError  # noqa: E402
 
-#: the README's block, as typed (four demos keep the test short; the README's default is six)
-NOTE = ["lpvds demos carry --robot baxter --coordinates grasp --demos 4 --out grasp.npz",
+#: the README's block, as typed
+NOTE = ["lpvds demos carry --robot baxter --coordinates grasp --out grasp.npz",
         "lpvds learn grasp.npz --out grasp-model.npz",
         "lpvds simulate grasp-model.npz --data grasp.npz --start 1 --json",
+        "lpvds simulate grasp-model.npz --data grasp.npz --start 2 --mode reactive --json",
         "lpvds check grasp-model.npz grasp.npz --json"]
 
 
@@ -119,8 +120,53 @@ def test_simulate_keeps_the_grip(folder, chain):
     assert worst * 1e3 == pytest.approx(out["plan_relative_drift_mm"], abs=0.05) and worst < 1e-4
 
 
-def test_the_model_checks_against_its_data(folder):
+def test_the_reactive_loop_converges_and_keeps_the_grip(folder):
+    """The runtime's loop (q̇_d = f(q) at the robot's own state): this model's DS is far stiffer near its
+    target (eigenvalues to −220 1/s) than the 120 1/s velocity loop, which fell into a limit cycle
+    0.02-0.1 rad from the target from every start until the loop followed f no faster than 30 1/s."""
     r = typed(NOTE[3], folder)
+    assert r.returncode == 0, r.stderr
+    out = last_json(r.stdout)
+    assert out["mode"] == "reactive" and out["converged"] and out["final_error_rad"] <= 1e-3
+    assert out["relative_drift_mm"] < 10.0 and out["relative_drift_deg"] < 2.0
+
+
+def test_trackable_scales_the_velocity_as_a_whole():
+    from lpvds.runtime.simulation import trackable
+    e, v = np.array([0.01, -0.02, 0.0]), np.array([3.0, 1.0, -2.0])
+    w = trackable(v, e, rate=30.0)
+    assert np.linalg.norm(w) == pytest.approx(30.0 * np.linalg.norm(e)) and np.allclose(np.cross(w, v), 0.0)
+    assert w @ v > 0                                           # the same direction: V̇ keeps its sign
+    assert np.array_equal(trackable(0.1 * e, e, rate=30.0), 0.1 * e)   # slower than the rate: unchanged
+
+
+def test_auto_finds_the_arms_among_every_joint_and_projects_them(folder):
+    """--layout auto on a chain's data: the layout of all 14 joints, each subsystem owning its free joints;
+    a read of a joint the grasp determines becomes reads of the state it is a function of."""
+    from lpvds.autolayout import project_onto_chain, propose_chain_layout
+    from lpvds.layout import Layout, Subsystem
+    demos = load_demos(folder / "grasp.npz")
+    spec = demos.chain
+    left = [i for i, j in enumerate(spec.joints) if j.startswith("left_")]
+    right = [i for i, j in enumerate(spec.joints) if j.startswith("right_")]
+    free_left = [spec.state.index(j) for j in spec.state if j.startswith("left_")]
+    state_right = [spec.state.index(j) for j in spec.state if j.startswith("right_")]
+    follower_read = left[1] if spec.joints[left[1]] in spec.follower else next(i for i in left
+                                                                             if spec.joints[i] in spec.follower)
+    joints = Layout(14, (Subsystem(tuple(left), (right[3],)), Subsystem(tuple(right), (follower_read,))), "auto")
+    projected = project_onto_chain(joints, spec)
+    assert projected.n == demos.n
+    (l_owns, l_reads), (r_owns, r_reads) = ((s.owns, s.reads) for s in projected.subsystems)
+    assert list(l_owns) == free_left and l_reads == (spec.state.index(spec.joints[right[3]]),)
+    assert list(r_owns) == state_right and list(r_reads) == free_left
+    auto = propose_chain_layout(demos)
+    assert auto.z.shape == (14, 14) and auto.layout.n == demos.n
+    owned = sorted(k for s in auto.layout.subsystems for k in s.owns)
+    assert owned == list(range(demos.n))
+
+
+def test_the_model_checks_against_its_data(folder):
+    r = typed(NOTE[4], folder)
     assert r.returncode == 0, r.stdout + r.stderr
     out = last_json(r.stdout)
     assert out["certified"] and out["learned_from_data"], out

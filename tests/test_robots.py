@@ -227,6 +227,8 @@ def test_runtime_drives_baxter_over_zenoh(tmp_path, procs):
     robot = load_robot("baxter")
     z = np.load(tmp_path / "carry.npz")
     start, target = z["q"][0, 0], z["q_target"]
+    from lpvds.runtime.limbs import ee_poses
+    at_target = {limb: pos[0] for limb, (pos, _) in ee_poses(robot, target[None]).items()}
     for limb, idx in robot.limbs.items():
         s = limb.replace(" ", "_")
         path = f"/joints/{s}/robot"   # 100 Hz, one entity per limb: a line per joint
@@ -239,7 +241,10 @@ def test_runtime_drives_baxter_over_zenoh(tmp_path, procs):
         last = np.array(strips[-1][0], float)
         assert len(strips) >= 2 and last.shape[1] == 3 and np.linalg.norm(last[-1] - last[0]) > 0.05, (limb, last[[0, -1]])
         plan = np.array(values[f"/world/paths/{s}/ds"][-1][0], float)   # the DS plan from the start, in blue
-        assert np.linalg.norm(plan[0] - last[0]) < 0.01 and np.linalg.norm(plan[-1] - last[-1]) < 0.02, (limb, plan[[0, -1]])
+        # it starts where the robot's path does and ends at the hand's pose at the target (the robot's path
+        # is re-sent every 0.5 s: its last strip may end short of where the run stopped)
+        assert np.linalg.norm(plan[0] - last[0]) < 0.01 and np.linalg.norm(plan[-1] - at_target[limb]) < 0.01, \
+            (limb, plan[[0, -1]])
         assert rows[f"/world/robot/joints/{robot.joint_names[idx[0]]}"] >= steps / 30 - 1   # the meshes move
     views = _views(bp)
     per_limb = {o: n for n, (c, o) in views.items() if o.startswith("joints")}
