@@ -34,7 +34,7 @@ from lpvds.mixture import Mixture
 from lpvds.negotiation import SolveRequest
 from lpvds.subsystem import SolverSettings, SubsystemData, SubsystemSolution
 
-VERSION = 2
+VERSION = 3
 MAX_BYTES = 256 * 2**20          # a message above this is refused (a 56-D slice is ~10 MB)
 MAX_STR = 2**16                  # job ids, dtypes, keys, settings, layout names
 MAX_ARRAY = 2**16                # list lengths: array shapes (≤ 4), a layout's subsystems and indices
@@ -65,7 +65,7 @@ SCHEMA = {
     # runtime messages (lpvds learn --publish, lpvds runtime; see encode_model and below)
     "model": {"name": "str", "seq": "int", "source": "str", "claims_certified": "bool", "xi": "float",
               "target": "array", "scale": "array", "mu": "array", "layout": "map", "parts": "list",
-              "speed": "map", "box": "array", "starts": "array"},
+              "speed": "map", "chain": "map", "box": "array", "starts": "array"},
     "target": {"name": "str", "q": "array"},
     "push": {"name": "str", "tau": "array", "duration": "float"},
     "status": {"name": "str", "state": "str", "model_seq": "int", "model_source": "str", "accepted": "int",
@@ -355,7 +355,7 @@ def encode_model(name: str, seq: int, model, *, box, starts, source: str = "") -
     return encode("model", name=name, seq=seq, source=str(source)[-200:], claims_certified=model.certified,
                   xi=model.xi, target=model.scaling.target, scale=model.scaling.scale, mu=model.mu,
                   layout=model.layout.to_dict(), parts=parts, speed=speed,
-                  box=np.asarray(box, float), starts=np.asarray(starts, float).reshape(-1, model.n))
+                  chain=(model.provenance or {}).get("chain") or {}, box=np.asarray(box, float), starts=np.asarray(starts, float).reshape(-1, model.n))
 
 
 def model_fields(m: dict):
@@ -425,10 +425,20 @@ def model_fields(m: dict):
             speed = SpeedFactor.from_arrays(arrays)
         except (KeyError, ValueError, TypeError) as e:
             raise WireError(f"model: bad speed factor ({e})") from None
+    provenance = {"box": [lo.tolist(), hi.tolist()], "starts": m["starts"].tolist(), "source": m["source"]}
+    if m["chain"]:   # in a grasp's coordinates (lpvds.chain): its free joints are the state
+        from lpvds.chain import ChainSpec
+        from lpvds.errors import DataError
+        try:
+            spec = ChainSpec.from_dict(m["chain"], "model: chain")
+            free = [spec.joints.index(j) for j in spec.state]
+            if len(free) != n or not np.allclose(spec.q_target[free], m["target"], atol=1e-9, rtol=0.0):
+                raise DataError(f"model: chain: its {len(free)} free joints' attractor is not the model's target")
+        except DataError as e:
+            raise WireError(str(e)) from None
+        provenance["chain"] = spec.to_dict()
     model = Model(Scaling(m["target"], m["scale"]), layout, parts, m["mu"], float(m["xi"]),
-                  provenance={"box": [lo.tolist(), hi.tolist()], "starts": m["starts"].tolist(),
-                              "source": m["source"]},
-                  speed=speed)
+                  provenance=provenance, speed=speed)
     return m["name"], m["seq"], model, (lo.copy(), hi.copy()), m["starts"], m["source"]
 
 

@@ -60,15 +60,36 @@ RING = 1 << 16               # step times kept for p50/p99 (the last 65 s at 1 k
 
 @dataclass
 class Field:
-    """The DS in use: a model whose attractor is moved to ``target`` (f(q − target + q*))."""
+    """The DS in use: a model whose attractor is moved to ``target`` (f(q − target + q*)), no faster than the
+    loop tracks (``runtime.simulation.trackable``). target (N,) [rad]: on all the robot's joints. chain: a
+    ``runtime.chain.ClosedChain`` when the model is in a grasp's coordinates (``field_of`` puts the target on
+    the grasp): the DS moves the free joints, the follower's keep the grasp, the velocity scaled as a whole
+    to the joints' limits."""
 
     model: object
     seq: int
     source: str
     target: np.ndarray
+    chain: object = None
 
     def __call__(self, q: np.ndarray) -> np.ndarray:
-        return trackable(self.model.f(q - self.target + self.model.target), q - self.target)
+        chain = self.chain
+        if chain is None:
+            return trackable(self.model.f(q - self.target + self.model.target), q - self.target)
+        e = q[chain.free] - self.target[chain.free]
+        v = chain.velocity(q, trackable(self.model.f(e + self.model.target), e))
+        over = float(np.max(np.abs(v) / chain.robot.v_max))
+        return v / over if over > 1.0 else v
+
+
+def field_of(model, seq: int, source: str, target: np.ndarray | None, chain=None) -> Field:
+    """The Field of a model toward ``target`` (N,) [rad] (None: the model's own attractor). For a model in a
+    grasp's coordinates, the target's free joints, the follower's by the grasp's IK (continued from the
+    model's attractor)."""
+    if chain is None:
+        return Field(model, seq, source, model.target if target is None else np.asarray(target, float))
+    q_t = chain.q_target if target is None else chain.start_joints(np.asarray(target, float)[chain.free])
+    return Field(model, seq, source, q_t, chain)
 
 
 @dataclass
@@ -196,12 +217,13 @@ class Runtime:
             except queue.Empty:
                 return
             if kind == "model":   # its own attractor, unless a target was sent: then that one
-                target = payload.model.target if self.user_target is None else self.user_target
-                self.pending.append(("model", Field(payload.model, payload.seq, payload.source, target)))
+                self.pending.append(("model", field_of(payload.model, payload.seq, payload.source, self.user_target,
+                                                       payload.chain)))
             elif kind == "target":
                 self.user_target = payload
                 latest = self.pending[-1][1] if self.pending else self.field
-                self.pending.append(("target", Field(latest.model, latest.seq, latest.source, payload)))
+                self.pending.append(("target", field_of(latest.model, latest.seq, latest.source, payload,
+                                                        latest.chain)))
             elif kind == "push":
                 tau, dur = payload
                 self.push_tau, self.push_until = tau, self.t + dur
@@ -437,12 +459,14 @@ class LiveLogger:
 # -- Zenoh: models in, targets and pushes in, status out ------------------------------------------------
 @dataclass
 class Incoming:
-    """An accepted model on its way to the loop (target None: the loop keeps its current target shift)."""
+    """An accepted model on its way to the loop (target None: the loop keeps its current target shift;
+    chain: its ``runtime.chain.ClosedChain`` when it is in a grasp's coordinates)."""
 
     model: object
     seq: int
     source: str
     target: np.ndarray | None = None
+    chain: object = None
 
 
 class Link:
@@ -501,7 +525,12 @@ class Link:
             self.refused += 1
             self.say(f"model #{seq} REFUSED: it names {name!r}, this runtime follows {self.name!r}")
             return
-        if model.n != self.robot.nq:
+        chain, why = self._chain(model)
+        if why:
+            self.refused += 1
+            self.say(f"model #{seq} REFUSED: {why}")
+            return
+        if chain is None and model.n != self.robot.nq:
             self.refused += 1
             self.say(f"model #{seq} REFUSED: {model.n}-D, the {self.robot.name or 'robot'} here drives {self.robot.nq} "
                      f"joints ({', '.join(self.robot.joint_names)}; lpvds runtime --robot R --joints NAME,... "
@@ -524,18 +553,44 @@ class Link:
             self.say(f"model #{seq} from {source or '?'} REFUSED: certificate re-checked here fails: "
                      + "; ".join(cert.failures[:3]))
             return
-        bad = [j for j in range(model.n) if not self.robot.q_min[j] <= model.target[j] <= self.robot.q_max[j]]
+        target = model.target if chain is None else chain.q_target
+        bad = [j for j in range(len(target)) if not self.robot.q_min[j] <= target[j] <= self.robot.q_max[j]]
         if bad:
             self.refused += 1
             self.say(f"model #{seq} REFUSED: its target leaves the joint limits at joint {bad[0] + 1}")
             return
+        if chain is not None:   # the demo starts on every joint (the follower's by the grasp's IK)
+            try:
+                starts = np.array([chain.start_joints(z) for z in starts])
+            except LPVDSError as e:
+                self.refused += 1
+                self.say(f"model #{seq} REFUSED: its demo starts do not hold the grasp ({e})")
+                return
         self.accepted += 1
         model.certificate = cert.to_dict()
         if cert.certified:
             self.say(f"model #{seq} from {source or '?'} accepted: certificate re-checked here: certified, "
-                     f"margin {cert.margin:.3g}, {cert.n_samples} sampled states ({check_s:.2f} s)")
+                     f"margin {cert.margin:.3g}, {cert.n_samples} sampled states ({check_s:.2f} s)"
+                     + ("" if chain is None else f"; in the grasp's coordinates ({', '.join(chain.spec.follower)} "
+                                                 f"follow the grasp)"))
         if self.accept is not None:
-            self.accept(Incoming(model, seq, source, None), starts)
+            self.accept(Incoming(model, seq, source, None, chain), starts)
+
+    def _chain(self, model):
+        """(ClosedChain or None, why refused or None) for a model that may be in a grasp's coordinates."""
+        spec = (model.provenance or {}).get("chain")
+        if spec is None:
+            return None, None
+        from lpvds.chain import ChainSpec
+        from lpvds.runtime.chain import ClosedChain
+        spec = ChainSpec.from_dict(spec)     # checked by the wire already
+        if spec.robot != self.robot.name or tuple(spec.joints) != tuple(self.robot.joint_names):
+            return None, (f"it is in the grasp's coordinates of {spec.robot}'s joints {', '.join(spec.joints)}; the "
+                          f"{self.robot.name or 'robot'} here drives {', '.join(self.robot.joint_names)}")
+        try:
+            return ClosedChain(spec, self.robot), None
+        except LPVDSError as e:
+            return None, str(e)
 
     def _limits(self, q) -> str | None:
         bad = np.flatnonzero((q < self.robot.q_min) | (q > self.robot.q_max))
@@ -686,7 +741,7 @@ def run(session, name: str, robot, stop: threading.Event, *, start=None, seconds
         why = link._limits(q0)
         if why:
             raise LPVDSError(f"the start configuration: {why}")
-        rt = Runtime(robot, q0, Field(inc.model, inc.seq, inc.source, inc.model.target), ds_rate=ds_rate,
+        rt = Runtime(robot, q0, field_of(inc.model, inc.seq, inc.source, None, inc.chain), ds_rate=ds_rate,
                      blend_s=blend_s, say=say)
         link.runtime = rt
         link.accept = lambda inc, starts: rt.inbox.put(("model", inc))
@@ -695,7 +750,7 @@ def run(session, name: str, robot, stop: threading.Event, *, start=None, seconds
         if logger is not None:
             logger.start(rt)
         say(f"driving the {robot.name or 'robot'} with model #{inc.seq} from {np.round(q0, 3).tolist()}, "
-            f"{np.linalg.norm(q0 - inc.model.target):.3g} rad from its target; 1 kHz "
+            f"{np.linalg.norm(q0 - rt.target):.3g} rad from its target; 1 kHz "
             + ("paced to wall-clock time" if pace else "as fast as possible"))
         rt.run(stop, seconds=seconds, pace=pace)
         rt.accepted, rt.refused = link.accepted, link.refused

@@ -199,3 +199,65 @@ def test_a_chain_with_a_missing_or_wrong_field_is_refused(folder, tmp_path):
         load_demos(tmp_path / "bad-target.npz")
     spec = load_demos(folder / "grasp.npz").chain
     assert ChainSpec.from_dict(spec.to_dict()).state == spec.state
+
+
+def live_commands(ep: str) -> list[str]:
+    """The README's live block for a grasp model (with its endpoint), one command per line."""
+    return [f"lpvds router --listen {ep}",
+            f"lpvds worker --connect {ep}",
+            f"lpvds runtime --connect {ep} --robot baxter --model grasp --rrd grasp.rrd",
+            f"lpvds learn grasp.npz --out grasp-live.npz --connect {ep} --publish grasp"]
+
+
+def test_the_runtime_drives_a_grasp_model_over_zenoh(folder, procs):
+    """Real processes on loopback: the runtime (Baxter's 14 joints) accepts the 8-D model in the grasp's
+    coordinates, starts at the first demo's start on every joint, reaches the target, and the recorded
+    joints keep the hands' relative pose (forward kinematics here) within 1 cm and 2°."""
+    import signal
+
+    from test_robots import LPVDS, _read_rrd, _start
+
+    from lpvds.coordinator.local_workers import free_loopback_port
+    from lpvds.runtime.robot import load_robot
+    router_cmd, worker_cmd, runtime_cmd, learn_cmd = live_commands(f"tcp/127.0.0.1:{free_loopback_port()}")
+    _start(procs, router_cmd, folder).wait("listening on")
+    _start(procs, worker_cmd, folder)
+    runtime = _start(procs, runtime_cmd, folder)
+    runtime.wait(r"waiting for certified models on lpvds/model/grasp")
+    learn = subprocess.run([LPVDS, *learn_cmd.split()[1:]], capture_output=True, text=True, cwd=folder, timeout=180)
+    assert learn.returncode == 0, learn.stdout + learn.stderr
+    runtime.wait(r"accepted: certificate re-checked here: certified.*in the grasp's coordinates")
+    runtime.wait(r"reached the target of #\d+", timeout=60)
+    runtime.proc.send_signal(signal.SIGINT)
+    assert runtime.proc.wait(30) == 0, "\n".join(runtime.seen[-20:])
+    rows, values, _ = _read_rrd(folder / "grasp.rrd")
+    robot = load_robot("baxter")
+    q = np.zeros((min(len(values["/joints/left_arm/robot"]), len(values["/joints/right_arm/robot"])), 14))
+    for limb, idx in robot.limbs.items():
+        q[:, idx] = np.array(values[f"/joints/{limb.replace(' ', '_')}/robot"], float)[:len(q)]
+    start = load_demos(folder / "grasp.npz").joints[0][0]
+    assert np.abs(q[0] - start).max() < 1e-3 and np.ptp(q, axis=0).max() > 0.1
+    G0 = hands_relative(robot, q[0])
+    mm = max(np.linalg.norm(hands_relative(robot, qk).translation - G0.translation) for qk in q[::5]) * 1e3
+    deg = max(np.degrees(np.linalg.norm(pin.log3(G0.rotation.T @ hands_relative(robot, qk).rotation))) for qk in q[::5])
+    print(f"\nlive grasp model: hands' relative pose drift {mm:.2f} mm, {deg:.3f}°")
+    assert mm < 10.0 and deg < 2.0
+
+
+def test_the_wire_carries_the_chain_and_refuses_one_that_lies(folder):
+    """A model message keeps the chain (the runtime maps the state with it); a chain whose attractor is not the
+    model's, or that is not a chain, is a WireError (nothing reaches the loop)."""
+    import msgpack
+
+    from lpvds import wire
+    from lpvds.errors import WireError
+    from lpvds.model import Model
+    model = Model.load(folder / "grasp-model.npz")
+    box = np.array(model.provenance["box"])
+    payload = wire.encode_model("grasp", 1, model, box=box, starts=model.provenance["starts"])
+    assert wire.decode_model(payload)[2].provenance["chain"] == model.provenance["chain"]
+    msg = msgpack.unpackb(payload, raw=False)
+    for lie in ({**msg["chain"], "q_target": [q + 0.01 for q in msg["chain"]["q_target"]]},
+                {**msg["chain"], "follower": msg["chain"]["follower"][:3]}, {"robot": "baxter"}):
+        with pytest.raises(WireError, match="chain"):
+            wire.decode_model(msgpack.packb({**msg, "chain": lie}, use_bin_type=True))
