@@ -60,11 +60,10 @@ RING = 1 << 16               # step times kept for p50/p99 (the last 65 s at 1 k
 
 @dataclass
 class Field:
-    """The DS in use: a model whose attractor is moved to ``target`` (f(q − target + q*)), no faster than the
-    loop tracks (``runtime.simulation.trackable``). target (N,) [rad]: on all the robot's joints. chain: a
+    """The DS in use: a model whose attractor is moved to ``target`` (f(q − target + q*)); the loop commands it
+    no faster than it tracks (``runtime.simulation.trackable``). target (N,) [rad]: on all the robot's joints. chain: a
     ``runtime.chain.ClosedChain`` when the model is in a grasp's coordinates (``field_of`` puts the target on
-    the grasp): the DS moves the free joints, the follower's keep the grasp, the velocity scaled as a whole
-    to the joints' limits."""
+    the grasp): the DS moves the free joints, the follower's keep the grasp."""
 
     model: object
     seq: int
@@ -75,11 +74,8 @@ class Field:
     def __call__(self, q: np.ndarray) -> np.ndarray:
         chain = self.chain
         if chain is None:
-            return trackable(self.model.f(q - self.target + self.model.target), q - self.target)
-        e = q[chain.free] - self.target[chain.free]
-        v = chain.velocity(q, trackable(self.model.f(e + self.model.target), e))
-        over = float(np.max(np.abs(v) / chain.robot.v_max))
-        return v / over if over > 1.0 else v
+            return self.model.f(q - self.target + self.model.target)
+        return chain.velocity(q, self.model.f(q[chain.free] - self.target[chain.free] + self.model.target))
 
 
 def field_of(model, seq: int, source: str, target: np.ndarray | None, chain=None) -> Field:
@@ -196,10 +192,15 @@ class Runtime:
         """The attractor of the field in use, (n,) [rad]."""
         return self.field.target
 
+    def _command(self, field: Field) -> np.ndarray:
+        """The velocity the loop commands from ``field`` at the robot's state, (n,) [rad/s]: no faster than
+        it tracks (``runtime.simulation.trackable``, within the joints' velocity limits)."""
+        return trackable(field(self.q), self.q - field.target, v_max=self.robot.v_max)
+
     def _begin_swap(self, new: Field, what: str) -> None:
         from lpvds.runtime.simulation import REACTIVE_RATE, mass_matrix
         old = self.field
-        jump = np.clip(new(self.q), -self.robot.v_max, self.robot.v_max) - self.vd   # the command's change [rad/s]
+        jump = self._command(new) - self.vd   # the command's change [rad/s]
         inst = float(np.max(np.abs(mass_matrix(self.robot, self.q) @ (REACTIVE_RATE * jump))))   # its torque [N·m]
         # the C¹ ramp's steepest step is (π/2)·dt/T of the whole change: T long enough for STEP_BUDGET_NM
         self.blend_T = min(BLEND_MAX_S, max(self.blend_s, 0.5 * np.pi * self.dt * inst / STEP_BUDGET_NM))
@@ -240,12 +241,11 @@ class Runtime:
             self._begin_swap(new, what)
             blending = True
         if k % self.ds_every == 0 or blending:
-            vmax = self.robot.v_max
-            vd = np.clip(self.field(self.q), -vmax, vmax)
+            vd = self._command(self.field)
             if blending:
                 a = min(1.0, (self.t - self.blend_t0) / self.blend_T)
                 a = 0.5 - 0.5 * np.cos(np.pi * a)          # C¹ ramp 0 → 1
-                vd = (1.0 - a) * np.clip(self.old(self.q), -vmax, vmax) + a * vd
+                vd = (1.0 - a) * self._command(self.old) + a * vd
                 if self.t - self.blend_t0 >= self.blend_T:
                     self.old = None
             self.vd = vd

@@ -10,7 +10,7 @@ starts moving while the robot is at rest) and the effort limits. ``feedforward="
 M q̈_d (the error is then driven by M q̈_d: about q̈_d / ω² at the gains' ω).
 
 Modes: ``plan`` integrates the DS from the start state and tracks that trajectory (the paper's
-experiments); ``reactive`` asks the DS for a velocity at the robot's own state, q̇_d = f(q),
+experiments; started from rest and no faster than the loop tracks: ``robot_plan``); ``reactive`` asks the DS for a velocity at the robot's own state, q̇_d = f(q),
 and tracks that velocity by computed torque,
 
     τ = M(q) λ (q̇_d − q̇) + C(q, q̇) q̇ + g(q)   (RNEA with the acceleration λ (q̇_d − q̇)),
@@ -23,7 +23,8 @@ let heavy, coupled arms (Baxter, with its shoulder's gravity at 64 % of its effo
 and wander instead of converging.
 
 The reactive loop follows the DS no faster than it can track: where the DS's local rate ‖f(q)‖ / ‖q − q*‖
-exceeds ``TRACKABLE_RATE`` (λ/4 = 30 1/s) the velocity is scaled down to it (``trackable``). Near its
+exceeds ``TRACKABLE_RATE`` (λ/4 = 30 1/s) the velocity is scaled down to it, and to half of every
+joint's velocity limit (``REACTIVE_SPEED``), as a whole (``trackable``). Near its
 target a learned DS can be far stiffer than that (the speed factor σ ≤ 10 and the terminal decay rate
 make its Jacobian's eigenvalues reach −220 1/s on Baxter's carry); a velocity loop of 120 1/s chasing
 it, with the shoulders' torque margin, fell into a limit cycle 0.02-0.1 rad from the target. A
@@ -42,13 +43,26 @@ from lpvds.runtime.robot import DAMPING, REACTIVE_RATE, STIFFNESS, Panda
 
 #: [1/s] the largest local rate ‖f(q)‖ / ‖q − q*‖ of the DS the reactive loop follows (``trackable``)
 TRACKABLE_RATE = REACTIVE_RATE / 4.0
+#: the reactive loop commands at most this fraction of each joint's velocity limit (``trackable``): at full
+#: speed a heavy arm's own Coriolis and inertia torques exceed its effort limits (Baxter's shoulders, which
+#: gravity loads to 64-92 %), the correction is cut short and the arm wandered (1 start of 6, for 20 s)
+REACTIVE_SPEED = 0.5
+#: [s] the plan starts from rest, reaching the DS's own speed after this (``robot_plan``)
+PLAN_RAMP_S = 0.3
 
 
-def trackable(v: np.ndarray, e: np.ndarray, rate: float = TRACKABLE_RATE) -> np.ndarray:
+def trackable(v: np.ndarray, e: np.ndarray, rate: float = TRACKABLE_RATE, v_max: np.ndarray | None = None,
+              speed: float = REACTIVE_SPEED) -> np.ndarray:
     """The DS's velocity v (n,) [rad/s] at the error e = q − q* (n,) [rad], scaled down (as a whole) to
-    the local rate ``rate`` [1/s] where ‖v‖ > rate · ‖e‖."""
-    speed, limit = float(np.linalg.norm(v)), rate * float(np.linalg.norm(e))
-    return v * (limit / speed) if speed > limit else v
+    the local rate ``rate`` [1/s] where ‖v‖ > rate · ‖e‖, and (v_max (n,) [rad/s] given) to at most
+    ``speed`` × v_max in every joint."""
+    scale = 1.0
+    norm, limit = float(np.linalg.norm(v)), rate * float(np.linalg.norm(e))
+    if norm > limit:
+        scale = limit / norm
+    if v_max is not None:
+        scale = min(scale, speed / max(float(np.max(np.abs(v) / v_max)), 1e-300))
+    return v * scale if scale < 1.0 else v
 
 
 @dataclass(frozen=True)
@@ -93,19 +107,39 @@ class SimResult:
 
 
 def plan_trajectory(f, q0: np.ndarray, target: np.ndarray, seconds: float, dt: float = 0.01,
-                    tol: float = 1e-4) -> np.ndarray:
+                    tol: float = 1e-4, ramp_s: float = 0.0) -> np.ndarray:
     """The DS integrated from q0 (adaptive RK45, dense output sampled every dt [s]) until
-    ‖q − q*‖ ≤ tol or ``seconds``: (T, 7), T ≤ seconds/dt + 1."""
+    ‖q − q*‖ ≤ tol or ``seconds``: (T, n), T ≤ seconds/dt + 1. ramp_s [s]: q̇ = α(t) f(q) with α rising
+    from 0 to 1 over ramp_s (C¹, 3s² − 2s³): the same path, started from rest."""
     from scipy.integrate import solve_ivp
 
     def inside(_, q):
         return float(np.linalg.norm(q - target)) - tol
 
+    def rhs(t, q):
+        if t >= ramp_s:
+            return f(q)
+        s = t / ramp_s
+        return (s * s * (3.0 - 2.0 * s)) * f(q)
+
     inside.terminal = True
-    sol = solve_ivp(lambda _, q: f(q), (0.0, seconds), np.array(q0, dtype=float), method="RK45", rtol=1e-6,
+    sol = solve_ivp(rhs, (0.0, seconds), np.array(q0, dtype=float), method="RK45", rtol=1e-6,
                     atol=1e-8, dense_output=True, events=inside)
     t = np.arange(0.0, min(float(sol.t[-1]), seconds) + dt / 2, dt)
     return sol.sol(t).T
+
+
+def robot_plan(f, q0: np.ndarray, target: np.ndarray, seconds: float, v_max: np.ndarray,
+               dt: float = 0.01) -> np.ndarray:
+    """The plan simulate tracks: the DS from q0 (n,) started from rest (``PLAN_RAMP_S``), no faster than the
+    loop tracks (``trackable``) and within v_max (n,) [rad/s]; (T, n) [rad] every dt [s]. Both are positive
+    scalars on f, so the path is f's and the certificate's convergence holds. A DS does not vanish at a
+    demo's start (the demonstrator was at rest, f is not): without the ramp the plan jumps to full speed
+    (1.9 rad/s on Baxter's carry), the arm at rest cannot follow, and the joints' tracking errors opened a
+    held grasp by 9 mm."""
+    def q_dot(q):
+        return np.minimum(np.maximum(trackable(f(q), q - target), -v_max), v_max)
+    return plan_trajectory(q_dot, q0, target, seconds, dt, ramp_s=PLAN_RAMP_S)
 
 
 def _interpolate(t_plan: np.ndarray, y: np.ndarray, t: np.ndarray) -> np.ndarray:
@@ -151,7 +185,7 @@ def simulate(robot: Panda, f, q0: np.ndarray, target: np.ndarray, *, mode: str =
     lo, hi = -tau_max, tau_max
     start = time.perf_counter()
     plan_dt = 0.01  # the DS rollout: tracked in plan mode, the reference for tracking_rms in both
-    plan = plan_trajectory(lambda x: np.minimum(np.maximum(f(x), -v_max), v_max), q, target, seconds, plan_dt)
+    plan = robot_plan(f, q, target, seconds, v_max, plan_dt)
     plan_t = np.arange(len(plan)) * plan_dt
     T = np.arange(n_steps + 1) * dt
     Q, V, TAU = (np.empty((n_steps + 1, len(q0))) for _ in range(3))
@@ -180,7 +214,7 @@ def simulate(robot: Panda, f, q0: np.ndarray, target: np.ndarray, *, mode: str =
             tau = impedance[k] - (K * q + Dg * v) + pin.rnea(model, data, q, v, AD[k])
         else:
             if k % ds_every == 0:
-                vd = np.minimum(np.maximum(trackable(f(q), q - target), -v_max), v_max)
+                vd = trackable(f(q), q - target, v_max=v_max)
             VD[k] = vd
             tau = reactive_torque(robot, q, v, vd)
         tau = np.minimum(np.maximum(tau, lo), hi)

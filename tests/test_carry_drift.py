@@ -74,10 +74,9 @@ def test_simulate_reports_the_drift_in_mm_and_degrees(run):
     # the DS rollout's drift, by FK here: the model integrated from demo 1's start (no controller)
     from lpvds.data import load_demos
     from lpvds.model import Model
-    from lpvds.runtime.simulation import plan_trajectory
+    from lpvds.runtime.simulation import robot_plan
     model, demos, robot = Model.load(folder / "carry-model.npz"), load_demos(folder / "carry.npz"), load_robot("baxter")
-    plan = plan_trajectory(lambda x: np.clip(model.f(x), -robot.v_max, robot.v_max), demos.x[1][0], model.target,
-                           20.0, 0.01)
+    plan = robot_plan(model.f, demos.x[1][0], model.target, 20.0, robot.v_max, 0.01)
     mm, deg = drift(robot, plan)
     assert out["plan_relative_drift_mm"] == pytest.approx(mm, abs=0.05)
     assert out["plan_relative_drift_deg"] == pytest.approx(deg, abs=0.01)

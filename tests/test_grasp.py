@@ -110,10 +110,10 @@ def test_simulate_keeps_the_grip(folder, chain):
     assert out["relative_drift_mm"] < 10.0 and out["relative_drift_deg"] < 2.0              # the executed run
     # the DS rollout on every joint, checked here by forward kinematics: the grasp holds along it
     from lpvds.model import Model
-    from lpvds.runtime.simulation import plan_trajectory
+    from lpvds.runtime.simulation import robot_plan
     model, demos = Model.load(folder / "grasp-model.npz"), load_demos(folder / "grasp.npz")
     f = chain.field(model.f, chain.robot.v_max)
-    plan = plan_trajectory(f, chain.start_joints(demos.x[1][0]), chain.q_target, 20.0, 0.01)
+    plan = robot_plan(f, chain.start_joints(demos.x[1][0]), chain.q_target, 20.0, chain.robot.v_max, 0.01)
     assert np.linalg.norm(plan[-1] - chain.q_target) < 1e-3
     G0 = hands_relative(chain.robot, plan[0])
     worst = max(np.linalg.norm(hands_relative(chain.robot, q).translation - G0.translation) for q in plan[::10])
@@ -215,11 +215,12 @@ def test_the_runtime_drives_a_grasp_model_over_zenoh(folder, procs):
     joints keep the hands' relative pose (forward kinematics here) within 1 cm and 2°."""
     import signal
 
-    from test_robots import LPVDS, _read_rrd, _start
+    from test_robots import LPVDS, PORT, _free, _read_rrd, _start
 
     from lpvds.coordinator.local_workers import free_loopback_port
     from lpvds.runtime.robot import load_robot
-    router_cmd, worker_cmd, runtime_cmd, learn_cmd = live_commands(f"tcp/127.0.0.1:{free_loopback_port()}")
+    ep = f"tcp/127.0.0.1:{PORT if _free(PORT) else free_loopback_port()}"   # the README's port when it is free
+    router_cmd, worker_cmd, runtime_cmd, learn_cmd = live_commands(ep)
     _start(procs, router_cmd, folder).wait("listening on")
     _start(procs, worker_cmd, folder)
     runtime = _start(procs, runtime_cmd, folder)
@@ -261,3 +262,11 @@ def test_the_wire_carries_the_chain_and_refuses_one_that_lies(folder):
                 {**msg["chain"], "follower": msg["chain"]["follower"][:3]}, {"robot": "baxter"}):
         with pytest.raises(WireError, match="chain"):
             wire.decode_model(msgpack.packb({**msg, "chain": lie}, use_bin_type=True))
+
+
+def test_trackable_keeps_every_joint_within_its_share_of_the_limit():
+    from lpvds.runtime.simulation import REACTIVE_SPEED, trackable
+    v_max = np.array([1.5, 1.5, 4.0])
+    v = np.array([3.0, 0.1, -2.0])
+    w = trackable(v, np.ones(3), v_max=v_max)
+    assert np.max(np.abs(w) / v_max) == pytest.approx(REACTIVE_SPEED) and np.allclose(np.cross(w, v), 0.0) and w @ v > 0

@@ -122,9 +122,8 @@ def cmd_simulate(args) -> int:
             demos = chain_demos(chain, demos)
     check_limits(robot, q0[None], "the start configuration")
     check_limits(robot, target[None], "the model's target (its attractor)")
-    from lpvds.runtime.simulation import plan_trajectory   # the plan simulate() tracks, checked before the run
-    plan = plan_trajectory(lambda x: np.minimum(np.maximum(f(x), -robot.v_max), robot.v_max), q0,
-                           target, args.seconds, 0.01)
+    from lpvds.runtime.simulation import robot_plan   # the plan simulate() tracks, checked before the run
+    plan = robot_plan(f, q0, target, args.seconds, robot.v_max, 0.01)
     check_limits(robot, plan, "the planned path (the DS integrated from the start)", dt=0.01)
     push = None
     if args.push is not None:
