@@ -163,3 +163,45 @@ def grasp_spec(robot, frames: tuple[str, str], follower: list[int], q_target: np
     return ChainSpec(robot.name, tuple(robot.joint_names), np.asarray(q_target, float), tuple(frames),
                      tuple(robot.joint_names[k] for k in follower), G.translation.copy(),
                      rot_to_quat(G.rotation[None])[0])
+
+
+#: how far [m], [rad] the hands' relative pose may stray along the demos from the attractor's before
+#: ``grasp_fields`` refuses them (they then do not hold one rigid object)
+HOLD_POS, HOLD_ROT = 1e-3, np.radians(0.5)
+
+
+def grasp_fields(robot, Q: np.ndarray, dQ: np.ndarray, q_target: np.ndarray, limbs: tuple[str, str],
+                 source: str = "the demos") -> dict:
+    """Joint demos of ``robot`` whose two hands hold one object, in the grasp's coordinates: the npz fields
+    q, dq (D, T, n) [rad, rad/s], q_target (n,), names (n,) of the free joints, the chain's
+    (``ChainSpec.npz_fields``) and q_joints (D, T, N), from Q, dQ (D, T, N) on the robot's joints and
+    q_target (N,). limbs: (leader, follower), names of ``robot.limbs`` (the follower's joints but one
+    follow the grasp: the one whose freedom keeps the IK best conditioned over the demos). Raises
+    DataError (naming ``source``, the demo and the sample) when the hands' relative pose strays more
+    than HOLD_POS / HOLD_ROT from the attractor's, LPVDSError when the limbs are not two arms."""
+    from lpvds.errors import DataError
+    for limb in limbs:
+        if limb not in robot.limbs:
+            raise LPVDSError(f"{robot.name}: no limb {limb!r} (limbs: {', '.join(robot.limbs)})")
+    if limbs[0] == limbs[1]:
+        raise LPVDSError(f"the leader and the follower must be two limbs, got {limbs[0]!r} twice")
+    leader, follower = (robot.limbs[limb] for limb in limbs)
+    if len(follower) != 7:
+        raise LPVDSError(f"{robot.name}'s {limbs[1]} has {len(follower)} joints: the grasp's coordinates need a "
+                         f"7-joint follower (6 follow the grasp, one stays free)")
+    frames = tuple(robot.model.frames[robot.ees[limb]].name for limb in limbs)
+    rough = grasp_spec(robot, frames, follower[:6], q_target)   # any follower set: its residual is the grasp's
+    check = ClosedChain(rough, robot)
+    for d in range(len(Q)):
+        for k in range(0, Q.shape[1]):
+            c = check.residual(Q[d, k])[0]
+            if np.linalg.norm(c[:3]) > HOLD_POS or np.linalg.norm(c[3:]) > HOLD_ROT:
+                raise DataError(f"{source}: demo {d}, sample {k}: the hands' relative pose is "
+                                f"{np.linalg.norm(c[:3]) * 1e3:.3g} mm, {np.degrees(np.linalg.norm(c[3:])):.3g}° from "
+                                f"the target's (at most {HOLD_POS * 1e3:g} mm, {np.degrees(HOLD_ROT):g}°): these demos "
+                                f"do not hold one object")
+    free = choose_free_joint(robot, frames, leader, follower, q_target, Q)
+    spec = grasp_spec(robot, frames, [k for k in follower if k != free], q_target)
+    keep = [robot.joint_names.index(j) for j in spec.state]
+    return {"q": Q[:, :, keep], "dq": dQ[:, :, keep], "q_target": q_target[keep], "names": np.array(spec.state),
+            "q_joints": Q, **spec.npz_fields()}

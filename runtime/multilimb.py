@@ -442,23 +442,16 @@ CARRY_CHAIN = ("right arm", "left arm")
 
 
 def grasp_coordinates(fields: dict) -> dict:
-    """Carry's fields in the grasp's coordinates (``lpvds.chain``): q, dq, q_target, names and limb_of_joint
-    of the chain's free joints (the right arm's and the one left joint whose freedom keeps the grasp's IK
-    best conditioned over the demos), the chain's fields (``ChainSpec.npz_fields``), and every joint's
-    demos kept as q_joints (D, T, 14) [rad]."""
-    from lpvds.runtime.chain import choose_free_joint, grasp_spec
+    """Carry's fields in the grasp's coordinates (``runtime.chain.grasp_fields``, the right hand leading):
+    q, dq, q_target, names and limb_of_joint of the chain's free joints, the chain's fields and every
+    joint's demos as q_joints (D, T, 14) [rad]."""
+    from lpvds.runtime.chain import grasp_fields
     from lpvds.runtime.robot import load_robot
     robot = load_robot(str(fields["robot"]))
-    leader, follower = (robot.limbs[limb] for limb in CARRY_CHAIN)
-    frames = tuple(robot.model.frames[robot.ees[limb]].name for limb in CARRY_CHAIN)
-    Q, qf = fields["q"], fields["q_target"]
-    free = choose_free_joint(robot, frames, leader, follower, qf, Q)
-    spec = grasp_spec(robot, frames, [k for k in follower if k != free], qf)
-    keep = [robot.joint_names.index(j) for j in spec.state]
+    grasp = grasp_fields(robot, fields["q"], fields["dq"], fields["q_target"], CARRY_CHAIN, "demos carry")
+    keep = [robot.joint_names.index(str(j)) for j in grasp["names"]]
     out = {k: v for k, v in fields.items() if k not in ("q", "dq", "q_target", "names", "limb_of_joint")}
-    out.update(q=Q[:, :, keep], dq=fields["dq"][:, :, keep], q_target=qf[keep], names=np.array(spec.state),
-               limb_of_joint=fields["limb_of_joint"][keep], q_joints=Q, **spec.npz_fields())
-    return out
+    return {**out, **grasp, "limb_of_joint": fields["limb_of_joint"][keep]}
 
 
 def relative_pose(pos: np.ndarray, quat: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -17,6 +17,7 @@ pin = pytest.importorskip("pinocchio")
 from lpvds.chain import ChainSpec  # noqa: E402
 from lpvds.data import load_demos  # noqa: E402
 from lpvds.errors import DataError  # noqa: E402
+from lpvds.examples import OPENBOX  # noqa: E402
 
 #: the README's block, as typed
 NOTE = ["lpvds demos carry --robot baxter --coordinates grasp --out grasp.npz",
@@ -24,6 +25,9 @@ NOTE = ["lpvds demos carry --robot baxter --coordinates grasp --out grasp.npz",
         "lpvds simulate grasp-model.npz --data grasp.npz --start 1 --json",
         "lpvds simulate grasp-model.npz --data grasp.npz --start 2 --mode reactive --json",
         "lpvds check grasp-model.npz grasp.npz --json"]
+#: the README's block for joint demos of one's own (here the generated ones on every joint)
+CONVERT = ["lpvds demos carry --robot baxter --out carry.npz",
+           "lpvds grasp carry.npz --out carry-grasp.npz"]
 
 
 def typed(line: str, cwd, timeout=300):
@@ -270,3 +274,22 @@ def test_trackable_keeps_every_joint_within_its_share_of_the_limit():
     v = np.array([3.0, 0.1, -2.0])
     w = trackable(v, np.ones(3), v_max=v_max)
     assert np.max(np.abs(w) / v_max) == pytest.approx(REACTIVE_SPEED) and np.allclose(np.cross(w, v), 0.0) and w @ v > 0
+
+
+def test_grasp_converts_joint_demos_and_refuses_demos_that_do_not_hold_one_object(folder, tmp_path):
+    for line in CONVERT:
+        r = typed(line, folder)
+        assert r.returncode == 0, line + "\n" + r.stdout + r.stderr
+    converted, made = np.load(folder / "carry-grasp.npz"), np.load(folder / "grasp.npz")
+    for key in ("q", "dq", "q_target", "names", "q_joints", "t", "robot", *(k for k in made.files if k.startswith("chain_"))):
+        assert np.array_equal(converted[key], made[key]), key
+    # the left hand let go in demo 1: refused, naming the demo and the sample; nothing written
+    arrays = dict(np.load(folder / "carry.npz"))
+    arrays["q"] = arrays["q"].copy()
+    arrays["q"][1, 150:, 3] += 0.05
+    np.savez(tmp_path / "loose.npz", **arrays)
+    r = typed(f"lpvds grasp {tmp_path / 'loose.npz'} --out {tmp_path / 'out.npz'}", folder)
+    assert r.returncode == 2 and "demo 1, sample 150" in r.stderr and "do not hold one object" in r.stderr
+    assert not (tmp_path / "out.npz").exists()
+    r = typed(f"lpvds grasp {OPENBOX} --out {tmp_path / 'out.npz'}", folder)
+    assert r.returncode == 2 and "robot" in r.stderr and not (tmp_path / "out.npz").exists()

@@ -17,7 +17,7 @@ from lpvds.procs import Stopped
 
 #: the commands in the order ``lpvds --help`` lists them (module lpvds.cli.NAME, command NAME with - for _)
 COMMANDS = ("learn", "worker", "router", "certs", "check", "plot", "simulate", "runtime", "bench", "ik_demos",
-            "demos", "record_demos", "stack", "demo", "deploy_files", "examples")
+            "demos", "grasp", "record_demos", "stack", "demo", "deploy_files", "examples")
 
 
 def version() -> str:
