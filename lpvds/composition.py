@@ -19,6 +19,7 @@ from __future__ import annotations
 import numpy as np
 
 from lpvds.chordal import Decomposition, decompose, nsd_constraints
+from lpvds.errors import SolverError
 from lpvds.layout import Layout
 from lpvds.sdp import solve as solve_sdp
 
@@ -69,7 +70,18 @@ def solve_mu(layout: Layout, Ds, *, mu_min: float = 1e-2, chordal: bool | None =
         terms = [(s.coords, (np.asarray(D, float) + np.asarray(D, float).T) / 2, mu[i])
                  for i, (s, D) in enumerate(zip(layout.subsystems, Ds))]
         prob = cp.Problem(cp.Maximize(t), [*nsd_constraints(dec, terms, t)[0], *others])
-    solve_sdp(prob, "composition μ-LMI")
+    try:
+        solve_sdp(prob, "composition μ-LMI")
+    except SolverError:
+        # the budgets (and the coupled SDP) compose with μ ≡ 1 by construction; the μ-LMI only widens the
+        # margin. Where the D_i nearly cancel (entries of 10², sum at −eps I) Clarabel can stall short of
+        # optimal: then μ ≡ 1, if numpy's eigenvalues confirm that it composes
+        uniform = np.ones(N)
+        C = composition_matrix(layout, Ds, uniform)
+        margin = float(-np.linalg.eigvalsh((C + C.T) / 2).max())
+        if margin > 0:
+            return uniform, margin
+        raise
     mu = np.maximum(mu.value, mu_min)
     mu *= N / mu.sum()
     C = composition_matrix(layout, Ds, mu)

@@ -129,3 +129,26 @@ def test_baxter_carry_per_arm_with_cross_reads_fits_no_worse_than_without(tmp_pa
     assert cross["certified"] and apart["certified"] and cross["exact"] and apart["exact"]
     assert [len(s["reads"]) for s in cross["subsystems"]] == [7, 7]
     assert cross["fit_rel_error_lpv"] <= apart["fit_rel_error_lpv"] * 1.05
+
+
+#: the coupled reference on the 6 default demos, the arms reading each other (the μ-LMI stalled there)
+COUPLED = ["lpvds demos carry --robot baxter --out carry.npz",
+           (f"lpvds learn carry.npz --layout 'groups=[{ARM_A},{ARM_B}];reads=[{ARM_B},{ARM_A}]' --method coupled "
+            "--workers 0 --json --out coupled.npz")]
+
+
+def test_coupled_with_cross_reads_composes_with_uniform_mu_when_the_mu_lmi_stalls(tmp_path):
+    """The coupled SDP's D_i nearly cancel (entries of 10², their sum at −ε I): the μ-LMI stopped at
+    "optimal_inaccurate" and the learn failed. μ ≡ 1 composes by construction; numpy's eigenvalues
+    confirm it, the certificate check and the exact proof then certify the model."""
+    pytest.importorskip("pinocchio")
+    for line in COUPLED:
+        r = typed(line, tmp_path)
+        assert r.returncode == 0, line + "\n" + r.stderr
+    out = json.loads(r.stdout.strip().splitlines()[-1])
+    assert out["certified"] and out["exact"] and out["margin"] > 0
+    from lpvds.composition import composition_matrix
+    from lpvds.model import Model
+    m = Model.load(tmp_path / "coupled.npz")
+    C = composition_matrix(m.layout, [p.D for p in m.parts], m.mu)
+    assert np.linalg.eigvalsh((C + C.T) / 2).max() < 0
