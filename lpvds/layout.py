@@ -159,7 +159,7 @@ AUTO_MIN_DEMOS = 4
 ONE_BLOCK_UP_TO = 7
 
 
-def default_layout(n: int, n_demos: int) -> str:
+def default_layout(n: int, n_demos: int, chain: bool = False) -> str:
     """The default layout's name for n coordinates learned from n_demos demonstrations: "auto"
     (:mod:`lpvds.autolayout`: coordinates that move together in one subsystem, reads where the data
     show coupling; on one arm's demos usually one or two subsystems). Measured on five tasks
@@ -167,7 +167,11 @@ def default_layout(n: int, n_demos: int) -> str:
     Example 1, whose block-diagonal V costs path fidelity; per-joint also does not scale (n
     subsystems each reading all others). With fewer than AUTO_MIN_DEMOS demos: "monolithic" (one
     subsystem) up to ONE_BLOCK_UP_TO coordinates, else "per-arm" for a multiple of 7, else
-    "monolithic"."""
+    "monolithic". chain: the coordinates are a closed chain's free joints (:mod:`lpvds.chain`: two hands
+    holding one object): "monolithic", for the grasp makes the arms one mechanism (8 joints on Baxter;
+    auto split the leading arm from 6 demos for 3 seeds of 4 and fitted 2-5x worse)."""
+    if chain:
+        return "monolithic"
     if n_demos >= AUTO_MIN_DEMOS:
         return "auto"
     return "per-arm" if n > ONE_BLOCK_UP_TO and n % 7 == 0 else "monolithic"

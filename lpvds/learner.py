@@ -313,7 +313,8 @@ class LPVDS(RegressorMixin, BaseEstimator):
         ts = training_set(demos, max_points=self.max_points)
         n = ts.x.shape[1]
         self.auto_layout_ = None
-        spec = (default_layout(n, demos.n_demos) if isinstance(self.layout, str) and self.layout.strip() == "default"
+        spec = (default_layout(n, demos.n_demos, demos.chain is not None)
+                if isinstance(self.layout, str) and self.layout.strip() == "default"
                 else self.layout)
         if isinstance(spec, str) and spec.strip() == "auto":
             self.auto_layout_ = (propose_chain_layout(demos) if demos.chain is not None and demos.joints

@@ -76,6 +76,13 @@ def test_the_data_are_the_free_joints_and_map_back_to_every_joint(folder, chain)
     assert np.allclose(chain.q_target[chain.free], demos.target)
 
 
+def test_the_default_layout_of_a_chain_is_one_mechanism(folder):
+    from lpvds.model import Model
+    model = Model.load(folder / "grasp-model.npz")
+    assert model.layout.name == "monolithic" and len(model.layout.subsystems) == 1 and model.n == 8
+    assert model.provenance["chain"]["robot"] == "baxter"
+
+
 def test_the_residual_jacobian_is_the_derivative(chain):
     rng = np.random.default_rng(0)
     q = chain.q_target + rng.uniform(-0.2, 0.2, len(chain.q_target))
@@ -125,9 +132,10 @@ def test_simulate_keeps_the_grip(folder, chain):
 
 
 def test_the_reactive_loop_converges_and_keeps_the_grip(folder):
-    """The runtime's loop (q̇_d = f(q) at the robot's own state): this model's DS is far stiffer near its
-    target (eigenvalues to −220 1/s) than the 120 1/s velocity loop, which fell into a limit cycle
-    0.02-0.1 rad from the target from every start until the loop followed f no faster than 30 1/s."""
+    """The runtime's loop (q̇_d = f(q) at the robot's own state): Baxter's 6-demo carry models are far
+    stiffer near their target (eigenvalues to −220 1/s) than the 120 1/s velocity loop, which fell into a
+    limit cycle 0.02-0.1 rad from the target from every start until the loop followed f no faster than
+    30 1/s and half the velocity limits."""
     r = typed(NOTE[3], folder)
     assert r.returncode == 0, r.stderr
     out = last_json(r.stdout)

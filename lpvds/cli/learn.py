@@ -92,9 +92,10 @@ def cmd_learn(args) -> int:
     for note in demos.notes:
         say(args, f"data: {note}")
     if args.layout is None:   # the default (lpvds.layout.default_layout): proposed from the demos
-        args.layout = default_layout(demos.n, demos.n_demos)
+        args.layout = default_layout(demos.n, demos.n_demos, demos.chain is not None)
         if args.method == "compositional":
             why = ("proposed from how the demos differ" if args.layout == "auto" else
+                   "the grasp makes the joints it leaves free one mechanism" if demos.chain is not None else
                    f"auto needs at least 4 demos, {demos.n_demos} given")
             say(args, f"layout: {args.layout}, the default ({why}; --layout per-joint is the paper's "
                       f"one subsystem per joint)")
