@@ -243,6 +243,9 @@ def test_the_runtime_drives_a_grasp_model_over_zenoh(folder, procs):
     runtime.wait(r"reached the target of #\d+", timeout=60)
     runtime.proc.send_signal(signal.SIGINT)
     assert runtime.proc.wait(30) == 0, "\n".join(runtime.seen[-20:])
+    m = runtime.wait(r"stopped after \S+ s simulated \((\d+) steps\): (\d+) deadline misses, step p50 (\d+) µs, "
+                     r"p99 (\d+) µs; models accepted 1, refused 0")
+    print("\nlive grasp model: {} steps, {} deadline misses, step p50 {} µs, p99 {} µs".format(*m.groups()))
     rows, values, _ = _read_rrd(folder / "grasp.rrd")
     robot = load_robot("baxter")
     q = np.zeros((min(len(values["/joints/left_arm/robot"]), len(values["/joints/right_arm/robot"])), 14))
