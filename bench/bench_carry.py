@@ -11,9 +11,9 @@ left joints following from it, see lpvds.chain) the data come from ``lpvds demos
 Columns: cert (certified and proved exactly), fit (relative velocity error of σf / of f alone, in the
 model's coordinates), /mono (fit over the same coordinates' monolithic fit), DTW× (the DS rollout on all
 14 joints, from each demo start, against its demo: mean DTW / the demos' median pairwise DTW),
-plan mm / ° (the rollout's drift of the hands' relative pose, worst start), run mm / ° (the executed
-run's, worst start, per mode), conv (starts converged), layout (owns ← reads, joints numbered from 1
-in the model's coordinates).
+rollout mm / ° (the DS rollout's drift of the hands' relative pose, worst start), MODE mm / ° (the
+executed run's in that mode, worst start), conv (starts converged), layout (owns ← reads, joints
+numbered from 1 in the model's coordinates). The default layout of the grasp's data is monolithic.
 """
 
 from __future__ import annotations
@@ -115,7 +115,7 @@ def main(argv=None) -> int:
                                      "per_start_mm": [s["relative_drift_mm"] for s in sims]}
             rows.append(row)
             print(f"  {coords} {layout}: done ({time.perf_counter() - t0:.0f} s)", file=sys.stderr, flush=True)
-    head = f"{'coords':<7} {'layout':<11} {'n':>2} {'cert':>4} {'fit σf/f':>13} {'/mono':>5} {'DTW×':>5} {'plan mm/°':>12}"
+    head = f"{'coords':<7} {'layout':<11} {'n':>2} {'cert':>4} {'fit σf/f':>13} {'/mono':>5} {'DTW×':>5} {'rollout mm/°':>12}"
     head += "".join(f" {m + ' mm/°':>16} {'conv':>4}" for m in modes) + "  layout"
     print(head)
     print("-" * len(head))
