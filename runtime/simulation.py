@@ -132,14 +132,16 @@ def plan_trajectory(f, q0: np.ndarray, target: np.ndarray, seconds: float, dt: f
 def robot_plan(f, q0: np.ndarray, target: np.ndarray, seconds: float, v_max: np.ndarray,
                dt: float = 0.01) -> np.ndarray:
     """The plan simulate tracks: the DS from q0 (n,) started from rest (``PLAN_RAMP_S``), no faster than the
-    loop tracks (``trackable``) and within v_max (n,) [rad/s]; (T, n) [rad] every dt [s]. Both are positive
-    scalars on f, so the path is f's and the certificate's convergence holds. A DS does not vanish at a
+    loop tracks (``trackable``: within REACTIVE_SPEED × v_max (n,) [rad/s], as the reactive loop); (T, n) [rad]
+    every dt [s]. Both are positive scalars on f, so the path is f's and the certificate's convergence holds
+    (clipping joint by joint, as before, bent it). The speed factor can burst near the target (0.2 → 1.2 rad/s
+    on a 4-demo carry model): at half the limits the shoulders saturate less, and the grasp opened 4.8 mm
+    there instead of 16.6. A DS does not vanish at a
     demo's start (the demonstrator was at rest, f is not): without the ramp the plan jumps to full speed
     (1.9 rad/s on Baxter's carry), the arm at rest cannot follow, and the joints' tracking errors opened a
     held grasp by 9 mm."""
-    def q_dot(q):
-        return np.minimum(np.maximum(trackable(f(q), q - target), -v_max), v_max)
-    return plan_trajectory(q_dot, q0, target, seconds, dt, ramp_s=PLAN_RAMP_S)
+    return plan_trajectory(lambda q: trackable(f(q), q - target, v_max=v_max), q0, target, seconds, dt,
+                           ramp_s=PLAN_RAMP_S)
 
 
 def _interpolate(t_plan: np.ndarray, y: np.ndarray, t: np.ndarray) -> np.ndarray:

@@ -304,3 +304,17 @@ def test_grasp_converts_joint_demos_and_refuses_demos_that_do_not_hold_one_objec
     assert not (tmp_path / "out.npz").exists()
     r = typed(f"lpvds grasp {OPENBOX} --out {tmp_path / 'out.npz'}", folder)
     assert r.returncode == 2 and "robot" in r.stderr and not (tmp_path / "out.npz").exists()
+
+
+@pytest.mark.slow
+def test_bench_carry_prints_its_table(tmp_path):
+    """bench/bench_carry.py, small: 4 demos, the grasp's default layout, plan mode (the README's bench)."""
+    from pathlib import Path
+    bench = Path(__file__).resolve().parents[1] / "bench" / "bench_carry.py"
+    r = subprocess.run([sys.executable, str(bench), "--demos", "4", "--modes", "plan", "--joints", "", "--grasp",
+                        "monolithic", "--dir", str(tmp_path)], capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr
+    assert "grasp   monolithic" in r.stdout and "rollout mm/°" in r.stdout
+    rows = json.loads((tmp_path / "bench_carry.json").read_text())
+    assert [r["layout"] for r in rows] == ["monolithic"] and rows[0]["certified"]
+    assert rows[0]["runs"]["plan"]["mm"] < 10.0 and rows[0]["runs"]["plan"]["converged"] == 4
