@@ -71,6 +71,8 @@ def test_simulate_reports_the_drift_in_mm_and_degrees(run):
     assert out["relative_drift_mm"] == pytest.approx(out["relative_drift_m"] * 1e3, rel=1e-12)
     assert out["relative_drift_deg"] == pytest.approx(np.degrees(out["relative_drift_rad"]), rel=1e-12)
     assert "hands' relative pose drift along the run" in printed
+    # a joint-space DS that drifts off the grasp points to the grasp's coordinates
+    assert ("lpvds grasp DEMOS.npz --out GRASP.npz" in printed) == (out["plan_relative_drift_mm"] > 10.0)
     # the DS rollout's drift, by FK here: the model integrated from demo 1's start (no controller)
     from lpvds.data import load_demos
     from lpvds.model import Model

@@ -62,6 +62,10 @@ def simulated_robot(args, model):
     return robot_for(name, model.n, tuple(model.names), what=str(args.model))
 
 
+#: [mm] a two-arm model's DS rollout that drifts the hands' relative pose more than this gets a hint
+GRIP_HINT_MM = 10.0
+
+
 def closed_chain(args, model):
     """The ``runtime.chain.ClosedChain`` of a model learned in a grasp's coordinates (its provenance's
     chain), else None; LPVDSError when --robot names another robot."""
@@ -152,6 +156,9 @@ def cmd_simulate(args) -> int:
         say(args, f"hands' relative pose drift along the run: {summary['relative_drift_mm']:.1f} mm, "
                    f"{summary['relative_drift_deg']:.2f}° (the DS rollout alone, no controller: "
                    f"{summary['plan_relative_drift_mm']:.1f} mm, {summary['plan_relative_drift_deg']:.2f}°)")
+        if chain is None and summary["plan_relative_drift_mm"] > GRIP_HINT_MM:   # a joint-space DS off the grasp
+            say(args, "if the hands hold one object, learn in the grasp's coordinates, where the DS keeps the grip: "
+                      "lpvds grasp DEMOS.npz --out GRASP.npz, then lpvds learn GRASP.npz")
     if args.json:
         print(to_json({**summary, "certified": certified, "mode": args.mode, "rrd": str(args.rrd or Path(args.model).with_suffix(".sim.rrd"))
                      if not (args.serve or args.rerun_url) else None}))
