@@ -83,9 +83,10 @@ def closed_chain(args, model):
 
 
 def chain_demos(chain, demos):
-    """The demos (in the chain's state) on all the chain's joints (for the views)."""
+    """The demos (in the chain's state) on all the chain's joints (for the views): the data's own q_joints,
+    else by the grasp's inverse kinematics."""
     from dataclasses import replace
-    xs = [chain.joints_along(x) for x in demos.x]
+    xs = list(demos.joints) if demos.joints else [chain.joints_along(x) for x in demos.x]
     return replace(demos, x=tuple(xs), x_dot=tuple(np.gradient(x, t, axis=0) for x, t in zip(xs, demos.t)),
                    target=chain.q_target, names=chain.spec.joints, chain=None)
 
