@@ -16,7 +16,7 @@ python-flint's ``fmpz_mat``, :class:`Dyadic`). From the stored arrays alone, thi
   * every P_i, and every μ_i > 0, ξ ≥ 0;
   * with a speed factor σ (:mod:`lpvds.speed`), every stored pace coefficient c_kj in (0, 1], so that
     σ = 1 / Σ_k γ_k Σ_j c_kj B_j ≥ 1 at every state (B_j ≥ 0, Σ_j B_j = 1; the gate's γ_k ≥ 0,
-    Σ_k γ_k = 1).
+    Σ_k γ_k = 1, whether a mixture on the state or splines in f's decay rate).
 
 and proves L_ik ≺ 0, P_i ≻ 0 and C ⪯ 0. What is proved and what the sampled V̇ check adds:
 ``docs/certificate.md``.

@@ -10,13 +10,16 @@ Subsystems whose γ is the same function of the state (``same``: per-joint under
 see ``Model._same_gamma``) share one evaluation of it.
 For many states at once (10⁵ in the check) the padded arrays would be large: use ``Model.f_scaled``.
 
-With a speed factor (:mod:`lpvds.speed`) the field is s(x) f(x), s a function of V(x) and of x (its gate); V = Σ μ_i x_iᵀ P_i x_i comes
-from the same gathered x_i (padded coordinates read the zero slot, so they add nothing).
+With a speed factor (:mod:`lpvds.speed`) the field is s(x) f(x), s a function of V(x) and of x (its gate: the
+state, or f's decay rate −V̇/V); V = Σ μ_i x_iᵀ P_i x_i and V̇ = Σ 2 x_iᵀ μ_i P_i f_i come from the same gathered x_i
+and f_i (padded coordinates read the zero slot, so they add nothing).
 """
 
 from __future__ import annotations
 
 import numpy as np
+
+from lpvds.speed import decay_rate
 
 
 class PaddedField:
@@ -74,7 +77,9 @@ class PaddedField:
         z = np.einsum("mia,iakj->mikj", xe[:, self.inputs], self.W)             # A_k x_i + B_k w_i
         f = np.einsum("mik,mikj->mij", gamma, z)                                # (M, N, n_max)
         if speed is not None:
-            f *= speed(np.einsum("mia,iab,mib->m", xo, self.P, xo), x)[:, None, None]
+            V = np.einsum("mia,iab,mib->m", xo, self.P, xo)
+            r = None if speed.rate is None else decay_rate(V, 2.0 * np.einsum("mia,iab,mib->m", xo, self.P, f))
+            f *= speed(V, x, r)[:, None, None]
         out = np.zeros((len(x), self.n + 1))
         out[:, self.own.ravel()] = f.reshape(len(x), -1)   # padded outputs land in the dump slot n
         return out[:, :self.n]

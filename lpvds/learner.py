@@ -402,7 +402,7 @@ class LPVDS(RegressorMixin, BaseEstimator):
             self.speed_fit_, model.speed = fit_speed(
                 model.f_lpv_scaled, model.V_scaled, [sc.to_scaled(x) for x in demos.x], list(demos.t), sc.scale,
                 SpeedSettings(s_max=self.speed_max), [v / sc.scale for v in demos.x_dot],
-                limit=lambda speed: limit_speed(speed, model, ts))
+                limit=lambda speed: limit_speed(speed, model, ts), rate=model.decay_rate_scaled)
         model.provenance["speed"] = ({"s_max": self.speed_max, **self.speed_fit_.summary(),
                                       "limited_by_fit": model.speed is not self.speed_fit_.speed}
                                      if self.speed_fit_ is not None else None)
@@ -471,8 +471,9 @@ def limit_speed(speed, model: Model, ts: TrainingSet, *, ratio: float = 3.0, sla
     base = relative_error(q_dot, f * ts.scaling.scale)
     bound = min(1.0, max(ratio * base, base + slack))
     V = model.V_scaled(ts.x)
+    r = None if speed.rate is None else model.decay_rate_scaled(ts.x)
     for alpha in (1.0, 0.5, 0.25, 0.125, 0.0625):
         trial = speed if alpha == 1.0 else replace(speed, pace=1.0 - alpha * (1.0 - speed.pace))
-        if relative_error(q_dot, trial(V, ts.x)[:, None] * f * ts.scaling.scale) <= bound:
+        if relative_error(q_dot, trial(V, ts.x, r)[:, None] * f * ts.scaling.scale) <= bound:
             return trial
     return None

@@ -14,9 +14,10 @@ File layout (version 1): arrays ``target``, ``scale``, ``mu`` and for each subsy
 before gating existed) or d_i = n_i + p_i (γ of (x_i, w_i), gating "inputs"); and ``meta``, a JSON string with ``format``,
 ``version``, ``xi``, ``names``, ``layout`` (name), ``certificate`` (margins) and ``provenance``.
 Optional (a file without them has σ ≡ 1): ``speed.range`` (2,) and ``speed.pace`` (m + 2,) or (K, m + 2),
-the speed factor's log-V range and coefficients, with, for K > 1, its gate ``speed.gate.weights`` (K,),
-``speed.gate.means`` (K, n) and ``speed.gate.precisions_cholesky`` (K, n, n) on the scaled state
-(:class:`lpvds.speed.SpeedFactor`). Optional in ``meta``:
+the speed factor's log-V range and coefficients, with, for K > 1, its gate: either ``speed.rate`` (2,),
+the range of log r (r = −V̇/V of f, 1/s) its K splines span, or ``speed.gate.weights`` (K,),
+``speed.gate.means`` (K, n) and ``speed.gate.precisions_cholesky`` (K, n, n), a mixture on the scaled
+state (:class:`lpvds.speed.SpeedFactor`). Optional in ``meta``:
 ``exact``, the exact proof ``lpvds learn`` ran (:class:`lpvds.exact.ExactResult`, ``proved`` true or
 false; files without it: not run).
 """
@@ -38,7 +39,7 @@ from lpvds.field import PaddedField
 from lpvds.layout import Layout, Subsystem
 from lpvds.mixture import Mixture, gate_input
 from lpvds.preprocessing import Scaling
-from lpvds.speed import SpeedFactor
+from lpvds.speed import SpeedFactor, decay_rate
 
 FORMAT = "lpvds-model"
 VERSION = 1
@@ -120,8 +121,20 @@ class Model:
             return self._padded(x, self.speed)
         out = self.f_lpv_scaled(x)
         if self.speed is not None:
-            out *= self.speed(self.V_scaled(x), x)[:, None]
+            out *= self.speed(self.V_scaled(x), x, self._rate(x, out))[:, None]
         return out
+
+    def _rate(self, x: np.ndarray, f: np.ndarray) -> np.ndarray | None:
+        """f's decay rate r = −V̇/V (M,) [1/s] at scaled x (M, n) where the LPV-DS is f (M, n), when the
+        speed factor is gated on it; None otherwise."""
+        if self.speed is None or self.speed.rate is None:
+            return None
+        return decay_rate(self.V_scaled(x), np.sum(self.dV_scaled(x) * f, axis=1))
+
+    def decay_rate_scaled(self, x: np.ndarray) -> np.ndarray:
+        """r = −V̇/V (M,) [1/s] of the LPV-DS f (σ ≡ 1) at scaled states x (M, n): how fast f alone
+        brings V down there (:func:`lpvds.speed.decay_rate`)."""
+        return decay_rate(self.V_scaled(x), np.sum(self.dV_scaled(x) * self.f_lpv_scaled(x), axis=1))
 
     def f_lpv_scaled(self, x: np.ndarray) -> np.ndarray:
         """The LPV-DS f alone (σ ≡ 1) for scaled states x (M, n), shape (M, n)."""
@@ -166,7 +179,7 @@ class Model:
         if self.speed is None:
             return np.ones(len(q))
         x = self.scaling.to_scaled(q)
-        return self.speed(self.V_scaled(x), x)
+        return self.speed(self.V_scaled(x), x, self._rate(x, self.f_lpv_scaled(x)))
 
     def f(self, q: np.ndarray) -> np.ndarray:
         """q̇ = f(q) in data units/s, for q of shape (n,) or (M, n)."""
@@ -189,14 +202,17 @@ class Model:
         v = self.V_scaled(self.scaling.to_scaled(np.atleast_2d(q)))
         return v[0] if q.ndim == 1 else v
 
-    def dV(self, q: np.ndarray) -> np.ndarray:
-        """∇V(q) [1/data unit], same shape as q."""
-        q = np.asarray(q, dtype=float)
-        x = self.scaling.to_scaled(np.atleast_2d(q))
+    def dV_scaled(self, x: np.ndarray) -> np.ndarray:
+        """∇V (M, n) with respect to the scaled state x (M, n)."""
         g = np.zeros_like(x)
         for sub, part, m in zip(self.layout.subsystems, self.parts, self.mu):
             g[:, sub.owns] = 2 * m * x[:, sub.owns] @ part.P
-        g /= self.scaling.scale
+        return g
+
+    def dV(self, q: np.ndarray) -> np.ndarray:
+        """∇V(q) [1/data unit], same shape as q."""
+        q = np.asarray(q, dtype=float)
+        g = self.dV_scaled(self.scaling.to_scaled(np.atleast_2d(q))) / self.scaling.scale
         return g[0] if q.ndim == 1 else g
 
     def predict(self, q: np.ndarray) -> np.ndarray:

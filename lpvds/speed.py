@@ -8,7 +8,7 @@ the same ξ, and the paths are those of f (s only re-times them).
 Why it is needed: an LPV-DS decays exponentially near the target, so a rollout creeps in
 (10-28 s on the Panda tasks) where the demonstrator stops in 8-10 s. s(x) depends on x through
 V(x) (scaled units) and, where rollouts from different starts need different paces at the same
-level of V, through a partition of unity γ_k(x) (a Gaussian mixture on the scaled state, the gate):
+level of V, through a partition of unity γ_k(x) (the gate):
 
     s(x) = 1 / u(x),   u(x) = Σ_k γ_k(x) Σ_j c_kj B_j(clip(log V(x), lo, hi)),
 
@@ -17,6 +17,18 @@ component; the end coefficients are tied, so that u is C¹ also where the argume
 B_j and the γ_k are ≥ 0 and each sum to one, so u lies between the smallest and the largest
 coefficient: every "pace" coefficient c_kj ∈ (0, 1] gives 1 ≤ s ≤ 1 / min c everywhere, which the
 certificate checks from the stored coefficients alone (whatever the gate is). Without a gate K = 1.
+
+The gate, one of two kinds:
+
+* on f's decay rate r(x) = −V̇/V = −∇V·f / V [1/s] (``rate``): γ_k are quadratic B-splines in
+  clip(log r, lo_r, hi_r). Where f's rollout creeps (it left the demos, or a direction the demos
+  never excited decays slowly near the target) r is small; at the demo states, where f moves as the
+  demonstrator did, it is large. So the factor can speed up the creeping stretches and leave the
+  demo states alone, wherever they are. γ is a function of x through f and V alone: nothing is
+  fitted but the range (the 1st to 99th percentile of log r over the demos and f's rollouts).
+* on the state (``gate``): a Gaussian mixture on the scaled state, fitted on the demo states and
+  on the stretches of f's rollouts that leave them, so that where a rollout strays (and f is slow
+  there) its own component can speed it up without speeding up the demos' states.
 
 Fit (``fit_speed``): the paths of s f are those of f, re-timed, and the time a re-timed rollout
 needs is ∫ u(x(τ)) dτ along f's rollout, linear in c. Per demonstration d and feature (k, j),
@@ -29,7 +41,8 @@ demo's time (a demo that never comes within the radius counts until it ends, as 
 when f alone is within ``target_ratio`` of every demo, no factor is fitted: σ ≡ 1; a rollout
 that cannot be brought within it costs a large linear penalty instead). s never drives a rollout
 faster than ``peak_ratio`` × the demonstrated peak speed: at every sampled state of f's rollouts
-(the most demanding one per rollout and quarter interval of log V), u ≥ ‖f‖ / (peak_ratio × peak),
+(the most demanding one per rollout and quarter interval of log V, and of log r when gated on the
+rate), u ≥ ‖f‖ / (peak_ratio × peak),
 a linear row in c (where f alone is faster, s ≤ 1 + ``peak_slack`` there).
 
 The velocity term: σ re-times the rollouts, but it also changes the field at the demo states,
@@ -37,15 +50,16 @@ where f was fitted to the demonstrated velocities q̇. The cost therefore also h
 ``velocity`` × Σ‖q̇ − s f‖² / Σ‖q̇‖² over the demo states, with s = 1/u linearised in u
 (Gauss-Newton, ``velocity_iterations`` passes from the pace each state asks for, f·q̇ / ‖f‖²),
 and ``fit_speed`` raises its weight (×10 per step, then bisected) until the caller's guard
-(``limit``) keeps the factor as fitted. The gate γ is fitted on the demo states and on the
-stretches of f's rollouts that leave them, so that where a rollout strays (and f is slow there)
-its own component can speed it up without speeding up the demos' states.
+(``limit``) keeps the factor as fitted, and then raises it further while the rollouts stay within
+``target_ratio``. Three factors are fitted so (V alone, gated on the rate, gated on the state); of
+those within the target the one that changes f least at the demo states is kept.
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
@@ -55,30 +69,73 @@ from lpvds.mixture import Mixture, fit_mixture
 S_MAX = 10.0
 
 
+def spline_basis(t: np.ndarray, lo: float, hi: float, m: int) -> np.ndarray:
+    """(M, m + 2): the uniform quadratic B-splines on [lo, hi] (m intervals) at t (M,), clipped to
+    [lo, hi] (NaN → lo); each row ≥ 0 and sums to one."""
+    u = np.minimum(np.fmax((np.asarray(t, dtype=float) - lo) * (m / (hi - lo)), 0.0), float(m))
+    i = np.minimum(u.astype(np.intp), m - 1)
+    r = u - i
+    B = np.zeros((len(u), m + 2))
+    rows = np.arange(len(u))
+    B[rows, i] = 0.5 * (1 - r) ** 2
+    B[rows, i + 1] = 0.5 + r - r * r
+    B[rows, i + 2] = 0.5 * r * r
+    return B
+
+
+def decay_rate(v: np.ndarray, v_dot: np.ndarray) -> np.ndarray:
+    """r = −V̇ / V [1/s] (M,) from V (M,) and V̇ = ∇V·f (M,) of the LPV-DS f (not of σ f): how fast f
+    brings V down where it is; 0 where V̇ ≥ 0 or V = 0 (the target)."""
+    v, v_dot = np.asarray(v, dtype=float), np.asarray(v_dot, dtype=float)
+    r = np.zeros(np.broadcast_shapes(v.shape, v_dot.shape))
+    np.divide(-v_dot, v, out=r, where=v > 0)        # ufuncs only: np.errstate costs tens of µs
+    return np.fmax(r, 0.0)                            # fmax: NaN and r < 0 → 0
+
+
+def _scalar_cell(value: float, lo: float, hi: float, m: int) -> tuple[int, tuple[float, float, float]]:
+    """(i, (B_i, B_i+1, B_i+2)) of :func:`spline_basis` at log(value) for one value, with plain floats."""
+    ell = math.log(value) if value > 1e-300 else math.log(1e-300)   # NaN (never from a finite state) → lo
+    t = (ell - lo) * (m / (hi - lo))
+    t = min(max(t, 0.0), float(m)) if t == t else 0.0
+    i = min(int(t), m - 1)
+    f = t - i
+    return i, (0.5 * (1 - f) ** 2, 0.5 + f - f * f, 0.5 * f * f)
+
+
 @dataclass(frozen=True)
 class SpeedFactor:
     """s(x) = 1 / Σ_k γ_k(x) Σ_j pace_kj B_j(clip(log V(x), lo, hi)).
 
     lo, hi: the range of log V (V dimensionless, scaled units) the spline spans; pace: (K, m + 2)
     coefficients (or (m + 2,) for K = 1), in (0, 1] for s ≥ 1 (checked by
-    :func:`lpvds.certificate.check`, not here); gate: the mixture γ on the scaled state (n,) with K
-    components, or None (K = 1: s depends on V alone).
+    :func:`lpvds.certificate.check`, not here). γ (K components, a partition of unity), one of:
+    rate (lo_r, hi_r): the uniform quadratic B-splines (K − 2 intervals) on clip(log r(x), lo_r,
+    hi_r), r = −V̇/V [1/s] the decay rate of the LPV-DS f at x (:func:`decay_rate`); gate: a mixture
+    on the scaled state (n,); neither: K = 1, s depends on V alone.
     """
 
     lo: float
     hi: float
     pace: np.ndarray
     gate: Mixture | None = None
+    rate: tuple[float, float] | None = None
 
     def __post_init__(self):
         pace = np.asarray(self.pace, dtype=float)
         object.__setattr__(self, "pace", pace.reshape(1, -1) if pace.ndim == 1 else pace)
-        K = 1 if self.gate is None else self.gate.n_components
-        if self.pace.ndim != 2 or self.pace.shape[1] < 3 or self.pace.shape[0] != K:
-            raise ValueError(f"pace must have shape (K, m + 2) with m ≥ 1 and K = {K} (the gate's components), "
-                             f"got {np.asarray(self.pace).shape}")
+        if self.gate is not None and self.rate is not None:
+            raise ValueError("a speed factor is gated on the state (gate) or on f's decay rate (rate), not both")
+        K = (1 if self.gate is None else self.gate.n_components) if self.rate is None else self.pace.shape[0]
+        if self.pace.ndim != 2 or self.pace.shape[1] < 3 or self.pace.shape[0] != K or (self.rate is not None and K < 3):
+            raise ValueError(f"pace must have shape (K, m + 2) with m ≥ 1 and K = {K} (the gate's components; "
+                             f"≥ 3 on the decay rate), got {np.asarray(self.pace).shape}")
         if not (np.isfinite(self.lo) and np.isfinite(self.hi) and self.hi > self.lo):
             raise ValueError(f"need finite lo < hi, got {self.lo}, {self.hi}")
+        if self.rate is not None:
+            r = tuple(float(v) for v in self.rate)
+            if len(r) != 2 or not (np.isfinite(r).all() and r[1] > r[0]):
+                raise ValueError(f"rate must be a finite range (lo, hi) of log r with lo < hi, got {self.rate}")
+            object.__setattr__(self, "rate", r)
 
     @property
     def m(self) -> int:
@@ -95,51 +152,62 @@ class SpeedFactor:
         """An upper bound of s over all states, 1 / min pace."""
         return float(1.0 / self.pace.min())
 
-    def _weights(self, x, count: int) -> np.ndarray:
-        """γ (M, K) at the scaled states x (M, n); ones (M, 1) without a gate."""
+    def weights(self, x: np.ndarray | None, r: np.ndarray | None, count: int) -> np.ndarray:
+        """γ (M, K) at the scaled states x (M, n) (a gate) or decay rates r (M,) [1/s] (rate); ones (M, 1)
+        without either."""
+        if self.rate is not None:
+            if r is None:
+                raise ValueError("this speed factor is gated on f's decay rate: it needs r = −V̇/V as well as V")
+            with np.errstate(divide="ignore"):
+                return spline_basis(np.log(np.asarray(r, dtype=float).reshape(-1)), *self.rate, len(self.pace) - 2)
         if self.gate is None:
             return np.ones((count, 1))
         if x is None:
             raise ValueError("this speed factor has a gate: it needs the scaled state x as well as V")
         return self.gate.gamma(np.atleast_2d(np.asarray(x, dtype=float)))
 
-    def pace_of(self, v: np.ndarray, x: np.ndarray | None = None) -> np.ndarray:
-        """u = 1/s (M,) for V values v (M,) at scaled states x (M, n) (only needed with a gate); V = 0
-        (the target) is clipped to lo."""
+    def pace_of(self, v: np.ndarray, x: np.ndarray | None = None, r: np.ndarray | None = None) -> np.ndarray:
+        """u = 1/s (M,) for V values v (M,) at scaled states x (M, n) (needed with a gate) with f's decay
+        rates r (M,) [1/s] there (needed when gated on the rate); V = 0 (the target) is clipped to lo."""
         v = np.asarray(v, dtype=float)
         if v.size == 1 and self.gate is None:   # one state (the 1 kHz loop): plain floats, a few µs
-            return np.full(v.shape, self._pace_scalar(float(v.reshape(-1)[0])))
+            return np.full(v.shape, self._pace_scalar(float(v.reshape(-1)[0]),
+                                                      None if r is None else float(np.reshape(r, -1)[0])))
         t, i = self._cell(v.reshape(-1))
-        r = t - i
-        c = self._weights(x, len(t)) @ self.pace                                  # (M, m + 2)
+        f = t - i
+        c = self.weights(x, r, len(t)) @ self.pace                               # (M, m + 2)
         rows = np.arange(len(t))
-        u = (c[rows, i] * (0.5 * (1 - r) ** 2) + c[rows, i + 1] * (0.5 + r - r * r)
-             + c[rows, i + 2] * (0.5 * r * r))
+        u = (c[rows, i] * (0.5 * (1 - f) ** 2) + c[rows, i + 1] * (0.5 + f - f * f)
+             + c[rows, i + 2] * (0.5 * f * f))
         return u.reshape(v.shape)
 
-    def _pace_scalar(self, v: float) -> float:
-        ell = math.log(v) if v > 1e-300 else math.log(1e-300)   # NaN (never from a finite state) → lo
-        t = (ell - self.lo) * (self.m / (self.hi - self.lo))
-        t = min(max(t, 0.0), float(self.m)) if t == t else 0.0
-        i = min(int(t), self.m - 1)
-        r = t - i
-        c = self.pace[0]
-        return float(c[i] * (0.5 * (1 - r) ** 2) + c[i + 1] * (0.5 + r - r * r) + c[i + 2] * (0.5 * r * r))
+    def _pace_scalar(self, v: float, r: float | None) -> float:
+        i, b = _scalar_cell(v, self.lo, self.hi, self.m)
+        p = self._pace_rows
+        if self.rate is None:
+            c = p[0]
+        else:
+            if r is None:
+                raise ValueError("this speed factor is gated on f's decay rate: it needs r = −V̇/V as well as V")
+            k, g = _scalar_cell(r, self.rate[0], self.rate[1], len(p) - 2)
+            c = [g[0] * a + g[1] * b_ + g[2] * d for a, b_, d in zip(p[k][i:i + 3], p[k + 1][i:i + 3], p[k + 2][i:i + 3])]
+            return float(c[0] * b[0] + c[1] * b[1] + c[2] * b[2])
+        return float(c[i] * b[0] + c[i + 1] * b[1] + c[i + 2] * b[2])
 
-    def __call__(self, v: np.ndarray, x: np.ndarray | None = None) -> np.ndarray:
-        """s (M,) for V values v (M,) at scaled states x (M, n) (only needed with a gate)."""
-        return 1.0 / self.pace_of(v, x)
+    @cached_property
+    def _pace_rows(self) -> list[list[float]]:
+        """pace as nested lists of floats: the one-state path reads 9 of them (plain floats: µs)."""
+        return self.pace.tolist()
+
+    def __call__(self, v: np.ndarray, x: np.ndarray | None = None, r: np.ndarray | None = None) -> np.ndarray:
+        """s (M,) for V values v (M,) at scaled states x (M, n) (needed with a gate), f's decay rates r
+        (M,) [1/s] there (needed when gated on the rate)."""
+        return 1.0 / self.pace_of(v, x, r)
 
     def basis(self, v: np.ndarray) -> np.ndarray:
         """B (M, m + 2): the level features at V values v (M,); u = Σ_k γ_k (B @ pace_k)."""
-        t, i = self._cell(v)
-        r = t - i
-        B = np.zeros((len(t), self.m + 2))
-        rows = np.arange(len(t))
-        B[rows, i] = 0.5 * (1 - r) ** 2
-        B[rows, i + 1] = 0.5 + r - r * r
-        B[rows, i + 2] = 0.5 * r * r
-        return B
+        with np.errstate(divide="ignore"):
+            return spline_basis(np.log(np.fmax(np.asarray(v, dtype=float), 1e-300)), self.lo, self.hi, self.m)
 
     def _cell(self, v):
         """(t, i): position in units of intervals, clipped to [0, m], and its interval (ufuncs only:
@@ -150,9 +218,12 @@ class SpeedFactor:
 
     def to_arrays(self) -> dict:
         """The arrays a model file stores: speed.range (2,), speed.pace (m + 2,) or (K, m + 2), and with a
-        gate speed.gate.weights (K,), .means (K, n), .precisions_cholesky (K, n, n)."""
+        rate gate speed.rate (2,), with a gate on the state speed.gate.weights (K,), .means (K, n),
+        .precisions_cholesky (K, n, n)."""
         out = {"speed.range": np.array([self.lo, self.hi]),
-               "speed.pace": self.pace[0].copy() if self.gate is None else self.pace.copy()}
+               "speed.pace": self.pace[0].copy() if len(self.pace) == 1 else self.pace.copy()}
+        if self.rate is not None:
+            out["speed.rate"] = np.array(self.rate)
         if self.gate is not None:
             out.update({"speed.gate.weights": self.gate.weights.copy(), "speed.gate.means": self.gate.means.copy(),
                         "speed.gate.precisions_cholesky": self.gate.precisions_cholesky.copy()})
@@ -182,6 +253,16 @@ class SpeedFactor:
                 raise ValueError(f"fields speed.gate.*: weights (K,) > 0, means (K, n), precisions_cholesky "
                                  f"(K, n, n) finite and invertible expected, got {w.shape}, {mu.shape}, {U.shape}")
             gate = Mixture(w, mu, U)
+        rate = None
+        if "speed.rate" in arrays:
+            rate = np.asarray(arrays["speed.rate"], dtype=float)
+            if gate is not None or rate.shape != (2,) or not (np.isfinite(rate).all() and rate[1] > rate[0]):
+                raise ValueError(f"field speed.rate must be a finite range (lo < hi) of shape (2,), without "
+                                 f"speed.gate.*, got shape {rate.shape}")
+            if p.ndim != 2 or len(p) < 3:
+                raise ValueError(f"field speed.pace must have K ≥ 3 rows with speed.rate (one per rate spline), "
+                                 f"got shape {p.shape}")
+            return cls(float(r[0]), float(r[1]), p, rate=(float(rate[0]), float(rate[1])))
         K = 1 if gate is None else gate.n_components
         if (p.shape[0] if p.ndim == 2 else 1) != K:
             raise ValueError(f"field speed.pace has {p.shape[0] if p.ndim == 2 else 1} rows of coefficients, one per "
@@ -198,8 +279,11 @@ class SpeedSettings:
     distort the velocities at the demo states); smooth: weight of the second differences of the
     coefficients; tol: convergence radius [data unit]; peak_ratio: rollouts of s f no faster than
     this × the demonstrated peak speed (peak_slack: where f alone is faster, s ≤ 1 + peak_slack);
-    rtol: of the rollouts; gate_components: K of the gate γ (1: s depends on V alone; at most one
-    per demo and rollout that leaves them); gate_on_rollouts: fit γ on the stretches of f's rollouts
+    rtol: of the rollouts; gate_components: K of the gate γ (1: s depends on V alone; on the state at
+    most one per demo and rollout that leaves them); gates: the kinds of gate fitted besides K = 1
+    ("rate": on f's decay rate, needs fit_speed's rate; "state": a mixture on the state);
+    faithful: within the target, raise the velocity weight further (:func:`_faithful`);
+    gate_on_rollouts: fit the state's γ on the stretches of f's rollouts
     that leave the demos (farther from every demo state than off_demos × their distance to the
     target) as well as on the demos; velocity: the first
     weight of the velocity error Σ‖q̇ − s f‖² / Σ‖q̇‖² at the demo states (against 1 for the total
@@ -209,7 +293,8 @@ class SpeedSettings:
 
     s_max: float = S_MAX
     intervals: int = 24
-    gate_components: int = 8
+    gate_components: int = 12
+    gates: tuple[str, ...] = ("rate", "state")
     target_ratio: float = 1.1
     smooth: float = 0.05
     tol: float = 1e-3
@@ -224,6 +309,7 @@ class SpeedSettings:
     gate_on_rollouts: bool = True
     off_demos: float = 0.1
     peak_slack: float = 0.05
+    faithful: bool = True
 
 
 @dataclass(frozen=True)
@@ -238,6 +324,7 @@ class SpeedFit:
     demo_s: np.ndarray
     fitted_s: np.ndarray
     times: np.ndarray | None = None    # (D, K (m + 2)): f's rollout d's time in each feature γ_k B_j [s]
+    velocity_error: object = None      # SpeedFactor | None → Σ‖q̇ − s f‖² / Σ‖q̇‖² at the (thinned) demo states
 
     def ratio(self, speed: SpeedFactor | None) -> float:
         """Max over demos of (rollout time of σ f) / (demo time) for ``speed``: this fit's factor or one
@@ -318,62 +405,99 @@ def _fit_pace(aw: np.ndarray, bw: np.ndarray, lb: np.ndarray, K: int, m: int, st
 
 def fit_speed(f_scaled, V_scaled, demos_x: list[np.ndarray], demos_t: list[np.ndarray], scale: np.ndarray,
               settings: SpeedSettings = SpeedSettings(), demos_x_dot: list[np.ndarray] | None = None,
-              limit=None) -> tuple[SpeedFit, SpeedFactor | None]:
+              limit=None, rate=None) -> tuple[SpeedFit, SpeedFactor | None]:
     """Fit s for the LPV-DS ``f_scaled`` (scaled states (M, n) → ẋ) with Lyapunov function
     ``V_scaled``; demos_x: scaled demo states (T_d, n) (target at the origin), demos_t their times [s];
     scale (n,): data units per scaled unit (the convergence radius is in data units); demos_x_dot:
-    their scaled velocities (for the peak speed and the velocity term; by default differences of demos_x).
+    their scaled velocities (for the peak speed and the velocity term; by default differences of demos_x);
+    rate: scaled states (M, n) → f's decay rate r = −V̇/V (M,) [1/s] (:func:`decay_rate`), needed for
+    the gate on the rate ("rate" in ``settings.gates``).
 
     limit: a guard that returns the factor to keep (the same object when it keeps it as fitted, or
-    one pulled toward 1, or None); identity by default. Returns (the fit, the factor kept). s of V
-    alone (K = 1) is fitted first; when the factor kept leaves a rollout slower than
-    ``target_ratio`` × its demo (rollouts from different starts needing different paces at the same
-    level of V), the gated one (``settings.gate_components``) is fitted on the same rollouts too, and
-    kept if its rollouts come closer to the demos' times (by more than 0.02). Each size is refitted
-    with the velocity term weighted more (:func:`_search`) while the guard pulls it toward 1: a
-    factor the guard keeps as fitted is brisker than one it shrinks."""
+    one pulled toward 1, or None); identity by default. Returns (the fit, the factor kept). Two
+    factors are fitted on the same rollouts, s of V alone (K = 1) and the gated one
+    (``settings.gate_components``); of those whose rollouts are within ``target_ratio`` of the
+    demos' times the one that changes f least at the demo states (velocity error) is kept, and when
+    neither is, the briskest. Each is refitted with the velocity term weighted more
+    (:func:`_search`) while the guard pulls it toward 1, and then, within the target, as long as it
+    stays there (:func:`_faithful`)."""
     limit = limit or (lambda speed: speed)
-    runs = _rollouts(f_scaled, V_scaled, demos_x, demos_t, scale, settings, demos_x_dot)
-    best = None
-    sizes = list(dict.fromkeys((1, settings.gate_components)))
-    for i, k in enumerate(sizes):
-        fit, kept = _search(runs(k), limit, settings, last=i == len(sizes) - 1)
-        if best is None or fit.ratio(kept) < best[0].ratio(best[1]) - 0.02:
-            best = (fit, kept)
-        if best[0].ratio(best[1]) <= settings.target_ratio + 0.01:
-            break
-    return best
+    runs = _rollouts(f_scaled, V_scaled, demos_x, demos_t, scale, settings, demos_x_dot, rate)
+    within = settings.target_ratio + 0.01
+    gates = [g for g in settings.gates if g != "rate" or rate is not None] if settings.gate_components > 1 else []
+    cands = [_search(runs(1, None), limit, settings)] + [_search(runs(settings.gate_components, g), limit, settings)
+                                                          for g in gates]
+
+    def error(c):
+        return c[0].velocity_error(c[1]) if c[0].velocity_error is not None else 0.0
+    good = [c for c in cands if c[0].ratio(c[1]) <= within]
+    if good:
+        return min(good, key=error)
+    return min(cands, key=lambda c: (round(c[0].ratio(c[1]), 2), error(c)))
 
 
-def _search(problem, limit, st: SpeedSettings, last: bool = True):
+def _search(problem, limit, st: SpeedSettings):
     """(fit, kept) of the least velocity weight (``velocity`` × 10^i, then bisected in log between
     the last refused and the first kept, when the refused one was within the target as fitted)
-    whose factor the guard keeps as fitted; of those tried, the one whose kept factor is briskest.
-    Not ``last`` (a larger gate comes next): a factor not within the target even as fitted stops it."""
+    whose factor the guard keeps as fitted; of those tried, the one whose kept factor is briskest;
+    when that one is kept as fitted and within the target, :func:`_faithful` from it."""
+    within = st.target_ratio + 0.01
     tried, pulled, w = [], None, st.velocity
     for _ in range(st.velocity_steps + 1):
         fit = problem(w)
-        tried.append((fit, limit(fit.speed)))
-        if not last and fit.ratio(fit.speed) > st.target_ratio + 0.01:
-            return tried[-1]
-        if tried[-1][1] is fit.speed:            # kept as fitted: more weight only slows it down
+        tried.append((w, fit, limit(fit.speed)))
+        if tried[-1][2] is fit.speed:            # kept as fitted: more weight only slows it down
             break
         pulled, w = (w, fit), w * 10.0
     else:
         w = None
     # bisect where the last weight refused was within the target as fitted (else nothing to gain)
-    if (w is not None and pulled is not None and tried[-1][0].ratio(tried[-1][1]) > st.target_ratio + 0.01
-            and pulled[1].ratio(pulled[1].speed) <= st.target_ratio + 0.01):
+    if (w is not None and pulled is not None and tried[-1][1].ratio(tried[-1][2]) > within
+            and pulled[1].ratio(pulled[1].speed) <= within):
         pulled = pulled[0]
         for _ in range(st.velocity_bisections):
             mid = math.sqrt(pulled * w)
             fit = problem(mid)
-            tried.append((fit, limit(fit.speed)))
-            pulled, w = (pulled, mid) if tried[-1][1] is fit.speed else (mid, w)
-    return min(tried, key=lambda p: p[0].ratio(p[1]))
+            tried.append((mid, fit, limit(fit.speed)))
+            pulled, w = (pulled, mid) if tried[-1][2] is fit.speed else (mid, w)
+    best = min(tried, key=lambda p: p[1].ratio(p[2]))
+    if st.faithful and best[2] is best[1].speed and best[1].ratio(best[2]) <= within:
+        best = _faithful(problem, limit, st, best)
+    return best[1:]
 
 
-def _rollouts(f_scaled, V_scaled, demos_x, demos_t, scale, settings, demos_x_dot):
+def _faithful(problem, limit, st: SpeedSettings, best):
+    """From ``best`` (weight, fit, kept), kept as fitted and within the target: the velocity weight
+    raised ×10 per step, then bisected in log, while the factor stays kept as fitted and within the
+    target; of those, the one with the least velocity error at the demo states."""
+    within = st.target_ratio + 0.01
+
+    def trial(w):
+        fit = problem(w)
+        kept = limit(fit.speed)
+        return (w, fit, kept), kept is fit.speed and fit.ratio(kept) <= within
+    good, bad, last = [best], None, best
+    for _ in range(st.velocity_steps):
+        t, fine = trial(last[0] * 10.0)
+        if not fine:
+            bad = t
+            break
+        good.append(t)
+        last = t
+    if bad is not None:
+        for _ in range(st.velocity_bisections):
+            t, fine = trial(math.sqrt(last[0] * bad[0]))
+            if fine:
+                good.append(t)
+                last = t
+            else:
+                bad = t
+    if best[1].velocity_error is None:
+        return good[-1]
+    return min(good, key=lambda g: g[1].velocity_error(g[1].speed))
+
+
+def _rollouts(f_scaled, V_scaled, demos_x, demos_t, scale, settings, demos_x_dot, rate=None):
     """f's rollouts from the demo starts and the demos' levels of V, computed once; returns a function
     of the gate's K that returns a function of the velocity term's weight that fits the factor on
     them (a SpeedFit)."""
@@ -401,15 +525,15 @@ def _rollouts(f_scaled, V_scaled, demos_x, demos_t, scale, settings, demos_x_dot
     base_idx = [_converge_index(np.linalg.norm(y[:, d] * scale, axis=1), r) for d, r in enumerate(radius)]
     base_s = np.array([tau[min(k, len(tau) - 1)] for k in base_idx])
     if np.max(base_s / demo_s) <= st.target_ratio:  # f alone is as brisk as the demos: no factor (σ ≡ 1)
-        return lambda K: (lambda w: SpeedFit(None, base_s, demo_s, base_s))
+        return lambda K, gate: (lambda w: SpeedFit(None, base_s, demo_s, base_s))
     roll_ell = [np.log(np.maximum(V_scaled(y[:k + 1, d]), 1e-300)) for d, k in enumerate(base_idx)]
     # the velocity term's samples: the demo states (evenly thinned), f there and the demonstrated velocity
     xs, vs = np.concatenate(demos_x), np.concatenate(demos_x_dot)
     stride = max(1, len(xs) // st.velocity_points)
     xs, vs = xs[::stride], vs[::stride]
     samples = (xs, np.log(np.maximum(V_scaled(xs), 1e-300)), f_scaled(xs) * scale, vs * scale)
-    return lambda K: _fit_factor(K, st, demos_x, scale, peak, demo_s, demo_ell, demo_dt, tau, y, base_s, roll_ell,
-                                 samples)
+    return lambda K, gate: _fit_factor(K, gate, st, demos_x, scale, peak, demo_s, demo_ell, demo_dt, tau, y, base_s,
+                                       roll_ell, samples, rate)
 
 
 def _off_demos(demos_x: list[np.ndarray], runs: list[np.ndarray], rel: float) -> list[np.ndarray]:
@@ -440,23 +564,35 @@ def _velocity_term(G: np.ndarray, f: np.ndarray, v: np.ndarray, u0: np.ndarray, 
     return H.toarray(), np.asarray(g).ravel()
 
 
-def _fit_factor(K, st, demos_x, scale, peak, demo_s, demo_ell, demo_dt, tau, y, base_s, roll_ell, samples):
-    """The factor with a gate of K components fitted on f's rollouts y (T, D, n) at times tau (T,)
-    and the demos' levels (module docstring); returns a function of the velocity term's weight."""
+def _fit_factor(K, kind, st, demos_x, scale, peak, demo_s, demo_ell, demo_dt, tau, y, base_s, roll_ell, samples,
+                rate=None):
+    """The factor with a gate of K components (kind "rate", "state"; None for K = 1) fitted on f's rollouts y (T, D, n) at times
+    tau (T,) and the demos' levels (module docstring); returns a function of the velocity term's weight."""
     finite = np.concatenate([e[np.isfinite(e)] for e in roll_ell + demo_ell])
     lo, hi = float(finite.min()), float(finite.max())
     hi = max(hi, lo + 1.0)
     m = st.intervals
-    pts = list(demos_x)
-    if st.gate_on_rollouts and K > 1:   # where the rollouts leave the demos the gate tells them apart
-        pts += _off_demos(demos_x, [y[:len(e), d] for d, e in enumerate(roll_ell)], st.off_demos)
-    K = max(1, min(K, len(pts)))        # at most one per demo and rollout that leaves them
-    gate = None
-    if K > 1:
-        from threadpoolctl import threadpool_limits
-        with threadpool_limits(1):       # a small mixture: BLAS threads only contend (10× slower on a busy machine)
-            gate = fit_mixture(np.concatenate(pts), K)
-    probe = SpeedFactor(lo, hi, np.ones((K, m + 2)), gate)
+    runs = [y[:len(e), d] for d, e in enumerate(roll_ell)]
+    gate, rate_range = None, None
+    if K > 1 and kind == "rate":
+        # the splines span f's decay rates where the rollouts and the demos go (1st to 99th percentile)
+        with np.errstate(divide="ignore"):
+            lr = np.log(np.concatenate([rate(x) for x in runs + list(demos_x)]))
+        lr = lr[np.isfinite(lr)]
+        if len(lr) and np.ptp(np.quantile(lr, [0.01, 0.99])) > 1e-3:
+            rate_range = tuple(float(v) for v in np.quantile(lr, [0.01, 0.99]))
+        else:
+            K = 1
+    elif K > 1:
+        pts = list(demos_x)
+        if st.gate_on_rollouts:   # where the rollouts leave the demos the gate tells them apart
+            pts += _off_demos(demos_x, runs, st.off_demos)
+        K = max(1, min(K, len(pts)))        # at most one per demo and rollout that leaves them
+        if K > 1:
+            from threadpoolctl import threadpool_limits
+            with threadpool_limits(1):       # a small mixture: BLAS threads only contend (10× slower on a busy machine)
+                gate = fit_mixture(np.concatenate(pts), K)
+    probe = SpeedFactor(lo, hi, np.ones((K, m + 2)), gate, rate_range)
     E = np.zeros((m + 2, m))                       # tied ends: c = E θ, c_0 = c_1, c_m = c_{m+1}
     E[0, 0] = 1.0
     E[1:m + 1] = np.eye(m)
@@ -465,7 +601,7 @@ def _fit_factor(K, st, demos_x, scale, peak, demo_s, demo_ell, demo_dt, tau, y, 
 
     def features(ell, x):
         """(γ, γ_k B_j) at the levels ell (T,) and scaled states x (T, n): (T, K), (T, K (m + 2))."""
-        g = probe._weights(x, len(ell))
+        g = probe.weights(x, None if rate_range is None else rate(x), len(ell))
         return g, (g[:, :, None] * probe.basis(np.exp(ell))[:, None, :]).reshape(len(ell), -1)
 
     def time_in(F, t):
@@ -487,6 +623,13 @@ def _fit_factor(K, st, demos_x, scale, peak, demo_s, demo_ell, demo_dt, tau, y, 
         h = np.minimum(v / (st.peak_ratio * peak), 1.0 / (1.0 + st.peak_slack))
         # one row per level bin (a quarter of a spline interval) and rollout: its most demanding state
         cell = np.minimum((np.clip(e, lo, hi) - lo) * (4 * m / (hi - lo)), 4 * m - 1e-9).astype(int)
+        if rate_range is not None:   # and per quarter interval of the rate's splines
+            m_r = K - 2
+            with np.errstate(divide="ignore"):
+                lr = np.log(rate(x_d))
+            lr = np.where(np.isfinite(lr), lr, rate_range[0])
+            cell = cell * (4 * m_r) + np.minimum((np.clip(lr, *rate_range) - rate_range[0])
+                                                 * (4 * m_r / (rate_range[1] - rate_range[0])), 4 * m_r - 1e-9).astype(int)
         order = np.lexsort((h, cell))                  # by bin, then by h: each bin's last is its largest
         top = order[np.flatnonzero(np.diff(cell[order], append=-1) != 0)]
         top = top[h[top] > lb[0] * (1 + 1e-9)]
@@ -506,6 +649,13 @@ def _fit_factor(K, st, demos_x, scale, peak, demo_s, demo_ell, demo_dt, tau, y, 
     G = sp.csr_matrix(F) @ sp.csr_matrix(EK)       # u at the velocity samples = G θ
     ff = np.maximum(np.sum(f_s * f_s, axis=1), 1e-300)
     u_demo = 1.0 / np.clip(np.sum(f_s * v_s, axis=1) / ff, 1.0, st.s_max)    # the pace each sample asks for
+    v_s_rate = None if rate_range is None else rate(xs)
+    v_norm = max(float(np.sum(v_s * v_s)), 1e-300)
+
+    def velocity_error(speed: SpeedFactor | None) -> float:
+        """Σ‖q̇ − s f‖² / Σ‖q̇‖² at the samples for a factor with this fit's gate (None: σ ≡ 1)."""
+        s = 1.0 if speed is None else speed(np.exp(ell_s), xs, v_s_rate)[:, None]
+        return float(np.sum((v_s - s * f_s) ** 2)) / v_norm
 
     def solve(weight: float) -> SpeedFit:
         theta, u0 = None, u_demo
@@ -520,8 +670,8 @@ def _fit_factor(K, st, demos_x, scale, peak, demo_s, demo_ell, demo_dt, tau, y, 
             theta = np.clip(step, lb, 1.0)
             u0 = np.asarray(G @ theta).ravel()
         if theta is None:        # the factor is a fit, not a certificate: without a solution, σ ≡ 1
-            return SpeedFit(None, base_s, demo_s, base_s)
-        speed = SpeedFactor(lo, hi, np.clip((EK @ theta).reshape(K, m + 2), 1.0 / st.s_max, 1.0), gate)
-        return SpeedFit(speed, base_s, demo_s, a @ theta, times)
+            return SpeedFit(None, base_s, demo_s, base_s, velocity_error=velocity_error)
+        speed = SpeedFactor(lo, hi, np.clip((EK @ theta).reshape(K, m + 2), 1.0 / st.s_max, 1.0), gate, rate_range)
+        return SpeedFit(speed, base_s, demo_s, a @ theta, times, velocity_error)
 
     return solve

@@ -89,7 +89,7 @@ def test_learned_padded_field_equals_subsystem_path(learned):
             by_sub[:, sub.owns] = part.f_scaled(x[:, sub.owns], x[:, sub.reads])
         np.testing.assert_allclose(PaddedField(m.layout, m.parts)(x), by_sub, rtol=1e-12, atol=1e-12)
         if m.speed is not None:
-            np.testing.assert_allclose(m.f_scaled(x), by_sub * m.speed(m.V_scaled(x), x)[:, None], rtol=1e-12, atol=1e-12)
+            np.testing.assert_allclose(m.f_scaled(x), by_sub * m.speed_factor(m.scaling.from_scaled(x))[:, None], rtol=1e-12, atol=1e-12)
 
 
 def test_mixture_dimension_follows_the_gating(learned):

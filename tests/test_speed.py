@@ -7,6 +7,7 @@ from __future__ import annotations
 import copy
 import subprocess
 import sys
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -19,7 +20,7 @@ from lpvds.layout import parse_layout
 from lpvds.mixture import Mixture
 from lpvds.model import Model, SubsystemModel
 from lpvds.preprocessing import Scaling
-from lpvds.speed import SpeedFactor
+from lpvds.speed import SpeedFactor, decay_rate, spline_basis
 
 
 def _factor(rng, m=7, lo=-12.0, hi=3.0) -> SpeedFactor:
@@ -95,6 +96,55 @@ def test_gated_factor_round_trips_and_half_a_gate_is_refused():
         SpeedFactor.from_arrays(arrays)
 
 
+def _rate_gated(rng, K=5, m=7):
+    """A factor gated on f's decay rate (K splines on log r in [−3, 2]) with random pace (K, m + 2)."""
+    pace = rng.uniform(0.1, 1.0, (K, m + 2))
+    pace[:, 0], pace[:, -1] = pace[:, 1], pace[:, -2]
+    return SpeedFactor(-12.0, 3.0, pace, rate=(-3.0, 2.0))
+
+
+def test_rate_gated_factor_is_a_convex_combination_and_s_is_at_least_one():
+    """γ_k = C_k(log r), quadratic B-splines in the decay rate r = −V̇/V: a partition of unity, so u is
+    a convex combination of the rows' splines in log V and 1 ≤ s ≤ 1/min pace, also for r = 0 (the
+    target, or V̇ ≥ 0), r far outside the range and one state at a time (the 1 kHz loop's path)."""
+    rng = np.random.default_rng(6)
+    sp = _rate_gated(rng)
+    v = _v_values(rng)[:400]
+    r = np.r_[0.0, 1e-300, np.exp(rng.uniform(-8.0, 6.0, 397)), 1e300]
+    C = spline_basis(np.log(np.fmax(r, 1e-300)), -3.0, 2.0, 3)
+    assert C.min() >= 0
+    np.testing.assert_allclose(C.sum(axis=1), 1.0, atol=1e-14)
+    expected = np.einsum("mk,mk->m", C, sp.basis(v) @ sp.pace.T)
+    np.testing.assert_allclose(sp.pace_of(v, r=r), expected, rtol=1e-13)
+    s = sp(v, None, r)
+    assert np.all(s >= 1.0) and np.all(s >= sp.s_min - 1e-12) and np.all(s <= sp.s_max + 1e-12)
+    one = np.array([sp(v[k:k + 1], None, r[k:k + 1])[0] for k in range(0, 400, 13)])
+    np.testing.assert_allclose(one, s[::13], rtol=1e-13)
+    with pytest.raises(ValueError, match="decay rate"):
+        sp(v)
+    with pytest.raises(ValueError, match="decay rate"):
+        sp(v[:1])
+    np.testing.assert_array_equal(decay_rate(np.array([0.0, 1.0, 2.0, 1.0]), np.array([0.0, -3.0, 1.0, np.nan])),
+                                  [0.0, 3.0, 0.0, 0.0])   # the target, f's rate, V̇ > 0, NaN
+
+
+def test_rate_gated_factor_round_trips_and_bad_arrays_are_named():
+    sp = _rate_gated(np.random.default_rng(7))
+    arrays = sp.to_arrays()
+    back = SpeedFactor.from_arrays(arrays)
+    np.testing.assert_array_equal(back.pace, sp.pace)
+    assert back.rate == sp.rate and back.gate is None
+    for key, value, match in (("speed.rate", np.array([1.0, 0.0]), "speed.rate"),
+                              ("speed.rate", np.array([0.0, np.inf]), "speed.rate"),
+                              ("speed.pace", arrays["speed.pace"][:2], "K ≥ 3 rows")):
+        bad = dict(arrays, **{key: value})
+        with pytest.raises(ValueError, match=match):
+            SpeedFactor.from_arrays(bad)
+    with pytest.raises(ValueError, match="not both"):
+        SpeedFactor(-12.0, 3.0, _gated(np.random.default_rng(8), K=3).pace, _gated(np.random.default_rng(8)).gate,
+                    rate=(-3.0, 2.0))
+
+
 def test_factor_is_continuously_differentiable_in_log_v():
     """C¹ in ℓ = log V, also at the ends where ℓ is clipped: one-sided slopes agree at every knot."""
     rng = np.random.default_rng(1)
@@ -124,8 +174,9 @@ def test_bad_factor_arrays_are_refused():
 # -- the model's field with σ ---------------------------------------------------------------------
 
 
-def _random_model(spec: str, n: int, rng) -> Model:
-    """Random subsystems on ``spec`` with random P ≻ 0, μ > 0 and a random speed factor (no solver)."""
+def _random_model(spec: str, n: int, rng, gate: str = "none") -> Model:
+    """Random subsystems on ``spec`` with random P ≻ 0, μ > 0 and a random speed factor (no solver):
+    of V alone (gate "none") or gated on f's decay rate ("rate")."""
     layout = parse_layout(spec, n)
     parts = []
     for s in layout.subsystems:
@@ -136,16 +187,24 @@ def _random_model(spec: str, n: int, rng) -> Model:
                                     rng.normal(size=(K, s.n, s.n)), rng.normal(size=(K, s.n, s.p)),
                                     Q @ Q.T + np.eye(s.n), np.zeros((s.n + s.p,) * 2)))
     scaling = Scaling(rng.normal(size=n), rng.uniform(0.5, 2.0, n))
-    return Model(scaling, layout, parts, rng.uniform(0.5, 2.0, len(parts)), 0.05, speed=_factor(rng, lo=-4.0, hi=4.0))
+    speed = _factor(rng, lo=-4.0, hi=4.0)
+    if gate == "rate":
+        speed = SpeedFactor(speed.lo, speed.hi, np.clip(rng.uniform(0.1, 1.0, (4, len(speed.pace[0]))), 0.1, 1.0),
+                            rate=(-2.0, 2.0))
+    return Model(scaling, layout, parts, rng.uniform(0.5, 2.0, len(parts)), 0.05, speed=speed)
 
 
+@pytest.mark.parametrize("gate", ["none", "rate"])
 @pytest.mark.parametrize("spec", ["per-joint", "monolithic", "groups=[[0,3],[1],[2,4,5]];reads=[[1],[],[0,1,3]]",
                                   "groups=[[5,0,2],[4,1,3]]"])
-def test_padded_path_equals_subsystem_path_with_speed(spec):
+def test_padded_path_equals_subsystem_path_with_speed(spec, gate):
     rng = np.random.default_rng(3)
-    model = _random_model(spec, 6, rng)
+    model = _random_model(spec, 6, rng, gate)
     x = rng.normal(size=(300, 6))
-    sigma = model.speed(model.V_scaled(x), x)
+    f = model.f_lpv_scaled(x)
+    rate = decay_rate(model.V_scaled(x), np.sum(model.dV_scaled(x) * f, axis=1))   # −V̇/V of f
+    np.testing.assert_allclose(rate, model.decay_rate_scaled(x), rtol=1e-14)
+    sigma = model.speed(model.V_scaled(x), x, rate)
     assert sigma.min() >= 1.0 and np.ptp(sigma) > 0      # the factor really varies over these states
     by_subsystem = model.f_lpv_scaled(x) * sigma[:, None]   # 300 rows: the per-subsystem path
     np.testing.assert_allclose(model.f_scaled(x), by_subsystem, rtol=1e-12, atol=1e-12)
@@ -282,7 +341,7 @@ def test_certificate_fails_on_a_non_positive_pace(example):
     bad = copy.deepcopy(example[0].model_)
     pace = bad.speed.pace.copy()
     pace[0] = 0.0
-    bad.speed = SpeedFactor(bad.speed.lo, bad.speed.hi, pace, bad.speed.gate)
+    bad.speed = replace(bad.speed, pace=pace)
     cert = check(bad, np.concatenate(example[1].x), n_samples=0)
     assert not cert.certified and any("speed factor" in f for f in cert.failures)
     assert cert.speed_min == 0.0                           # finite: the check's JSON stays valid
@@ -316,7 +375,7 @@ def test_speed_factor_never_makes_the_velocity_error_useless(small_demos):
     from lpvds.learner import LPVDS, limit_speed
     from lpvds.metrics import relative_error
     from lpvds.preprocessing import training_set
-    from lpvds.speed import SpeedFactor
+    from lpvds.speed import SpeedFactor, decay_rate, spline_basis
     est = LPVDS(layout="per-joint", n_components=2, check_samples=500, speed=False).fit_demos(small_demos)
     model, ts = est.model_, training_set(small_demos)
     fast = SpeedFactor(-10.0, 2.0, np.full(5, 0.1))
@@ -344,7 +403,7 @@ def test_the_gate_lets_rollouts_from_different_starts_keep_their_own_pace():
                          SpeedSettings(), demos_v)             # f's rollouts once, then one fit per gate size
     ratios = {}
     for k in (1, 6):
-        fit = fit_with(k)(SpeedSettings().velocity)
+        fit = fit_with(k, "state")(SpeedSettings().velocity)
         assert fit.speed.pace.min() > 0 and fit.speed.pace.max() <= 1.0                  # σ ≥ 1
         ratios[k] = fit.fitted_s / fit.demo_s
         assert ratios[k].max() <= 1.1 + 1e-6
@@ -394,7 +453,7 @@ def test_peak_rows_hold_at_every_sampled_rollout_state():
     states = states[np.linalg.norm(states, axis=1) > st.tol]
     speed_f = np.linalg.norm(_f(states), axis=1)
     for k in (1, 6):
-        fit = _rollouts(_f, _v, xs, ts, np.ones(2), st, vs)(k)(st.velocity)
+        fit = _rollouts(_f, _v, xs, ts, np.ones(2), st, vs)(k, "state")(st.velocity)
         assert fit.speed is not None and fit.speed.pace.max() <= 1.0 and fit.speed.pace.min() > 0   # σ ≥ 1
         sigma = fit.speed(_v(states), states)
         cap = np.where(speed_f < peak, peak / speed_f, 1.0) * (1 + st.peak_slack)
@@ -410,7 +469,7 @@ def test_velocity_term_lowers_the_error_at_the_demo_states_and_the_guard_keeps_t
     from lpvds.speed import SpeedSettings, _rollouts, fit_speed
     xs, ts, vs = _two_paths()
     st = SpeedSettings(gate_components=1, velocity=1e-3)
-    problem = _rollouts(_f, _v, xs, ts, np.ones(2), st, vs)(1)
+    problem = _rollouts(_f, _v, xs, ts, np.ones(2), st, vs)(1, None)
     fits = {w: problem(w) for w in (0.0, 1e-3, 1.0)}
     errors = {w: _velocity_error(fit.speed, xs, vs) for w, fit in fits.items()}
     assert errors[1.0] < errors[1e-3] < errors[0.0]
@@ -443,7 +502,7 @@ def test_gate_on_the_rollouts_speeds_up_a_rollout_that_leaves_the_demos_alone():
     errors = {}
     for on in (True, False):
         st = SpeedSettings(gate_on_rollouts=on)
-        fit = _rollouts(_f, _v, xs, ts, np.ones(2), st, vs)(6)(st.velocity)
+        fit = _rollouts(_f, _v, xs, ts, np.ones(2), st, vs)(6, "state")(st.velocity)
         errors[on] = _velocity_error(fit.speed, xs[:1], vs[:1])              # on A's states
         if not on:
             continue
@@ -456,6 +515,41 @@ def test_gate_on_the_rollouts_speeds_up_a_rollout_that_leaves_the_demos_alone():
         assert fit.speed(_v(y_axis), y_axis).min() > 1.8
         assert fit.speed(_v(x_axis), x_axis).max() < 1.05
     assert errors[True] < 0.01 < errors[False]
+
+
+def _slow_y(x):
+    """f = −diag(1, 0.1) x: along y the field decays 10× slower (V = ‖x‖²: r = 2 on x, 0.2 on y)."""
+    return -x * np.array([1.0, 0.1])
+
+
+def _slow_y_rate(x):
+    return decay_rate(_v(x), np.sum(2 * x * _slow_y(x), axis=1))
+
+
+def test_gate_on_the_decay_rate_speeds_up_only_where_f_creeps():
+    """Demo A (from (3, 0)) moves as f does; demo B (from (0, 3)) down the y axis 5× faster than f.
+    They pass the same levels of V, so σ of V alone cannot speed B up without A. Gated on f's decay
+    rate, σ ≈ 5 where f creeps (the y axis, r = 0.2) and ≈ 1 where f moves as demonstrated (r = 2):
+    both within target_ratio of their demo, A's velocities untouched, and fit_speed keeps that one."""
+    from lpvds.speed import SpeedSettings, _rollouts, fit_speed
+    t = np.arange(0.0, 20.0, 0.005)
+    xs = [np.outer(np.exp(-t), [3.0, 0.0]), np.outer(np.exp(-0.5 * t), [0.0, 3.0])]
+    vs = [-xs[0], -0.5 * xs[1]]
+    st = SpeedSettings()
+    fit = _rollouts(_slow_y, _v, xs, [t, t], np.ones(2), st, vs, _slow_y_rate)(12, "rate")(st.velocity)
+    assert fit.speed.rate is not None and fit.speed.pace.min() > 0 and fit.speed.pace.max() <= 1.0
+    assert fit.base_s[1] / fit.demo_s[1] > 4.0                       # f alone: B's rollout 5× too slow
+    assert fit.ratio(fit.speed) <= st.target_ratio + 1e-6
+    r = np.linspace(0.05, 3.0, 60)
+    on_x, on_y = np.c_[r, np.zeros_like(r)], np.c_[np.zeros_like(r), r]
+    assert fit.speed(_v(on_x), on_x, _slow_y_rate(on_x)).max() < 1.05
+    assert fit.speed(_v(on_y), on_y, _slow_y_rate(on_y)).min() > 3.0
+    assert fit.velocity_error(fit.speed) < 0.01
+    _, kept = fit_speed(_slow_y, _v, xs, [t, t], np.ones(2), st, vs, rate=_slow_y_rate)
+    assert kept is not None and kept.rate is not None                # V alone cannot: the rate's gate is kept
+    x_a = xs[0][::20]
+    sigma_a = kept(_v(x_a), x_a, _slow_y_rate(x_a))
+    assert sigma_a.max() < 1.1
 
 
 @pytest.fixture(scope="module")
