@@ -375,7 +375,7 @@ def test_speed_factor_never_makes_the_velocity_error_useless(small_demos):
     from lpvds.learner import LPVDS, limit_speed
     from lpvds.metrics import relative_error
     from lpvds.preprocessing import training_set
-    from lpvds.speed import SpeedFactor, decay_rate, spline_basis
+    from lpvds.speed import SpeedFactor
     est = LPVDS(layout="per-joint", n_components=2, check_samples=500, speed=False).fit_demos(small_demos)
     model, ts = est.model_, training_set(small_demos)
     fast = SpeedFactor(-10.0, 2.0, np.full(5, 0.1))
