@@ -372,32 +372,37 @@ def _fit_pace(aw: np.ndarray, bw: np.ndarray, lb: np.ndarray, K: int, m: int, st
     fails): aw, bw (D, K m) the rollouts' and demos' times per feature over each demo's time, lb (K m,)
     the lower bounds; extra: (H_v, g_v), a convex quadratic θᵀH_vθ + g_vᵀθ added to the cost (the
     velocity error at the demo states); floor: (G, h), rows G θ ≥ h (u at sampled states at least h).
-    Variables z = (θ, late): late_d ≥ 0 is how far rollout d may
-    end up past target_ratio, at a cost of 1e3 per unit."""
+    Variables z = (θ, late, t): late_d ≥ 0 is how far rollout d may end up past target_ratio, at a
+    cost of 1e3 per unit; t_d = aw_d θ − 1 its total time's error (so that the cost's matrix stays as
+    sparse as the features: Σ t² instead of the dense θᵀ awᵀaw θ)."""
     import clarabel
     import scipy.sparse as sp
     D, nv = aw.shape
-    D2 = np.kron(np.eye(K), np.diff(np.eye(m), 2, axis=0))
-    # cost θᵀHθ + gᵀθ + 1e3 Σ late, with Σ_d Σ_kj (aw θ − bw)² = Σ_kj (q θ² − 2 r θ) + const (diagonal)
-    H = st.profile * np.diag(np.sum(aw ** 2, axis=0)) + aw.T @ aw + st.smooth * D2.T @ D2
-    g = -2.0 * st.profile * np.sum(aw * bw, axis=0) - 2.0 * aw.sum(axis=0)
+    D2 = sp.csr_matrix(np.kron(np.eye(K), np.diff(np.eye(m), 2, axis=0)))
+    # cost θᵀHθ + gᵀθ + 1e3 Σ late + Σ t², with Σ_d Σ_kj (aw θ − bw)² = Σ_kj (q θ² − 2 r θ) + const (diagonal)
+    H = sp.diags(st.profile * np.sum(aw ** 2, axis=0)) + st.smooth * (D2.T @ D2)
+    g = -2.0 * st.profile * np.sum(aw * bw, axis=0)
     if extra is not None:
         H, g = H + extra[0], g + extra[1]
-    P = sp.block_diag([sp.csc_matrix(np.triu(H + H.T)), sp.csc_matrix((D, D))], format="csc")
-    q = np.concatenate([g, np.full(D, 1e3)])
-    I, Z = sp.identity(nv), sp.csc_matrix((nv, D))
-    A = sp.vstack([sp.hstack([I, Z]), sp.hstack([-I, Z]),                    # lb ≤ θ ≤ 1
-                   sp.hstack([sp.csc_matrix(aw), -sp.identity(D)]),          # aw θ − late ≤ target_ratio
-                   sp.hstack([sp.csc_matrix((D, nv)), -sp.identity(D)])], format="csc")   # late ≥ 0
-    b = np.concatenate([np.ones(nv), -lb, np.full(D, st.target_ratio), np.zeros(D)])
+    H = sp.csc_matrix(H)
+    P = sp.block_diag([sp.triu(H + H.T), sp.csc_matrix((D, D)), 2.0 * sp.identity(D)], format="csc")
+    q = np.concatenate([g, np.full(D, 1e3), np.zeros(D)])
+    I, Z, ZD = sp.identity(nv), sp.csc_matrix((nv, D)), sp.csc_matrix((D, D))
+    A = sp.vstack([sp.hstack([sp.csc_matrix(aw), ZD, -sp.identity(D)]),            # aw θ − t = 1
+                   sp.hstack([I, Z, Z]), sp.hstack([-I, Z, Z]),                      # lb ≤ θ ≤ 1
+                   sp.hstack([sp.csc_matrix(aw), -sp.identity(D), ZD]),              # aw θ − late ≤ target_ratio
+                   sp.hstack([sp.csc_matrix((D, nv)), -sp.identity(D), ZD])], format="csc")   # late ≥ 0
+    b = np.concatenate([np.ones(D), np.ones(nv), -lb, np.full(D, st.target_ratio), np.zeros(D)])
     if floor is not None and len(floor[1]):                                   # G θ ≥ h
-        A = sp.vstack([A, sp.hstack([-sp.csc_matrix(floor[0]), sp.csc_matrix((len(floor[1]), D))])], format="csc")
+        A = sp.vstack([A, sp.hstack([-sp.csc_matrix(floor[0]), sp.csc_matrix((len(floor[1]), 2 * D))])],
+                      format="csc")
         b = np.concatenate([b, -floor[1]])
     settings = clarabel.DefaultSettings()
     settings.verbose = False
     # tight: the same f must give the same σ to ~1e-9 (a model learned over Zenoh equals one learned here)
     settings.tol_gap_abs = settings.tol_gap_rel = settings.tol_feas = 1e-11
-    solution = clarabel.DefaultSolver(P, q, A, b, [clarabel.NonnegativeConeT(len(b))], settings).solve()
+    cones = [clarabel.ZeroConeT(D), clarabel.NonnegativeConeT(len(b) - D)]
+    solution = clarabel.DefaultSolver(P, q, A, b, cones, settings).solve()
     if solution.status not in (clarabel.SolverStatus.Solved, clarabel.SolverStatus.AlmostSolved):
         return None
     return np.asarray(solution.x[:nv], dtype=float)
@@ -419,28 +424,32 @@ def fit_speed(f_scaled, V_scaled, demos_x: list[np.ndarray], demos_t: list[np.nd
     (``settings.gate_components``); of those whose rollouts are within ``target_ratio`` of the
     demos' times the one that changes f least at the demo states (velocity error) is kept, and when
     neither is, the briskest. Each is refitted with the velocity term weighted more
-    (:func:`_search`) while the guard pulls it toward 1, and then, within the target, as long as it
-    stays there (:func:`_faithful`)."""
+    (:func:`_search`) while the guard pulls it toward 1; the one kept, within the target, then as
+    long as it stays there (:func:`_faithful`)."""
     limit = limit or (lambda speed: speed)
     runs = _rollouts(f_scaled, V_scaled, demos_x, demos_t, scale, settings, demos_x_dot, rate)
     within = settings.target_ratio + 0.01
     gates = [g for g in settings.gates if g != "rate" or rate is not None] if settings.gate_components > 1 else []
-    cands = [_search(runs(1, None), limit, settings)] + [_search(runs(settings.gate_components, g), limit, settings)
-                                                          for g in gates]
+    problems = [runs(1, None)] + [runs(settings.gate_components, g) for g in gates]
+    cands = [(problem, _search(problem, limit, settings)) for problem in problems]   # (problem, (w, fit, kept))
 
     def error(c):
-        return c[0].velocity_error(c[1]) if c[0].velocity_error is not None else 0.0
-    good = [c for c in cands if c[0].ratio(c[1]) <= within]
-    if good:
-        return min(good, key=error)
-    return min(cands, key=lambda c: (round(c[0].ratio(c[1]), 2), error(c)))
+        fit, kept = c[1][1:]
+        return fit.velocity_error(kept) if fit.velocity_error is not None else 0.0
+    good = [c for c in cands if c[1][1].ratio(c[1][2]) <= within]
+    if not good:
+        return min(cands, key=lambda c: (round(c[1][1].ratio(c[1][2]), 2), error(c)))[1][1:]
+    problem, best = min(good, key=error)
+    if settings.faithful and best[2] is best[1].speed:
+        best = _faithful(problem, limit, settings, best)
+    return best[1:]
 
 
 def _search(problem, limit, st: SpeedSettings):
-    """(fit, kept) of the least velocity weight (``velocity`` × 10^i, then bisected in log between
-    the last refused and the first kept, when the refused one was within the target as fitted)
-    whose factor the guard keeps as fitted; of those tried, the one whose kept factor is briskest;
-    when that one is kept as fitted and within the target, :func:`_faithful` from it."""
+    """(weight, fit, kept) of the least velocity weight (``velocity`` × 10^i, then bisected in log
+    between the last refused and the first kept, when the refused one was within the target as
+    fitted) whose factor the guard keeps as fitted; of those tried, the one whose kept factor is
+    briskest."""
     within = st.target_ratio + 0.01
     tried, pulled, w = [], None, st.velocity
     for _ in range(st.velocity_steps + 1):
@@ -460,10 +469,7 @@ def _search(problem, limit, st: SpeedSettings):
             fit = problem(mid)
             tried.append((mid, fit, limit(fit.speed)))
             pulled, w = (pulled, mid) if tried[-1][2] is fit.speed else (mid, w)
-    best = min(tried, key=lambda p: p[1].ratio(p[2]))
-    if st.faithful and best[2] is best[1].speed and best[1].ratio(best[2]) <= within:
-        best = _faithful(problem, limit, st, best)
-    return best[1:]
+    return min(tried, key=lambda p: p[1].ratio(p[2]))
 
 
 def _faithful(problem, limit, st: SpeedSettings, best):
@@ -553,7 +559,7 @@ def _off_demos(demos_x: list[np.ndarray], runs: list[np.ndarray], rel: float) ->
 
 def _velocity_term(G: np.ndarray, f: np.ndarray, v: np.ndarray, u0: np.ndarray, s_max: float):
     """(H, g): Σ_i ‖v_i − σ_i f_i‖² / Σ‖v_i‖² with σ_i = 1/u_i, u = G θ, linearised in u at u0 (Gauss-
-    Newton: σ ≈ 2/u0 − u/u0²), as θᵀHθ + gᵀθ + const. G (M, nv) sparse (scipy), f, v (M, n) in
+    Newton: σ ≈ 2/u0 − u/u0²), as θᵀHθ + gᵀθ + const (H sparse, scipy). G (M, nv) sparse (scipy), f, v (M, n) in
     data units."""
     u0 = np.clip(u0, 1.0 / s_max, 1.0)
     a = f / u0[:, None] ** 2                   # residual v − σf ≈ (v − 2f/u0) + a u
@@ -561,7 +567,7 @@ def _velocity_term(G: np.ndarray, f: np.ndarray, v: np.ndarray, u0: np.ndarray, 
     norm = max(float(np.sum(v * v)), 1e-300)
     H = G.T @ G.multiply((np.sum(a * a, axis=1) / norm)[:, None]).tocsr()
     g = 2.0 * G.T @ (np.sum(a * r, axis=1) / norm)
-    return H.toarray(), np.asarray(g).ravel()
+    return H, np.asarray(g).ravel()
 
 
 def _fit_factor(K, kind, st, demos_x, scale, peak, demo_s, demo_ell, demo_dt, tau, y, base_s, roll_ell, samples,
