@@ -278,8 +278,10 @@ def propose_layout(demos: Demos, *, z_merge: float = 3.0, z_read: float = 4.0, p
 
 def project_onto_chain(layout: Layout, chain: ChainSpec) -> Layout:
     """A layout of the chain's N joints on its n free ones (the state): each subsystem owns its free
-    joints (one with none is dropped) and reads the free joints it read; a read of a joint the grasp
-    determines, a function of the whole state, becomes reads of every free joint the subsystem does not own."""
+    joints (one with none is dropped) and reads the free joints it read. A joint the grasp determines
+    is a function of the whole state (the grasp's inverse kinematics), so a subsystem that read one,
+    or owned one (its motion was a function of it), reads every free joint it does not own: the
+    follower arm's subsystem reads the leader's joints, the coupling the grasp imposes."""
     free = {chain.joints.index(j): k for k, j in enumerate(chain.state)}
     subs = []
     for sub in layout.subsystems:
@@ -287,7 +289,7 @@ def project_onto_chain(layout: Layout, chain: ChainSpec) -> Layout:
         if not owns:
             continue
         reads = {free[j] for j in sub.reads if j in free}
-        if any(j not in free for j in sub.reads):
+        if any(j not in free for j in sub.reads + sub.owns):
             reads |= set(range(len(free))) - set(owns)
         subs.append(Subsystem(owns, tuple(sorted(reads))))
     return Layout(len(free), tuple(subs), layout.name)

@@ -154,7 +154,8 @@ def test_trackable_scales_the_velocity_as_a_whole():
 
 def test_auto_finds_the_arms_among_every_joint_and_projects_them(folder):
     """--layout auto on a chain's data: the layout of all 14 joints, each subsystem owning its free joints;
-    a read of a joint the grasp determines becomes reads of the state it is a function of."""
+    a read of a joint the grasp determines, or owning one, becomes reads of the state it is a function
+    of; a subsystem of free joints alone keeps its reads of free joints."""
     from lpvds.autolayout import project_onto_chain, propose_chain_layout
     from lpvds.layout import Layout, Subsystem
     demos = load_demos(folder / "grasp.npz")
@@ -169,8 +170,12 @@ def test_auto_finds_the_arms_among_every_joint_and_projects_them(folder):
     projected = project_onto_chain(joints, spec)
     assert projected.n == demos.n
     (l_owns, l_reads), (r_owns, r_reads) = ((s.owns, s.reads) for s in projected.subsystems)
-    assert list(l_owns) == free_left and l_reads == (spec.state.index(spec.joints[right[3]]),)
-    assert list(r_owns) == state_right and list(r_reads) == free_left
+    assert list(l_owns) == free_left and list(l_reads) == state_right      # it owned joints the grasp determines
+    assert list(r_owns) == state_right and list(r_reads) == free_left       # it read one
+    free_only = Layout(14, (Subsystem(tuple(right[:4]), (right[5],)), Subsystem(tuple(right[4:] + left), ())), "x")
+    (a_owns, a_reads), (b_owns, b_reads) = ((s.owns, s.reads) for s in project_onto_chain(free_only, spec).subsystems)
+    assert list(a_owns) == state_right[:4] and list(a_reads) == [state_right[5]]   # free joints only: as it was
+    assert list(b_reads) == state_right[:4]                                   # owns left joints the grasp determines
     auto = propose_chain_layout(demos)
     assert auto.z.shape == (14, 14) and auto.layout.n == demos.n
     owned = sorted(k for s in auto.layout.subsystems for k in s.owns)
