@@ -282,7 +282,8 @@ class SpeedSettings:
     rtol: of the rollouts; gate_components: K of the gate γ (1: s depends on V alone; on the state at
     most one per demo and rollout that leaves them); gates: the kinds of gate fitted besides K = 1
     ("rate": on f's decay rate, needs fit_speed's rate; "state": a mixture on the state);
-    faithful: within the target, raise the velocity weight further (:func:`_faithful`);
+    faithful: within the target, raise the velocity weight further (:func:`_faithful`: ×10 up to
+    faithful_steps times, then faithful_bisections bisections);
     gate_on_rollouts: fit the state's γ on the stretches of f's rollouts
     that leave the demos (farther from every demo state than off_demos × their distance to the
     target) as well as on the demos; velocity: the first
@@ -310,6 +311,8 @@ class SpeedSettings:
     off_demos: float = 0.1
     peak_slack: float = 0.05
     faithful: bool = True
+    faithful_steps: int = 4
+    faithful_bisections: int = 3
 
 
 @dataclass(frozen=True)
@@ -334,12 +337,15 @@ class SpeedFit:
         return float(np.max(self.times @ speed.pace.ravel() / self.demo_s))
 
     def summary(self) -> dict:
-        """{s_min, s_max (dimensionless), ratio_before, ratio_after (rollout / demo time), gate_components}."""
-        lo, hi = (1.0, 1.0) if self.speed is None else (self.speed.s_min, self.speed.s_max)
+        """{s_min, s_max (dimensionless), ratio_before, ratio_after (rollout / demo time), gate_components,
+        gate ("rate": on f's decay rate, "state": a mixture on the state, "none": V alone)}."""
+        sp = self.speed
+        lo, hi = (1.0, 1.0) if sp is None else (sp.s_min, sp.s_max)
+        gate = "none" if sp is None or len(sp.pace) == 1 else ("rate" if sp.rate is not None else "state")
         return {"s_min": lo, "s_max": hi,
                 "ratio_before": float(np.max(self.base_s / self.demo_s)),
                 "ratio_after": float(np.max(self.fitted_s / self.demo_s)),
-                "gate_components": 0 if self.speed is None else len(self.speed.pace)}
+                "gate_components": 0 if sp is None else len(sp.pace), "gate": gate}
 
 
 def _converge_index(dist: np.ndarray, tol: float) -> int:
@@ -367,14 +373,16 @@ def _integrate(f_scaled, x0: np.ndarray, scale: np.ndarray, tol: float, t_max: f
 
 
 def _fit_pace(aw: np.ndarray, bw: np.ndarray, lb: np.ndarray, K: int, m: int, st: SpeedSettings,
-              extra: tuple[np.ndarray, np.ndarray] | None = None, floor: tuple[np.ndarray, np.ndarray] | None = None):
+              extra: tuple[np.ndarray, np.ndarray] | None = None, floor: tuple[np.ndarray, np.ndarray] | None = None,
+              cache: dict | None = None):
     """θ (K m,) of the quadratic programme in the module docstring, solved by Clarabel (None when it
     fails): aw, bw (D, K m) the rollouts' and demos' times per feature over each demo's time, lb (K m,)
     the lower bounds; extra: (H_v, g_v), a convex quadratic θᵀH_vθ + g_vᵀθ added to the cost (the
     velocity error at the demo states); floor: (G, h), rows G θ ≥ h (u at sampled states at least h).
     Variables z = (θ, late, t): late_d ≥ 0 is how far rollout d may end up past target_ratio, at a
     cost of 1e3 per unit; t_d = aw_d θ − 1 its total time's error (so that the cost's matrix stays as
-    sparse as the features: Σ t² instead of the dense θᵀ awᵀaw θ)."""
+    sparse as the features: Σ t² instead of the dense θᵀ awᵀaw θ). cache: a dict that keeps the constraints
+    (they do not depend on the velocity term) between calls with the same aw, lb and floor."""
     import clarabel
     import scipy.sparse as sp
     D, nv = aw.shape
@@ -387,6 +395,28 @@ def _fit_pace(aw: np.ndarray, bw: np.ndarray, lb: np.ndarray, K: int, m: int, st
     H = sp.csc_matrix(H)
     P = sp.block_diag([sp.triu(H + H.T), sp.csc_matrix((D, D)), 2.0 * sp.identity(D)], format="csc")
     q = np.concatenate([g, np.full(D, 1e3), np.zeros(D)])
+    if cache is not None and "A" in cache:
+        A, b = cache["A"], cache["b"]
+    else:
+        A, b = _pace_constraints(aw, lb, st, floor)
+        if cache is not None:
+            cache.update(A=A, b=b)
+    settings = clarabel.DefaultSettings()
+    settings.verbose = False
+    # tight: the same f must give the same σ to ~1e-9 (a model learned over Zenoh equals one learned here)
+    settings.tol_gap_abs = settings.tol_gap_rel = settings.tol_feas = 1e-11
+    cones = [clarabel.ZeroConeT(D), clarabel.NonnegativeConeT(len(b) - D)]
+    solution = clarabel.DefaultSolver(P, q, A, b, cones, settings).solve()
+    if solution.status not in (clarabel.SolverStatus.Solved, clarabel.SolverStatus.AlmostSolved):
+        return None
+    return np.asarray(solution.x[:nv], dtype=float)
+
+
+def _pace_constraints(aw: np.ndarray, lb: np.ndarray, st: SpeedSettings, floor):
+    """(A, b) of :func:`_fit_pace`'s constraints on z = (θ, late, t): the first D rows A z = b, the
+    others A z ≤ b."""
+    import scipy.sparse as sp
+    D, nv = aw.shape
     I, Z, ZD = sp.identity(nv), sp.csc_matrix((nv, D)), sp.csc_matrix((D, D))
     A = sp.vstack([sp.hstack([sp.csc_matrix(aw), ZD, -sp.identity(D)]),            # aw θ − t = 1
                    sp.hstack([I, Z, Z]), sp.hstack([-I, Z, Z]),                      # lb ≤ θ ≤ 1
@@ -397,15 +427,7 @@ def _fit_pace(aw: np.ndarray, bw: np.ndarray, lb: np.ndarray, K: int, m: int, st
         A = sp.vstack([A, sp.hstack([-sp.csc_matrix(floor[0]), sp.csc_matrix((len(floor[1]), 2 * D))])],
                       format="csc")
         b = np.concatenate([b, -floor[1]])
-    settings = clarabel.DefaultSettings()
-    settings.verbose = False
-    # tight: the same f must give the same σ to ~1e-9 (a model learned over Zenoh equals one learned here)
-    settings.tol_gap_abs = settings.tol_gap_rel = settings.tol_feas = 1e-11
-    cones = [clarabel.ZeroConeT(D), clarabel.NonnegativeConeT(len(b) - D)]
-    solution = clarabel.DefaultSolver(P, q, A, b, cones, settings).solve()
-    if solution.status not in (clarabel.SolverStatus.Solved, clarabel.SolverStatus.AlmostSolved):
-        return None
-    return np.asarray(solution.x[:nv], dtype=float)
+    return A, b
 
 
 def fit_speed(f_scaled, V_scaled, demos_x: list[np.ndarray], demos_t: list[np.ndarray], scale: np.ndarray,
@@ -483,7 +505,7 @@ def _faithful(problem, limit, st: SpeedSettings, best):
         kept = limit(fit.speed)
         return (w, fit, kept), kept is fit.speed and fit.ratio(kept) <= within
     good, bad, last = [best], None, best
-    for _ in range(st.velocity_steps):
+    for _ in range(st.faithful_steps):
         t, fine = trial(last[0] * 10.0)
         if not fine:
             bad = t
@@ -491,7 +513,7 @@ def _faithful(problem, limit, st: SpeedSettings, best):
         good.append(t)
         last = t
     if bad is not None:
-        for _ in range(st.velocity_bisections):
+        for _ in range(st.faithful_bisections):
             t, fine = trial(math.sqrt(last[0] * bad[0]))
             if fine:
                 good.append(t)
@@ -663,6 +685,8 @@ def _fit_factor(K, kind, st, demos_x, scale, peak, demo_s, demo_ell, demo_dt, ta
         s = 1.0 if speed is None else speed(np.exp(ell_s), xs, v_s_rate)[:, None]
         return float(np.sum((v_s - s * f_s) ** 2)) / v_norm
 
+    constraints: dict = {}      # the QP's constraints, the same for every weight
+
     def solve(weight: float) -> SpeedFit:
         theta, u0 = None, u_demo
         for _ in range(st.velocity_iterations if weight > 0 else 1):
@@ -670,7 +694,7 @@ def _fit_factor(K, kind, st, demos_x, scale, peak, demo_s, demo_ell, demo_dt, ta
             if weight > 0:
                 Hv, gv = _velocity_term(G, f_s, v_s, u0, st.s_max)
                 extra = (weight * Hv, weight * gv)
-            step = _fit_pace(aw, bw, lb, K, m, st, extra, floor)
+            step = _fit_pace(aw, bw, lb, K, m, st, extra, floor, constraints)
             if step is None:
                 break
             theta = np.clip(step, lb, 1.0)

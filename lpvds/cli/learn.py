@@ -49,7 +49,10 @@ def speed_line(sp: dict, fitted: bool) -> str:
     worst = f"rollouts from the demo starts take at most {sp['ratio_after']:.2f} × their demo's time to converge"
     if not fitted:
         return f"speed factor: none needed (σ ≡ 1): {worst}"
-    return f"speed factor σ in [{sp['s_min']:.2f}, {sp['s_max']:.2f}]: {worst} (without σ: {sp['ratio_before']:.2f} ×)"
+    gate = {"rate": f", gated on f's decay rate ({sp.get('gate_components')} splines)",
+            "state": f", gated on the state ({sp.get('gate_components')} components)"}.get(sp.get("gate"), "")
+    return (f"speed factor σ in [{sp['s_min']:.2f}, {sp['s_max']:.2f}]{gate}: {worst} "
+            f"(without σ: {sp['ratio_before']:.2f} ×)")
 
 
 def uncertified_line(args) -> str:
