@@ -441,11 +441,11 @@ def fit_speed(f_scaled, V_scaled, demos_x: list[np.ndarray], demos_t: list[np.nd
     the gate on the rate ("rate" in ``settings.gates``).
 
     limit: a guard that returns the factor to keep (the same object when it keeps it as fitted, or
-    one pulled toward 1, or None); identity by default. Returns (the fit, the factor kept). Two
-    factors are fitted on the same rollouts, s of V alone (K = 1) and the gated one
-    (``settings.gate_components``); of those whose rollouts are within ``target_ratio`` of the
-    demos' times the one that changes f least at the demo states (velocity error) is kept, and when
-    neither is, the briskest. Each is refitted with the velocity term weighted more
+    one pulled toward 1, or None); identity by default. Returns (the fit, the factor kept). The
+    factors are fitted on the same rollouts: s of V alone (K = 1) and, per kind in ``settings.gates``,
+    one gated with ``settings.gate_components`` components; of those whose rollouts are within
+    ``target_ratio`` of the demos' times the one that changes f least at the demo states (velocity
+    error) is kept, and when none is, the briskest. Each is refitted with the velocity term weighted more
     (:func:`_search`) while the guard pulls it toward 1; the one kept, within the target, then as
     long as it stays there (:func:`_faithful`)."""
     limit = limit or (lambda speed: speed)
