@@ -29,14 +29,24 @@ an arm runs early, late, wide or slow, all its joints do. Coordinates of indepen
    leave demos out), and the coordinate that lowers that error most is added while it lowers it
    by at least ``read_gain`` (relative) and 0.02 (absolute). Above 16 candidates only the 16 that
    explain most of the held-out error on their own (a binned fit of the residual on each
-   coordinate, numpy bincounts) are tried, so step 5 grows as n, not n².
+   coordinate, numpy bincounts) are tried, so step 5 grows as n, not n²;
+6. and it reads what the DS's own form needs: near the target an LPV-DS is linear in what a
+   subsystem sees, and coupled mechanisms (a whole body keeping its balance, a wrist following the
+   shoulder) make q̇_own a linear function of coordinates it neither co-varies with (step 4) nor
+   needs for its shape (step 5). The coordinate that lowers the held-out error of the linear
+   least-squares fit of q̇_own most is added while it lowers it by at least ``linear_gain``
+   (0.5: by half; held out, so a coordinate that fits only noise raises the error, and one of a
+   mechanism that merely runs in step with it, a proxy for the phase, lowers it by a third or so on
+   the tests' data and is not read). Every fit comes
+   from per-fold Gram matrices of all coordinates, computed once: a step costs small solves, no
+   pass over the samples.
 
 On a closed chain's data (two hands holding one object, learned on the joints the grasp leaves free:
 :mod:`lpvds.chain`) the arms are found among all the chain's joints, where they move, and the layout is
 projected onto the free ones (``project_onto_chain``).
 
-Steps 1-4 are numpy on the demos; step 5 uses scipy's k-d tree for the neighbours. No model of the
-DS is fitted.
+Steps 1-4 and 6 are numpy on the demos; step 5 uses scipy's k-d tree for the neighbours. No model of
+the DS is fitted.
 """
 
 from __future__ import annotations
@@ -188,14 +198,103 @@ def explaining_reads(demos: Demos, layout: Layout, *, read_gain: float = 0.15, m
     return Layout(layout.n, tuple(subs), layout.name)
 
 
+def _fold_grams(demos: Demos, n_folds: int = 5, max_samples: int = 2000) -> tuple[np.ndarray, ...]:
+    """Per fold (demo d in fold d mod n_folds) the Gram blocks of its samples: XX (F, n, n), XY (F, n, n),
+    YY (F, n) of positions relative to the target and velocities, each coordinate scaled to unit
+    standard deviation, and XX, XY summed over the folds (a fold's training blocks are those less its own)."""
+    stride = max(1, sum(len(x) for x in demos.x) // max_samples)
+    X = np.concatenate([x[::stride] for x in demos.x]) - demos.target
+    Y = np.concatenate([v[::stride] for v in demos.x_dot])
+    folds = np.concatenate([np.full(len(x[::stride]), d % n_folds) for d, x in enumerate(demos.x)])
+    scale = X.std(axis=0)
+    scale[scale < 1e-12 * max(1.0, scale.max())] = 1.0
+    X, Y = X / scale, Y / scale
+    ids = np.unique(folds)
+    XX = np.stack([X[folds == f].T @ X[folds == f] for f in ids])
+    XY = np.stack([X[folds == f].T @ Y[folds == f] for f in ids])
+    YY = np.stack([np.sum(Y[folds == f] ** 2, axis=0) for f in ids])
+    return XX, XY, YY, XX.sum(axis=0), XY.sum(axis=0)
+
+
+#: the linear fits' ridge, relative to a coordinate's Σx² (unit standard deviation: about the samples' count)
+LINEAR_RIDGE = 1e-6
+
+
+def _ridge(grams: tuple[np.ndarray, ...], f: int) -> float:
+    XX, _, _, XX_all, _ = grams
+    return LINEAR_RIDGE * max(float(np.mean(np.diag(XX_all - XX[f]))), 1e-300)
+
+
+def linear_heldout(grams: tuple[np.ndarray, ...], cols: list[int], own: list[int]) -> float:
+    """Relative held-out error Σ‖Ŷ − Y‖² / Σ‖Y‖² of the linear least-squares fit of the velocities of
+    ``own`` from the positions of ``cols``, each fold predicted from the others (``_fold_grams``)."""
+    XX, XY, YY, XX_all, XY_all = grams
+    c, o = np.ix_(cols, cols), np.ix_(cols, own)
+    err = 0.0
+    for f in range(len(XX)):
+        G = XX_all[c] - XX[f][c] + _ridge(grams, f) * np.eye(len(cols))
+        theta = np.linalg.solve(G, XY_all[o] - XY[f][o])                 # (|cols|, |own|)
+        err += float(YY[f][own].sum() - 2 * np.sum(theta * XY[f][o]) + np.sum(theta * (XX[f][c] @ theta)))
+    return max(err, 0.0) / max(float(YY[:, own].sum()), 1e-300)
+
+
+def linear_heldout_added(grams: tuple[np.ndarray, ...], cols: list[int], own: list[int], cands: list[int]) -> np.ndarray:
+    """``linear_heldout(grams, cols + [j], own)`` for every j of ``cands`` at once (J,): each fit is the one
+    on ``cols`` bordered by one row and column (block elimination), so no candidate costs a solve."""
+    XX, XY, YY, XX_all, XY_all = grams
+    S, C = np.asarray(cols), np.asarray(cands)
+    err = np.zeros(len(C))
+    for f in range(len(XX)):
+        G_all, B_all, H, T = XX_all - XX[f], XY_all - XY[f], XX[f], XY[f]
+        lam = _ridge(grams, f)
+        G = G_all[np.ix_(S, S)] + lam * np.eye(len(S))
+        b, g = B_all[np.ix_(S, own)], G_all[np.ix_(S, C)]                # (s, m), (s, J)
+        W = np.linalg.solve(G, np.hstack([b, g]))
+        Wb, Wc = W[:, :b.shape[1]], W[:, b.shape[1]:]                      # G⁻¹b, G⁻¹g
+        schur = G_all[C, C] + lam - np.sum(g * Wc, axis=0)                 # (J,)
+        beta = (B_all[np.ix_(C, own)] - Wc.T @ b) / schur[:, None]         # (J, m): the new row of θ
+        # θ_S(j) = Wb − w_j β_jᵀ; test error Y'Y − 2 tr(θᵀ T) + tr(θᵀ H θ) over cols + [j]
+        T_S, T_c = T[np.ix_(S, own)], T[np.ix_(C, own)]
+        H_SS, H_Sc, eta = H[np.ix_(S, S)], H[np.ix_(S, C)], H[C, C]
+        HWb = H_SS @ Wb
+        lin = np.sum(Wb * T_S) - np.sum(beta * (Wc.T @ T_S), axis=1) + np.sum(beta * T_c, axis=1)
+        wHw, wh = np.sum(Wc * (H_SS @ Wc), axis=0), np.sum(Wc * H_Sc, axis=0)
+        bb = np.sum(beta ** 2, axis=1)
+        quad = (np.sum(Wb * HWb) - 2 * np.sum(beta * (Wc.T @ HWb), axis=1) + bb * wHw
+                + 2 * np.sum(beta * (H_Sc.T @ Wb), axis=1) - 2 * bb * wh + eta * bb)
+        err += YY[f][own].sum() - 2 * lin + quad
+    return np.maximum(err, 0.0) / max(float(YY[:, own].sum()), 1e-300)
+
+
+def linear_reads(demos: Demos, layout: Layout, *, linear_gain: float = 0.5, n_folds: int = 5) -> Layout:
+    """The layout with, for each subsystem, the coordinates added to its reads that its velocity is a
+    linear function of on held-out demos (step 6 of the module docstring; greedy forward selection)."""
+    grams = _fold_grams(demos, n_folds)
+    subs = []
+    for sub in layout.subsystems:
+        own = list(sub.owns)
+        seen = own + list(sub.reads)
+        error = linear_heldout(grams, seen, own)
+        while len(seen) < layout.n:
+            cands = [j for j in range(layout.n) if j not in seen]
+            errors = linear_heldout_added(grams, seen, own, cands)
+            j, e = cands[int(np.argmin(errors))], float(errors.min())
+            if e > error * (1 - linear_gain):
+                break
+            seen, error = seen + [j], e
+        subs.append(Subsystem(sub.owns, tuple(sorted(seen[len(own):]))))
+    return Layout(layout.n, tuple(subs), layout.name)
+
+
 def propose_layout(demos: Demos, *, z_merge: float = 3.0, z_read: float = 4.0, pairings: int = 200,
                    samples: int = 50, seed: int = 0, read_gain: float | None = 0.15,
+                   linear_gain: float | None = 0.5,
                    max_block: int | None = 7, z_relative: float | None = 1 / 3,
                    family_rate: float | None = 0.03, z_floor: float = 1.5) -> AutoLayout:
     """The decomposition of the module docstring. z_merge, z_read: thresholds (null standard
     deviations); pairings: random demo pairings for the null; read_gain: step 5's threshold (None:
-    no step 5); max_block: no merge makes a subsystem own more coordinates than this (None: no
-    bound).
+    no step 5); linear_gain: step 6's (None: no step 6); max_block: no merge makes a subsystem own
+    more coordinates than this (None: no bound).
 
     The merge threshold of a step is the smallest of three (step 3 of the module docstring):
     z_merge; z_relative × z_perfect, z_perfect the median z-score of a coordinate against itself
@@ -273,6 +372,8 @@ def propose_layout(demos: Demos, *, z_merge: float = 3.0, z_read: float = 4.0, p
     layout = Layout(n, tuple(subs), "auto")
     if read_gain is not None and len(subs) > 1:
         layout = explaining_reads(demos, layout, read_gain=read_gain)
+    if linear_gain is not None and len(subs) > 1:
+        layout = linear_reads(demos, layout, linear_gain=linear_gain)
     return AutoLayout(layout, tuple(merges), z, z_perfect)
 
 

@@ -162,7 +162,7 @@ def test_a_coordinate_that_swings_out_and_back_reads_what_explains_it():
         xs.append(np.column_stack([w0 * (1 - s), w1 * np.sin(np.pi * s)]))
         vs.append(np.column_stack([-w0 * ds, w1 * np.pi * np.cos(np.pi * s) * ds]))
     demos = from_arrays(np.array(xs), np.array(vs), t=t, target=np.zeros(2))
-    plain = propose_layout(demos, read_gain=None)
+    plain = propose_layout(demos, read_gain=None, linear_gain=None)
     assert owners(plain.layout) == [{0}, {1}] and all(sub.p == 0 for sub in plain.layout.subsystems)
     auto = propose_layout(demos)
     reads = {sub.owns: sub.reads for sub in auto.layout.subsystems}
@@ -274,3 +274,50 @@ def test_no_merge_below_the_floor_however_few_the_demos():
     assert auto.z_perfect / 3 < 1.5                            # the premise: the relative bar is below it
     loose = propose_layout(demos, read_gain=None, z_floor=0.0)
     assert len(loose.merges) > len(auto.merges)
+
+
+def driven_demos(demos: int = 12, seed: int = 5):
+    """x0 moves to the origin on its own timing and width; x1 is driven by it, ẋ1 = −2 x1 + 3 x0 (integrated
+    along each demo); x2 is a mechanism of its own. x1's velocity is a linear function of (x0, x1)."""
+    rng = np.random.default_rng(seed)
+    t = np.arange(0.0, 8.0, 0.01)
+
+    def smooth(delay, duration, width):
+        u = np.clip((t - delay) / duration, 0, 1)
+        return width * (1 - u * u * (3 - 2 * u)), -width * 6 * u * (1 - u) / duration
+
+    xs, vs = [], []
+    for _ in range(demos):
+        x0, v0 = smooth(rng.uniform(0, 1.5), rng.uniform(3, 5), rng.uniform(0.7, 1.3))
+        x2, v2 = smooth(rng.uniform(0, 1.5), rng.uniform(3, 5), rng.uniform(0.7, 1.3))
+        x1 = np.empty_like(t)
+        x1[0] = rng.uniform(-0.5, 0.5)
+        for k in range(len(t) - 1):              # the exact step of ẋ1 = −2 x1 + 3 x0 for x0 held over dt
+            dt = t[k + 1] - t[k]
+            x1[k + 1] = x1[k] * np.exp(-2 * dt) + 1.5 * x0[k] * (1 - np.exp(-2 * dt))
+        v1 = -2 * x1 + 3 * x0
+        xs.append(np.column_stack([x0, x1, x2]))
+        vs.append(np.column_stack([v0, v1, v2]))
+    return from_arrays(np.array(xs), np.array(vs), t=t, target=np.zeros(3))
+
+
+def test_a_driven_coordinate_reads_its_driver_and_nothing_else():
+    """Step 6 on single-coordinate subsystems: x1, whose velocity is −2 x1 + 3 x0, reads x0; x2, a
+    mechanism of its own, reads nothing (a coordinate that fits it only by chance raises the held-out error)."""
+    from lpvds.autolayout import linear_reads
+    demos = driven_demos()
+    singles = Layout(3, tuple(Subsystem((i,)) for i in range(3)), "singles")
+    reads = {s.owns: s.reads for s in linear_reads(demos, singles).subsystems}
+    assert reads[(1,)] == (0,)
+    assert reads[(2,)] == ()
+
+
+def test_the_bordered_linear_fits_equal_their_direct_solves():
+    """linear_heldout_added (one block elimination per candidate) gives the held-out error of each
+    candidate's own least-squares fit; adding x1's driver lowers x1's error to almost nothing."""
+    from lpvds.autolayout import _fold_grams, linear_heldout, linear_heldout_added
+    grams = _fold_grams(driven_demos())
+    fast = linear_heldout_added(grams, [1], [1], [0, 2])
+    direct = np.array([linear_heldout(grams, [1, j], [1]) for j in (0, 2)])
+    np.testing.assert_allclose(fast, direct, rtol=1e-9, atol=1e-12)
+    assert direct[0] < 1e-3 < linear_heldout(grams, [1], [1])

@@ -95,13 +95,30 @@ def _lmi_top(part, xi):
 
 def nudge_lmi(model, i, k, target):
     """The model with A_k of subsystem i shifted by c I so that L_ik's largest eigenvalue is
-    ``target`` (Newton on c: λ_max grows by 2 v_xᵀ P v_x per unit of c)."""
-    part, p = model.parts[i], model.layout.subsystems[i].p
-    A = part.A.copy()
-    for _ in range(8):
-        lam, v = _lmi_top(dataclasses.replace(part, A=A), model.xi)
-        vx = v[k, p:]
-        A[k] = A[k] + (target - lam[k]) / (2 * vx @ part.P @ vx) * np.eye(len(A[k]))
+    ``target``: λ_max grows with c (by 2 v_xᵀ P v_x per unit, ≥ 0), so c is bracketed and bisected
+    (Newton on c overshoots when the top eigenvector lies almost wholly in the reads' block)."""
+    part = model.parts[i]
+    A0 = part.A.copy()
+
+    def shifted(c):
+        A = A0.copy()
+        A[k] = A0[k] + c * np.eye(len(A0[k]))
+        return A
+
+    def top(c):
+        return _lmi_top(dataclasses.replace(part, A=shifted(c)), model.xi)[0][k]
+
+    lo, hi = -1e-6, 1e-6
+    while top(lo) > target:
+        lo *= 2
+    while top(hi) < target:
+        hi *= 2
+    for _ in range(200):
+        mid = 0.5 * (lo + hi)
+        if mid in (lo, hi):
+            break
+        lo, hi = (mid, hi) if top(mid) < target else (lo, mid)
+    A = shifted(hi if target > 0 else lo)      # the bracket's end on the target's side of 0
     parts = list(model.parts)
     parts[i] = dataclasses.replace(part, A=A)
     return dataclasses.replace(model, parts=parts)
