@@ -58,7 +58,7 @@ class SolverSettings:
     n_components: int | str = "auto"
     seed: int = 0
     d_max: float = 10.0
-    rho: float = 0.1   # the negotiation's ADMM penalty ρ (NegotiationSettings.rho is this default; 0.1: on G1 reach 12% lower error than 0.3, the 7-D tasks within 0.4%)
+    rho: float = 0.3   # the negotiation's ADMM penalty ρ (NegotiationSettings.rho is this default)
     xi_terminal: float | None = None
     terminal_radius: float = 0.7
     gating: str = "own"

@@ -408,9 +408,8 @@ def test_budgets_move_between_rounds_and_close_most_of_the_gap(coupled_case, neg
 
 
 #: the compositional fit is within this factor of the coupled optimum on the per-joint A_COUPLED
-#: case (measured after the default six rounds: 1.092 at the default ρ = 0.1; 1.0024 at ρ = 0.3,
-#: which fits G1 reach 12 % worse)
-FACTOR = 1.1
+#: case (measured: 1.0024 after the default six rounds)
+FACTOR = 1.02
 
 
 def test_compositional_fit_is_within_a_factor_of_the_coupled_optimum(negotiated, coupled_fit):
