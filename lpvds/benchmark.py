@@ -24,8 +24,10 @@ from lpvds.layout import Layout, per_arm
 from lpvds.learner import LPVDS
 from lpvds.stacking import stack_arms
 
-COLUMNS = ("data", "n", "layout", "method", "K", "fit_rel_error", "rmse", "dtw", "certified", "margin", "wall_s",
-           "makespan_s", "workers")
+#: a row's keys: fit_rel_error is the model's (σ f), fit_rel_error_f that of f alone; time_ratio the worst
+#: rollout's time to converge over its demo's (None without a speed factor)
+COLUMNS = ("data", "n", "layout", "method", "K", "fit_rel_error", "fit_rel_error_f", "time_ratio", "rmse", "dtw",
+           "certified", "margin", "wall_s", "makespan_s", "workers")
 
 
 OFFSET_S = 2.0
@@ -70,6 +72,8 @@ def run_row(demos: Demos, name: str, layout, method: str, *, workers: int = 1) -
     scores = score_rollouts(est.model_, demos)
     return {"data": name, "n": est.model_.n, "layout": est.layout_.name, "method": method,
             "K": max(p.mixture.n_components for p in est.model_.parts), "fit_rel_error": est.fit_rel_error_,
+            "fit_rel_error_f": est.fit_rel_error_lpv_,
+            "time_ratio": None if est.speed_fit_ is None else float(est.speed_fit_.summary()["ratio_after"]),
             "rmse": scores.rmse, "dtw": scores.dtw, "converged": bool(scores.converged == 1.0),
             "converged_fraction": scores.converged,
             "certified": bool(est.certificate_.certified), "margin": est.certificate_.margin, "wall_s": wall,
@@ -93,14 +97,18 @@ def fitted_exponents(rows: list[dict]) -> dict:
 
 def table(rows: list[dict]) -> str:
     """The rows as a fixed-width text table, one line each (times in [s])."""
-    head = (f"{'data':<18} {'n':>3} {'layout':<12} {'method':<13} {'K':>2} {'fit':>7} {'RMSE':>7} {'DTW':>7} "
+    head = (f"{'data':<18} {'n':>3} {'layout':<12} {'method':<13} {'K':>2} {'fit':>7} {'fit f':>7} {'time×':>5} "
+            f"{'RMSE':>7} {'DTW':>7} "
             f"{'cert':>4} {'margin':>8} {'wall s':>8} {'makespan s':>10} {'workers':>7}")
     lines = [head, "-" * len(head)]
     for r in rows:
         lay = r["layout"] if len(r["layout"]) <= 12 else r["layout"][:9] + "..."
-        lines.append(f"{r['data'][:18]:<18} {r['n']:>3} {lay:<12} {r['method']:<13} {r['K']:>2} {r['fit_rel_error']:>7.4f} "
-                     f"{r['rmse']:>7.3f} {r['dtw']:>7.3f} {'yes' if r['certified'] else 'NO':>4} {r['margin']:>8.1e} "
-                     f"{r['wall_s']:>8.2f} {r['makespan_s']:>10.2f} {r['workers']:>7}")
+        time = "-" if r.get("time_ratio") is None else f"{r['time_ratio']:.2f}"
+        fit_f = "-" if r.get("fit_rel_error_f") is None else f"{r['fit_rel_error_f']:.4f}"
+        lines.append(f"{r['data'][:18]:<18} {r['n']:>3} {lay:<12} {r['method']:<13} {r['K']:>2} "
+                     f"{r['fit_rel_error']:>7.4f} {fit_f:>7} {time:>5} {r['rmse']:>7.3f} {r['dtw']:>7.3f} "
+                     f"{'yes' if r['certified'] else 'NO':>4} {r['margin']:>8.1e} {r['wall_s']:>8.2f} "
+                     f"{r['makespan_s']:>10.2f} {r['workers']:>7}")
     return "\n".join(lines)
 
 

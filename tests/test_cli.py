@@ -91,9 +91,13 @@ def test_bench_rows_and_compare(tmp_path):
     rows = json.loads(out.read_text())["rows"]
     assert [(row["method"], row["layout"]) for row in rows] == [("compositional", "per-joint"), ("compositional", "auto"),
                                                                 ("lstsq", "monolithic")]
-    for key in ("n", "layout", "method", "certified", "fit_rel_error", "wall_s", "makespan_s"):
+    for key in ("n", "layout", "method", "certified", "fit_rel_error", "fit_rel_error_f", "time_ratio", "wall_s",
+                "makespan_s"):
         assert all(key in row for row in rows)
     assert rows[0]["certified"] and rows[1]["certified"] and rows[2]["fit_rel_error"] <= rows[0]["fit_rel_error"]
+    # the speed factor re-times f: σ f and f alone both reported, and its timing (none without σ: lstsq)
+    assert all(0 < row["fit_rel_error_f"] < 1 for row in rows)
+    assert rows[0]["time_ratio"] <= 1.2 and rows[2]["time_ratio"] is None
     assert png.read_bytes()[:4] == b"\x89PNG"
     c = lpvds("bench", "--compare", out, out)
     assert c.returncode == 0 and c.stdout.count("1.00") >= 4
