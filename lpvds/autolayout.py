@@ -160,6 +160,20 @@ def screen_gains(residual: np.ndarray, bins: np.ndarray, folds: np.ndarray, cand
     return gains
 
 
+def folded_samples(demos: Demos, n_folds: int, max_samples: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Samples for held-out fits: every s-th of each demo (about ``max_samples`` in all), positions
+    relative to the target X (S, n) and velocities Y (S, n), both divided by the positions' standard
+    deviation per coordinate, and each sample's fold (S,) (demo d in fold d mod n_folds)."""
+    stride = max(1, sum(len(x) for x in demos.x) // max_samples)
+    X = np.concatenate([x[::stride] for x in demos.x]) - demos.target
+    Y = np.concatenate([v[::stride] for v in demos.x_dot])
+    folds = np.concatenate([np.full(len(x[::stride]), d % n_folds) for d, x in enumerate(demos.x)])
+    scale = X.std(axis=0)
+    scale[scale < 1e-12 * max(1.0, scale.max())] = 1.0
+    X, Y = X / scale, Y / scale
+    return X, Y, folds
+
+
 def explaining_reads(demos: Demos, layout: Layout, *, read_gain: float = 0.15, max_samples: int = 1000,
                      n_folds: int = 5, screen: int | None = 16) -> Layout:
     """The layout with, for each subsystem, the coordinates added to its reads that it needs to
@@ -171,13 +185,7 @@ def explaining_reads(demos: Demos, layout: Layout, *, read_gain: float = 0.15, m
     no more than that are left, or with None. So each step costs a screen of O(S · n) bincounts and
     at most ``screen`` k-NN fits: O(n) k-NN fits in all (n/7 subsystems) instead of O(n²) (each
     subsystem trying all n coordinates)."""
-    stride = max(1, sum(len(x) for x in demos.x) // max_samples)
-    X = np.concatenate([x[::stride] for x in demos.x]) - demos.target
-    Y = np.concatenate([v[::stride] for v in demos.x_dot])
-    folds = np.concatenate([np.full(len(x[::stride]), d % n_folds) for d, x in enumerate(demos.x)])
-    scale = X.std(axis=0)
-    scale[scale < 1e-12 * max(1.0, scale.max())] = 1.0
-    X, Y = X / scale, Y / scale
+    X, Y, folds = folded_samples(demos, n_folds, max_samples)
     bins = quantile_bins(X) if screen is not None else None
     subs = []
     for sub in layout.subsystems:
@@ -199,16 +207,9 @@ def explaining_reads(demos: Demos, layout: Layout, *, read_gain: float = 0.15, m
 
 
 def _fold_grams(demos: Demos, n_folds: int = 5, max_samples: int = 2000) -> tuple[np.ndarray, ...]:
-    """Per fold (demo d in fold d mod n_folds) the Gram blocks of its samples: XX (F, n, n), XY (F, n, n),
-    YY (F, n) of positions relative to the target and velocities, each coordinate scaled to unit
-    standard deviation, and XX, XY summed over the folds (a fold's training blocks are those less its own)."""
-    stride = max(1, sum(len(x) for x in demos.x) // max_samples)
-    X = np.concatenate([x[::stride] for x in demos.x]) - demos.target
-    Y = np.concatenate([v[::stride] for v in demos.x_dot])
-    folds = np.concatenate([np.full(len(x[::stride]), d % n_folds) for d, x in enumerate(demos.x)])
-    scale = X.std(axis=0)
-    scale[scale < 1e-12 * max(1.0, scale.max())] = 1.0
-    X, Y = X / scale, Y / scale
+    """Per fold the Gram blocks of its samples (``folded_samples``): XX (F, n, n), XY (F, n, n), YY (F, n),
+    and XX, XY summed over the folds (a fold's training blocks are those less its own)."""
+    X, Y, folds = folded_samples(demos, n_folds, max_samples)
     ids = np.unique(folds)
     XX = np.stack([X[folds == f].T @ X[folds == f] for f in ids])
     XY = np.stack([X[folds == f].T @ Y[folds == f] for f in ids])
