@@ -52,13 +52,14 @@ where f was fitted to the demonstrated velocities q̇. The cost therefore also h
 and ``fit_speed`` raises its weight (×10 per step, then bisected) until the caller's guard
 (``limit``) keeps the factor as fitted, and then raises it further while the rollouts stay within
 ``target_ratio``. Three factors are fitted so (V alone, gated on the rate, gated on the state); of
-those within the target the one that changes f least at the demo states is kept.
+those within the target the one that changes f least at the demo states is kept. Where none is, the
+three are fitted again with the bound s_max raised (10 → 100 by default), and the better kept.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from functools import cached_property
 
 import numpy as np
@@ -67,6 +68,8 @@ from lpvds.mixture import Mixture, fit_mixture
 
 #: Default bound s_max on the speed factor.
 S_MAX = 10.0
+#: The bound it is raised to where S_MAX cannot bring the rollouts within the target (SpeedSettings.raise_to).
+S_MAX_RAISED = 100.0
 
 
 def spline_basis(t: np.ndarray, lo: float, hi: float, m: int) -> np.ndarray:
@@ -279,7 +282,10 @@ class SpeedSettings:
     distort the velocities at the demo states); smooth: weight of the second differences of the
     coefficients; tol: convergence radius [data unit]; peak_ratio: rollouts of s f no faster than
     this × the demonstrated peak speed (peak_slack: where f alone is faster, s ≤ 1 + peak_slack);
-    rtol: of the rollouts; gate_components: K of the gate γ (1: s depends on V alone; on the state at
+    raise_to: where no factor within s_max brings the rollouts within target_ratio, the fit is redone with
+    s ≤ raise_to and the better of the two kept (None: never; an f that decays exponentially where the
+    demonstrator stopped in finite time can need more than 10× near the target: G1's monolithic f rolls out
+    10.7× slower than its demos); rtol: of the rollouts; gate_components: K of the gate γ (1: s depends on V alone; on the state at
     most one per demo and rollout that leaves them); gates: the kinds of gate fitted besides K = 1
     ("rate": on f's decay rate, needs fit_speed's rate; "state": a mixture on the state);
     faithful: within the target, raise the velocity weight further (:func:`_faithful`: ×10 up to
@@ -293,6 +299,7 @@ class SpeedSettings:
     velocity_points: demo states it is evaluated on (evenly thinned)."""
 
     s_max: float = S_MAX
+    raise_to: float | None = S_MAX_RAISED
     intervals: int = 24
     gate_components: int = 12
     gates: tuple[str, ...] = ("rate", "state")
@@ -447,21 +454,36 @@ def fit_speed(f_scaled, V_scaled, demos_x: list[np.ndarray], demos_t: list[np.nd
     ``target_ratio`` of the demos' times the one that changes f least at the demo states (velocity
     error) is kept, and when none is, the briskest. Each is refitted with the velocity term weighted more
     (:func:`_search`) while the guard pulls it toward 1; the one kept, within the target, then as
-    long as it stays there (:func:`_faithful`)."""
+    long as it stays there (:func:`_faithful`). When none is within the target, all is redone with the
+    bound ``settings.raise_to`` on the same rollouts, and the better kept (within the target, else brisker)."""
     limit = limit or (lambda speed: speed)
     runs = _rollouts(f_scaled, V_scaled, demos_x, demos_t, scale, settings, demos_x_dot, rate)
-    within = settings.target_ratio + 0.01
-    gates = [g for g in settings.gates if g != "rate" or rate is not None] if settings.gate_components > 1 else []
-    problems = [runs(1, None)] + [runs(settings.gate_components, g) for g in gates]
-    cands = [(problem, _search(problem, limit, settings)) for problem in problems]   # (problem, (w, fit, kept))
+    best = _fit_bounded(runs, limit, settings, rate is not None)
+    if settings.raise_to is not None and settings.raise_to > settings.s_max and _rank(best, settings)[0] > 0:
+        raised = _fit_bounded(runs, limit, replace(settings, s_max=settings.raise_to), rate is not None)
+        best = min(best, raised, key=lambda b: _rank(b, settings))
+    return best
 
-    def error(c):
-        fit, kept = c[1][1:]
-        return fit.velocity_error(kept) if fit.velocity_error is not None else 0.0
+
+def _rank(fitted: tuple[SpeedFit, SpeedFactor | None], st: SpeedSettings) -> tuple[float, float]:
+    """(0 within the target, else the kept factor's ratio to 2 decimals; velocity error at the demo
+    states): smaller is better."""
+    fit, kept = fitted
+    ratio = fit.ratio(kept)
+    error = fit.velocity_error(kept) if fit.velocity_error is not None else 0.0
+    return (0.0 if ratio <= st.target_ratio + 0.01 else round(ratio, 2), error)
+
+
+def _fit_bounded(runs, limit, settings: SpeedSettings, has_rate: bool) -> tuple[SpeedFit, SpeedFactor | None]:
+    """:func:`fit_speed` with s ≤ settings.s_max: (the fit, the factor kept)."""
+    within = settings.target_ratio + 0.01
+    gates = [g for g in settings.gates if g != "rate" or has_rate] if settings.gate_components > 1 else []
+    problems = [runs(1, None, settings)] + [runs(settings.gate_components, g, settings) for g in gates]
+    cands = [(problem, _search(problem, limit, settings)) for problem in problems]   # (problem, (w, fit, kept))
     good = [c for c in cands if c[1][1].ratio(c[1][2]) <= within]
     if not good:
-        return min(cands, key=lambda c: (round(c[1][1].ratio(c[1][2]), 2), error(c)))[1][1:]
-    problem, best = min(good, key=error)
+        return min((c[1][1:] for c in cands), key=lambda b: _rank(b, settings))
+    problem, best = min(good, key=lambda c: _rank(c[1][1:], settings))
     if settings.faithful and best[2] is best[1].speed:
         best = _faithful(problem, limit, settings, best)
     return best[1:]
@@ -527,7 +549,7 @@ def _faithful(problem, limit, st: SpeedSettings, best):
 
 def _rollouts(f_scaled, V_scaled, demos_x, demos_t, scale, settings, demos_x_dot, rate=None):
     """f's rollouts from the demo starts and the demos' levels of V, computed once; returns a function
-    of the gate's K that returns a function of the velocity term's weight that fits the factor on
+    of the gate's K, its kind and the settings (by default ``settings``; e.g. another s_max) that returns a function of the velocity term's weight that fits the factor on
     them (a SpeedFit)."""
     st = settings
     if demos_x_dot is None:
@@ -553,15 +575,15 @@ def _rollouts(f_scaled, V_scaled, demos_x, demos_t, scale, settings, demos_x_dot
     base_idx = [_converge_index(np.linalg.norm(y[:, d] * scale, axis=1), r) for d, r in enumerate(radius)]
     base_s = np.array([tau[min(k, len(tau) - 1)] for k in base_idx])
     if np.max(base_s / demo_s) <= st.target_ratio:  # f alone is as brisk as the demos: no factor (σ ≡ 1)
-        return lambda K, gate: (lambda w: SpeedFit(None, base_s, demo_s, base_s))
+        return lambda K, gate, bounded=st: (lambda w: SpeedFit(None, base_s, demo_s, base_s))
     roll_ell = [np.log(np.maximum(V_scaled(y[:k + 1, d]), 1e-300)) for d, k in enumerate(base_idx)]
     # the velocity term's samples: the demo states (evenly thinned), f there and the demonstrated velocity
     xs, vs = np.concatenate(demos_x), np.concatenate(demos_x_dot)
     stride = max(1, len(xs) // st.velocity_points)
     xs, vs = xs[::stride], vs[::stride]
     samples = (xs, np.log(np.maximum(V_scaled(xs), 1e-300)), f_scaled(xs) * scale, vs * scale)
-    return lambda K, gate: _fit_factor(K, gate, st, demos_x, scale, peak, demo_s, demo_ell, demo_dt, tau, y, base_s,
-                                       roll_ell, samples, rate)
+    return lambda K, gate, bounded=st: _fit_factor(K, gate, bounded, demos_x, scale, peak, demo_s, demo_ell, demo_dt,
+                                                   tau, y, base_s, roll_ell, samples, rate)
 
 
 def _off_demos(demos_x: list[np.ndarray], runs: list[np.ndarray], rel: float) -> list[np.ndarray]:

@@ -15,6 +15,7 @@ import pytest
 from lpvds.certificate import TOLERANCE, check, vdot_ratio
 from lpvds.errors import ModelFileError
 from lpvds.examples import OPENBOX
+from lpvds.speed import S_MAX, S_MAX_RAISED
 from lpvds.field import PaddedField
 from lpvds.layout import parse_layout
 from lpvds.mixture import Mixture
@@ -227,7 +228,8 @@ def example():
 def test_default_learn_has_a_speed_factor_and_is_certified(example):
     est, _ = example
     model, cert = est.model_, est.certificate_
-    assert model.speed is not None and 1.0 <= model.provenance["speed"]["s_max"] <= est.speed_max
+    assert est.speed_max is None    # the default: 10, raised to 100 only where 10 misses the timing
+    assert model.speed is not None and 1.0 <= model.provenance["speed"]["s_max"] <= S_MAX
     assert model.provenance["speed"]["s_max"] == pytest.approx(model.speed.s_max)
     assert cert.certified and cert.failures == ()
     assert cert.speed_min == pytest.approx(1.0 / model.speed.pace.max()) and cert.speed_min >= 1.0
@@ -550,6 +552,33 @@ def test_gate_on_the_decay_rate_speeds_up_only_where_f_creeps():
     x_a = xs[0][::20]
     sigma_a = kept(_v(x_a), x_a, _slow_y_rate(x_a))
     assert sigma_a.max() < 1.1
+
+
+def _creeping_y(x):
+    """f = −diag(1, 0.04) x: along y the field decays 25× slower than along x."""
+    return -x * np.array([1.0, 0.04])
+
+
+def _creeping_y_rate(x):
+    return decay_rate(_v(x), np.sum(2 * x * _creeping_y(x), axis=1))
+
+
+def test_the_bound_is_raised_where_ten_cannot_bring_a_creeping_rollout_in_time():
+    """Demo B (down the y axis) moves 25× faster than f there, which no σ ≤ 10 can make up; the fit
+    then tries σ ≤ 100 on the same rollouts and keeps that factor: within the target, σ ≥ 1 (every pace in
+    (0, 1]) and at most 100. A bound the caller sets is never raised."""
+    from lpvds.speed import SpeedSettings, fit_speed
+    t = np.arange(0.0, 20.0, 0.005)
+    xs = [np.outer(np.exp(-t), [3.0, 0.0]), np.outer(np.exp(-t), [0.0, 3.0])]
+    vs = [-xs[0], -xs[1]]
+    args = (_creeping_y, _v, xs, [t, t], np.ones(2))
+    fixed, kept_fixed = fit_speed(*args, SpeedSettings(raise_to=None), vs, rate=_creeping_y_rate)
+    assert fixed.ratio(kept_fixed) > 1.5 and (kept_fixed is None or kept_fixed.s_max <= S_MAX * (1 + 1e-9))
+    fit, kept = fit_speed(*args, SpeedSettings(), vs, rate=_creeping_y_rate)
+    assert fit.base_s[1] / fit.demo_s[1] > 10.0                   # f alone: B's rollout > 10× too slow
+    assert kept is not None and fit.ratio(kept) <= SpeedSettings().target_ratio + 0.01
+    assert S_MAX < kept.s_max <= S_MAX_RAISED * (1 + 1e-9) and kept.pace.max() <= 1.0 and kept.pace.min() > 0
+    assert fit.velocity_error(kept) < fixed.velocity_error(kept_fixed)
 
 
 @pytest.fixture(scope="module")
