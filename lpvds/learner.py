@@ -32,7 +32,7 @@ from lpvds.metrics import mse, relative_error
 from lpvds.model import Model, SubsystemModel
 from lpvds.negotiation import NegotiationSettings, RoundReport, SolveRequest, negotiate
 from lpvds.preprocessing import MAX_POINTS, TrainingSet, training_set
-from lpvds.speed import SpeedSettings, fit_speed
+from lpvds.speed import PEAK_RELAXED, SpeedSettings, fit_speed
 from lpvds.subsystem import SolverSettings, SubsystemData, SubsystemSolution, SubsystemSolver
 from lpvds.verify import check_model_fit, data_digest
 
@@ -198,7 +198,8 @@ class LPVDS(RegressorMixin, BaseEstimator):
     speed: fit the speed factor σ(V) ≥ 1 of ẋ = σ f (:mod:`lpvds.speed`) so that rollouts from the
     demo starts take about as long as the demos (True, the default; False: σ ≡ 1; never for "lstsq");
     speed_max: its bound (None, the default: S_MAX = 10, raised to S_MAX_RAISED = 100 where 10 cannot bring
-    the rollouts within 1.1× the demos' time; a number: that bound, never raised). gating: what each subsystem's mixture activations γ_k read, "inputs"
+    the rollouts within 1.1× the demos' time; a number: that bound, never raised; either way, where the
+    bound cannot, the rollouts may then run up to PEAK_RELAXED = 1.5× the demonstrated peak speed). gating: what each subsystem's mixture activations γ_k read, "inputs"
     (its own coordinates and those it reads, z_i = (x_i, w_i)) or "own" (x_i alone); the
     certificate holds either way (:func:`lpvds.subsystem.gate_input`). mixture ("position" or
     "direction": γ fitted on the positions alone or also on the direction of motion), k_max (the
@@ -402,7 +403,8 @@ class LPVDS(RegressorMixin, BaseEstimator):
             sc = ts.scaling
             self.speed_fit_, model.speed = fit_speed(
                 model.f_lpv_scaled, model.V_scaled, [sc.to_scaled(x) for x in demos.x], list(demos.t), sc.scale,
-                SpeedSettings() if self.speed_max is None else SpeedSettings(s_max=self.speed_max, raise_to=None),
+                SpeedSettings() if self.speed_max is None else SpeedSettings(
+                    s_max=self.speed_max, relaxed=((self.speed_max, PEAK_RELAXED),)),
                 [v / sc.scale for v in demos.x_dot],
                 limit=lambda speed: limit_speed(speed, model, ts), rate=model.decay_rate_scaled)
         model.provenance["speed"] = ({**self.speed_fit_.summary(),

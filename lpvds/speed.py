@@ -53,7 +53,8 @@ and ``fit_speed`` raises its weight (×10 per step, then bisected) until the cal
 (``limit``) keeps the factor as fitted, and then raises it further while the rollouts stay within
 ``target_ratio``. Three factors are fitted so (V alone, gated on the rate, gated on the state); of
 those within the target the one that changes f least at the demo states is kept. Where none is, the
-three are fitted again with the bound s_max raised (10 → 100 by default), and the better kept.
+three are fitted again with the bounds relaxed (s ≤ 100, then rollouts up to 1.5× the demonstrated
+peak speed), and the best kept.
 """
 
 from __future__ import annotations
@@ -68,8 +69,10 @@ from lpvds.mixture import Mixture, fit_mixture
 
 #: Default bound s_max on the speed factor.
 S_MAX = 10.0
-#: The bound it is raised to where S_MAX cannot bring the rollouts within the target (SpeedSettings.raise_to).
+#: The bound it is raised to where S_MAX cannot bring the rollouts within the target (SpeedSettings.relaxed).
 S_MAX_RAISED = 100.0
+#: Then, where that cannot either, the rollouts may run this × the demonstrated peak speed.
+PEAK_RELAXED = 1.5
 
 
 def spline_basis(t: np.ndarray, lo: float, hi: float, m: int) -> np.ndarray:
@@ -282,10 +285,11 @@ class SpeedSettings:
     distort the velocities at the demo states); smooth: weight of the second differences of the
     coefficients; tol: convergence radius [data unit]; peak_ratio: rollouts of s f no faster than
     this × the demonstrated peak speed (peak_slack: where f alone is faster, s ≤ 1 + peak_slack);
-    raise_to: where no factor within s_max brings the rollouts within target_ratio, the fit is redone with
-    s ≤ raise_to and the better of the two kept (None: never; an f that decays exponentially where the
-    demonstrator stopped in finite time can need more than 10× near the target: G1's monolithic f rolls out
-    10.7× slower than its demos); rtol: of the rollouts; gate_components: K of the gate γ (1: s depends on V alone; on the state at
+    relaxed: (s_max, peak_ratio) pairs tried in turn while no factor brings the rollouts within
+    target_ratio, the best kept (an f that decays exponentially where the demonstrator stopped in
+    finite time can need σ > 10 near the target: G1's monolithic f rolls out 10.7× slower than its
+    demos; and where rollouts from different starts pass the same levels of V and r at different speeds,
+    the peak rows of the fast ones keep the slow ones slow: Baxter's monolithic carry); rtol: of the rollouts; gate_components: K of the gate γ (1: s depends on V alone; on the state at
     most one per demo and rollout that leaves them); gates: the kinds of gate fitted besides K = 1
     ("rate": on f's decay rate, needs fit_speed's rate; "state": a mixture on the state);
     faithful: within the target, raise the velocity weight further (:func:`_faithful`: ×10 up to
@@ -299,7 +303,7 @@ class SpeedSettings:
     velocity_points: demo states it is evaluated on (evenly thinned)."""
 
     s_max: float = S_MAX
-    raise_to: float | None = S_MAX_RAISED
+    relaxed: tuple[tuple[float, float], ...] = ((S_MAX_RAISED, 1.0), (S_MAX_RAISED, PEAK_RELAXED))
     intervals: int = 24
     gate_components: int = 12
     gates: tuple[str, ...] = ("rate", "state")
@@ -454,14 +458,17 @@ def fit_speed(f_scaled, V_scaled, demos_x: list[np.ndarray], demos_t: list[np.nd
     ``target_ratio`` of the demos' times the one that changes f least at the demo states (velocity
     error) is kept, and when none is, the briskest. Each is refitted with the velocity term weighted more
     (:func:`_search`) while the guard pulls it toward 1; the one kept, within the target, then as
-    long as it stays there (:func:`_faithful`). When none is within the target, all is redone with the
-    bound ``settings.raise_to`` on the same rollouts, and the better kept (within the target, else brisker)."""
+    long as it stays there (:func:`_faithful`). While none is within the target, all is redone on the
+    same rollouts with the next bounds of ``settings.relaxed``, and the best kept (within the target and
+    the least velocity error, else the briskest)."""
     limit = limit or (lambda speed: speed)
     runs = _rollouts(f_scaled, V_scaled, demos_x, demos_t, scale, settings, demos_x_dot, rate)
     best = _fit_bounded(runs, limit, settings, rate is not None)
-    if settings.raise_to is not None and settings.raise_to > settings.s_max and _rank(best, settings)[0] > 0:
-        raised = _fit_bounded(runs, limit, replace(settings, s_max=settings.raise_to), rate is not None)
-        best = min(best, raised, key=lambda b: _rank(b, settings))
+    for s_max, peak_ratio in settings.relaxed:
+        if _rank(best, settings)[0] == 0:
+            break
+        relaxed = replace(settings, s_max=max(s_max, settings.s_max), peak_ratio=max(peak_ratio, settings.peak_ratio))
+        best = min(best, _fit_bounded(runs, limit, relaxed, rate is not None), key=lambda b: _rank(b, settings))
     return best
 
 

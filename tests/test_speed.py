@@ -15,7 +15,7 @@ import pytest
 from lpvds.certificate import TOLERANCE, check, vdot_ratio
 from lpvds.errors import ModelFileError
 from lpvds.examples import OPENBOX
-from lpvds.speed import S_MAX, S_MAX_RAISED
+from lpvds.speed import PEAK_RELAXED, S_MAX, S_MAX_RAISED
 from lpvds.field import PaddedField
 from lpvds.layout import parse_layout
 from lpvds.mixture import Mixture
@@ -572,13 +572,35 @@ def test_the_bound_is_raised_where_ten_cannot_bring_a_creeping_rollout_in_time()
     xs = [np.outer(np.exp(-t), [3.0, 0.0]), np.outer(np.exp(-t), [0.0, 3.0])]
     vs = [-xs[0], -xs[1]]
     args = (_creeping_y, _v, xs, [t, t], np.ones(2))
-    fixed, kept_fixed = fit_speed(*args, SpeedSettings(raise_to=None), vs, rate=_creeping_y_rate)
+    fixed, kept_fixed = fit_speed(*args, SpeedSettings(relaxed=((S_MAX, PEAK_RELAXED),)), vs, rate=_creeping_y_rate)
     assert fixed.ratio(kept_fixed) > 1.5 and (kept_fixed is None or kept_fixed.s_max <= S_MAX * (1 + 1e-9))
     fit, kept = fit_speed(*args, SpeedSettings(), vs, rate=_creeping_y_rate)
     assert fit.base_s[1] / fit.demo_s[1] > 10.0                   # f alone: B's rollout > 10× too slow
     assert kept is not None and fit.ratio(kept) <= SpeedSettings().target_ratio + 0.01
     assert S_MAX < kept.s_max <= S_MAX_RAISED * (1 + 1e-9) and kept.pace.max() <= 1.0 and kept.pace.min() > 0
     assert fit.velocity_error(kept) < fixed.velocity_error(kept_fixed)
+
+
+def test_the_peak_bound_is_relaxed_where_no_bound_on_sigma_can_bring_a_long_path_in_time():
+    """f spirals in (3 rad/s of turn against 0.2 /s of decay): its path from the demo's start is ~15×
+    the demo's straight one, so at the demonstrated peak speed no σ brings it in within the target,
+    σ ≤ 10 (1.5×) or σ ≤ 100 (1.3×); allowed 1.5× the peak, it comes within 1.1×, σ ≥ 1 throughout."""
+    from lpvds.speed import SpeedSettings, fit_speed
+    A = np.array([[-0.2, -3.0], [3.0, -0.2]])
+
+    def spiral(x):
+        return x @ A.T
+
+    def rate(x):
+        return decay_rate(_v(x), np.sum(2 * x * spiral(x), axis=1))
+    t = np.arange(0.0, 20.0, 0.005)
+    xs = [np.outer(np.exp(-t), [3.0, 0.0])]
+    args = (spiral, _v, xs, [t], np.ones(2))
+    ratios = [fit.ratio(kept) for fit, kept in (fit_speed(*args, SpeedSettings(relaxed=rel), [-xs[0]], rate=rate)
+                                                for rel in ((), ((S_MAX_RAISED, 1.0),)))]
+    fit, kept = fit_speed(*args, SpeedSettings(), [-xs[0]], rate=rate)
+    assert ratios[0] > ratios[1] > 1.2 and fit.ratio(kept) <= SpeedSettings().target_ratio + 0.01
+    assert kept.pace.max() <= 1.0 and kept.pace.min() > 0
 
 
 @pytest.fixture(scope="module")

@@ -17,7 +17,7 @@ from lpvds.coordinator.backend import WORKER_TIMEOUT_S
 from lpvds.layout import coordinate_runs, default_layout
 from lpvds.negotiation import NegotiationSettings
 from lpvds.preprocessing import MAX_POINTS
-from lpvds.speed import S_MAX, S_MAX_RAISED
+from lpvds.speed import PEAK_RELAXED, S_MAX, S_MAX_RAISED
 from lpvds.subsystem import SolverSettings
 from lpvds.cli.common import (EXIT_NOT_CERTIFIED, EXIT_OK, add_tls_flags, exact_line, say, stoppable, ticking, to_json,
                               zenoh_conf)
@@ -311,7 +311,8 @@ def register(sub) -> None:
                          "(keeps the certificate; default on)")
     lp.add_argument("--speed-max", type=float, metavar="S",
                     help=f"bound on the speed factor σ (default: {S_MAX:g}, raised to {S_MAX_RAISED:g} where "
-                         f"{S_MAX:g} cannot bring the rollouts within 1.1× the demos' time)")
+                         f"{S_MAX:g} cannot bring the rollouts within 1.1× the demos' time; where the bound cannot "
+                         f"either, the rollouts may run {PEAK_RELAXED:g}× the demonstrated peak speed)")
     lp.add_argument("--gating", default=SolverSettings.gating, choices=["inputs", "own"],
                     help="what each subsystem's mixture activations read: inputs (its own joints and those it "
                          "reads) or own (its own joints alone); the certificate holds either way")
