@@ -289,7 +289,10 @@ class SpeedSettings:
     target_ratio, the best kept (an f that decays exponentially where the demonstrator stopped in
     finite time can need σ > 10 near the target: G1's monolithic f rolls out 10.7× slower than its
     demos; and where rollouts from different starts pass the same levels of V and r at different speeds,
-    the peak rows of the fast ones keep the slow ones slow: Baxter's monolithic carry); rtol: of the rollouts; gate_components: K of the gate γ (1: s depends on V alone; on the state at
+    the peak rows of the fast ones keep the slow ones slow: Baxter's monolithic carry); near_miss: a fit
+    within this ratio is replaced by a relaxed one only if that changes f no more at the demo states
+    (panda-stack's monolithic f missed by 0.004, and the relaxed bounds met it at 1.6× the velocity error
+    and 3× the demonstrated peak speed); rtol: of the rollouts; gate_components: K of the gate γ (1: s depends on V alone; on the state at
     most one per demo and rollout that leaves them); gates: the kinds of gate fitted besides K = 1
     ("rate": on f's decay rate, needs fit_speed's rate; "state": a mixture on the state);
     faithful: within the target, raise the velocity weight further (:func:`_faithful`: ×10 up to
@@ -304,6 +307,7 @@ class SpeedSettings:
 
     s_max: float = S_MAX
     relaxed: tuple[tuple[float, float], ...] = ((S_MAX_RAISED, 1.0), (S_MAX_RAISED, PEAK_RELAXED))
+    near_miss: float = 1.2
     intervals: int = 24
     gate_components: int = 12
     gates: tuple[str, ...] = ("rate", "state")
@@ -460,7 +464,7 @@ def fit_speed(f_scaled, V_scaled, demos_x: list[np.ndarray], demos_t: list[np.nd
     (:func:`_search`) while the guard pulls it toward 1; the one kept, within the target, then as
     long as it stays there (:func:`_faithful`). While none is within the target, all is redone on the
     same rollouts with the next bounds of ``settings.relaxed``, and the best kept (within the target and
-    the least velocity error, else the briskest)."""
+    the least velocity error, else the briskest; a near miss only by a fit as faithful)."""
     limit = limit or (lambda speed: speed)
     runs = _rollouts(f_scaled, V_scaled, demos_x, demos_t, scale, settings, demos_x_dot, rate)
     best = _fit_bounded(runs, limit, settings, rate is not None)
@@ -468,8 +472,17 @@ def fit_speed(f_scaled, V_scaled, demos_x: list[np.ndarray], demos_t: list[np.nd
         if _rank(best, settings)[0] == 0:
             break
         relaxed = replace(settings, s_max=max(s_max, settings.s_max), peak_ratio=max(peak_ratio, settings.peak_ratio))
-        best = min(best, _fit_bounded(runs, limit, relaxed, rate is not None), key=lambda b: _rank(b, settings))
+        candidate = _fit_bounded(runs, limit, relaxed, rate is not None)
+        if _replaces(candidate, best, settings):
+            best = candidate
     return best
+
+
+def _replaces(new, old, st: SpeedSettings) -> bool:
+    """Whether a fit under relaxed bounds replaces the one kept: it ranks better (:func:`_rank`), and, where
+    the kept one misses the target by little (ratio ≤ ``near_miss``), it changes f no more at the demo states."""
+    rank_new, rank_old = _rank(new, st), _rank(old, st)
+    return rank_new < rank_old and (rank_old[0] > st.near_miss or rank_new[1] <= rank_old[1])
 
 
 def _rank(fitted: tuple[SpeedFit, SpeedFactor | None], st: SpeedSettings) -> tuple[float, float]:

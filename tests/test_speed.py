@@ -603,6 +603,23 @@ def test_the_peak_bound_is_relaxed_where_no_bound_on_sigma_can_bring_a_long_path
     assert kept.pace.max() <= 1.0 and kept.pace.min() > 0
 
 
+def test_a_near_miss_is_replaced_only_by_a_fit_as_faithful():
+    """A fit under relaxed bounds replaces the kept one when it ranks better (within the target, else
+    brisker); where the kept one misses by little (≤ near_miss), only if it changes f no more."""
+    from lpvds.speed import SpeedFit, SpeedSettings, _replaces
+    st = SpeedSettings()
+
+    def fitted(ratio, error):      # σ ≡ 1 whose rollout takes ``ratio`` × its demo's time
+        return SpeedFit(None, np.array([ratio]), np.array([1.0]), np.array([ratio]),
+                        velocity_error=lambda speed: error), None
+    assert _replaces(fitted(1.10, 0.02), fitted(1.62, 0.16), st)          # far off: the brisker wins
+    assert _replaces(fitted(1.15, 0.17), fitted(1.23, 0.21), st)
+    assert _replaces(fitted(1.10, 0.30), fitted(1.30, 0.20), st)
+    assert not _replaces(fitted(1.10, 0.31), fitted(1.114, 0.20), st)    # a near miss, kept: more faithful
+    assert _replaces(fitted(1.10, 0.019), fitted(1.146, 0.17), st)
+    assert not _replaces(fitted(1.20, 0.01), fitted(1.15, 0.20), st)     # never a worse rank
+
+
 @pytest.fixture(scope="module")
 def xarm7():
     """The generated xArm7 pour recording (`lpvds record-demos xarm7 pour`'s defaults: 9 demos, seed 0)."""
