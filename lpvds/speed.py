@@ -292,7 +292,10 @@ class SpeedSettings:
     the peak rows of the fast ones keep the slow ones slow: Baxter's monolithic carry); near_miss: a fit
     within this ratio is replaced by a relaxed one only if that changes f no more at the demo states
     (panda-stack's monolithic f missed by 0.004, and the relaxed bounds met it at 1.6× the velocity error
-    and 3× the demonstrated peak speed); rtol: of the rollouts; gate_components: K of the gate γ (1: s depends on V alone; on the state at
+    and 3× the demonstrated peak speed); unfaithful: (ratio, slack): a fit within the target whose σf has
+    more than ratio × f's velocity error at the demo states + slack is tried under the relaxed bounds too (the
+    same f, 0.018 on Baxter's carry, got σf 0.071 within the target at σ ≤ 10 in one run, 0.018 under the relaxed
+    bounds in another); rtol: of the rollouts; gate_components: K of the gate γ (1: s depends on V alone; on the state at
     most one per demo and rollout that leaves them); gates: the kinds of gate fitted besides K = 1
     ("rate": on f's decay rate, needs fit_speed's rate; "state": a mixture on the state);
     faithful: within the target, raise the velocity weight further (:func:`_faithful`: ×10 up to
@@ -308,6 +311,7 @@ class SpeedSettings:
     s_max: float = S_MAX
     relaxed: tuple[tuple[float, float], ...] = ((S_MAX_RAISED, 1.0), (S_MAX_RAISED, PEAK_RELAXED))
     near_miss: float = 1.2
+    unfaithful: tuple[float, float] = (2.0, 0.01)
     intervals: int = 24
     gate_components: int = 12
     gates: tuple[str, ...] = ("rate", "state")
@@ -464,18 +468,29 @@ def fit_speed(f_scaled, V_scaled, demos_x: list[np.ndarray], demos_t: list[np.nd
     (:func:`_search`) while the guard pulls it toward 1; the one kept, within the target, then as
     long as it stays there (:func:`_faithful`). While none is within the target, all is redone on the
     same rollouts with the next bounds of ``settings.relaxed``, and the best kept (within the target and
-    the least velocity error, else the briskest; a near miss only by a fit as faithful)."""
+    the least velocity error, else the briskest; a near miss only by a fit as faithful); so is a fit within
+    the target whose σ changes f at the demo states far more than f's own error (``settings.unfaithful``)."""
     limit = limit or (lambda speed: speed)
     runs = _rollouts(f_scaled, V_scaled, demos_x, demos_t, scale, settings, demos_x_dot, rate)
     best = _fit_bounded(runs, limit, settings, rate is not None)
     for s_max, peak_ratio in settings.relaxed:
-        if _rank(best, settings)[0] == 0:
+        if _rank(best, settings)[0] == 0 and not _unfaithful(best, settings):
             break
         relaxed = replace(settings, s_max=max(s_max, settings.s_max), peak_ratio=max(peak_ratio, settings.peak_ratio))
         candidate = _fit_bounded(runs, limit, relaxed, rate is not None)
         if _replaces(candidate, best, settings):
             best = candidate
     return best
+
+
+def _unfaithful(fitted: tuple[SpeedFit, SpeedFactor | None], st: SpeedSettings) -> bool:
+    """Whether the kept factor changes f at the demo states by more than ``unfaithful`` = (ratio, slack):
+    σf's velocity error above ratio × f's + slack."""
+    fit, kept = fitted
+    if fit.velocity_error is None or kept is None:
+        return False
+    ratio, slack = st.unfaithful
+    return fit.velocity_error(kept) > ratio * fit.velocity_error(None) + slack
 
 
 def _replaces(new, old, st: SpeedSettings) -> bool:
