@@ -620,6 +620,21 @@ def test_a_near_miss_is_replaced_only_by_a_fit_as_faithful():
     assert not _replaces(fitted(1.20, 0.01), fitted(1.15, 0.20), st)     # never a worse rank
 
 
+def test_a_factor_that_changes_f_far_more_than_its_own_error_is_unfaithful():
+    """Within the target, a factor is tried under the relaxed bounds too when σf's velocity error at the
+    demo states exceeds 2 × f's + 0.01 (Baxter's monolithic f 0.018: σf 0.071 is, 0.030 is not)."""
+    from lpvds.speed import SpeedFactor, SpeedFit, SpeedSettings, _unfaithful
+    factor = SpeedFactor(0.0, 1.0, np.full(3, 0.5))
+
+    def fitted(error_f, error_sigma):
+        return SpeedFit(factor, np.array([3.0]), np.array([1.0]), np.array([1.1]),
+                        velocity_error=lambda speed: error_f if speed is None else error_sigma), factor
+    st = SpeedSettings()
+    assert _unfaithful(fitted(0.018, 0.071), st) and not _unfaithful(fitted(0.018, 0.030), st)
+    assert not _unfaithful(fitted(0.0015, 0.004), st)                    # tiny either way: the slack
+    assert not _unfaithful((fitted(0.018, 0.071)[0], None), st)          # σ ≡ 1 changes nothing
+
+
 @pytest.fixture(scope="module")
 def xarm7():
     """The generated xArm7 pour recording (`lpvds record-demos xarm7 pour`'s defaults: 9 demos, seed 0)."""
