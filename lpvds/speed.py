@@ -347,6 +347,7 @@ class SpeedFit:
     fitted_s: np.ndarray
     times: np.ndarray | None = None    # (D, K (m + 2)): f's rollout d's time in each feature γ_k B_j [s]
     velocity_error: object = None      # SpeedFactor | None → Σ‖q̇ − s f‖² / Σ‖q̇‖² at the (thinned) demo states
+    bounds: tuple[float, float] = (S_MAX, 1.0)   # the (s_max, peak_ratio) it was fitted under
 
     def ratio(self, speed: SpeedFactor | None) -> float:
         """Max over demos of (rollout time of σ f) / (demo time) for ``speed``: this fit's factor or one
@@ -357,14 +358,16 @@ class SpeedFit:
 
     def summary(self) -> dict:
         """{s_min, s_max (dimensionless), ratio_before, ratio_after (rollout / demo time), gate_components,
-        gate ("rate": on f's decay rate, "state": a mixture on the state, "none": V alone)}."""
+        gate ("rate": on f's decay rate, "state": a mixture on the state, "none": V alone), bound (the
+        bound on s it was fitted under), peak_ratio (its rollouts' bound, × the demonstrated peak speed)}."""
         sp = self.speed
         lo, hi = (1.0, 1.0) if sp is None else (sp.s_min, sp.s_max)
         gate = "none" if sp is None or len(sp.pace) == 1 else ("rate" if sp.rate is not None else "state")
         return {"s_min": lo, "s_max": hi,
                 "ratio_before": float(np.max(self.base_s / self.demo_s)),
                 "ratio_after": float(np.max(self.fitted_s / self.demo_s)),
-                "gate_components": 0 if sp is None else len(sp.pace), "gate": gate}
+                "gate_components": 0 if sp is None else len(sp.pace), "gate": gate,
+                "bound": float(self.bounds[0]), "peak_ratio": float(self.bounds[1])}
 
 
 def _converge_index(dist: np.ndarray, tol: float) -> int:
@@ -610,7 +613,8 @@ def _rollouts(f_scaled, V_scaled, demos_x, demos_t, scale, settings, demos_x_dot
     base_idx = [_converge_index(np.linalg.norm(y[:, d] * scale, axis=1), r) for d, r in enumerate(radius)]
     base_s = np.array([tau[min(k, len(tau) - 1)] for k in base_idx])
     if np.max(base_s / demo_s) <= st.target_ratio:  # f alone is as brisk as the demos: no factor (σ ≡ 1)
-        return lambda K, gate, bounded=st: (lambda w: SpeedFit(None, base_s, demo_s, base_s))
+        return lambda K, gate, bounded=st: (lambda w: SpeedFit(None, base_s, demo_s, base_s,
+                                                               bounds=(bounded.s_max, bounded.peak_ratio)))
     roll_ell = [np.log(np.maximum(V_scaled(y[:k + 1, d]), 1e-300)) for d, k in enumerate(base_idx)]
     # the velocity term's samples: the demo states (evenly thinned), f there and the demonstrated velocity
     xs, vs = np.concatenate(demos_x), np.concatenate(demos_x_dot)
@@ -757,8 +761,9 @@ def _fit_factor(K, kind, st, demos_x, scale, peak, demo_s, demo_ell, demo_dt, ta
             theta = np.clip(step, lb, 1.0)
             u0 = np.asarray(G @ theta).ravel()
         if theta is None:        # the factor is a fit, not a certificate: without a solution, σ ≡ 1
-            return SpeedFit(None, base_s, demo_s, base_s, velocity_error=velocity_error)
+            return SpeedFit(None, base_s, demo_s, base_s, velocity_error=velocity_error,
+                            bounds=(st.s_max, st.peak_ratio))
         speed = SpeedFactor(lo, hi, np.clip((EK @ theta).reshape(K, m + 2), 1.0 / st.s_max, 1.0), gate, rate_range)
-        return SpeedFit(speed, base_s, demo_s, a @ theta, times, velocity_error)
+        return SpeedFit(speed, base_s, demo_s, a @ theta, times, velocity_error, (st.s_max, st.peak_ratio))
 
     return solve

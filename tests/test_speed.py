@@ -691,3 +691,14 @@ def test_readme_commands_xarm7_monolithic_is_brisk_and_certified(tmp_path):
     assert learned["speed"]["ratio_before"] > 1.2 and learned["speed"]["ratio_after"] <= 1.12
     assert not learned["speed"]["limited_by_fit"] and learned["speed"]["s_min"] >= 1.0
     assert Model.load(tmp_path / "xarm7.npz").certified
+
+
+def test_the_learn_output_says_when_the_bounds_were_relaxed():
+    """`lpvds learn` prints the bounds a factor was fitted under when they are not σ ≤ 10 at the peak."""
+    from lpvds.cli.learn import speed_line
+    sp = {"s_min": 1.0, "s_max": 9.5, "ratio_before": 3.0, "ratio_after": 1.1, "gate_components": 12, "gate": "rate",
+          "bound": S_MAX, "peak_ratio": 1.0}
+    assert "relaxed" not in speed_line(sp, True)
+    line = speed_line({**sp, "s_max": 60.0, "bound": S_MAX_RAISED, "peak_ratio": PEAK_RELAXED}, True)
+    assert "relaxed bounds, σ ≤ 100, rollouts up to 1.5 × the demonstrated peak speed" in line
+    assert "σ ≤ 100 (σ ≤ 10 missed" in speed_line({**sp, "s_max": 60.0, "bound": S_MAX_RAISED}, True)

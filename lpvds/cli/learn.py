@@ -51,8 +51,13 @@ def speed_line(sp: dict, fitted: bool) -> str:
         return f"speed factor: none needed (σ ≡ 1): {worst}"
     gate = {"rate": f", gated on f's decay rate ({sp.get('gate_components')} splines)",
             "state": f", gated on the state ({sp.get('gate_components')} components)"}.get(sp.get("gate"), "")
+    relaxed = ""
+    if sp.get("bound", S_MAX) > S_MAX or sp.get("peak_ratio", 1.0) > 1.0:
+        peak = f", rollouts up to {sp['peak_ratio']:g} × the demonstrated peak speed" if sp.get("peak_ratio", 1.0) > 1.0 else ""
+        relaxed = (f"; under relaxed bounds, σ ≤ {sp['bound']:g}{peak} (σ ≤ {S_MAX:g} missed the timing, or "
+                   f"changed f far more than f's own error)")
     return (f"speed factor σ in [{sp['s_min']:.2f}, {sp['s_max']:.2f}]{gate}: {worst} "
-            f"(without σ: {sp['ratio_before']:.2f} ×)")
+            f"(without σ: {sp['ratio_before']:.2f} ×){relaxed}")
 
 
 def uncertified_line(args) -> str:
