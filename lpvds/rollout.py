@@ -10,7 +10,8 @@ from scipy.integrate import solve_ivp
 
 @dataclass(frozen=True)
 class Rollout:
-    """t: (T,) s; q: (T, n) states in data units, sampled every ``dt`` until all converged or t_max."""
+    """t: (T,) s; q: (T, n) states in data units, sampled every ``dt`` until all converged or t_max, and
+    at that end (the last interval can be shorter)."""
 
     t: np.ndarray
     q: np.ndarray
@@ -42,6 +43,9 @@ def rollout(f, starts: np.ndarray, target: np.ndarray, *, t_max: float = 120.0, 
     sol = solve_ivp(rhs, (0.0, t_max), starts.ravel(), method="RK45", rtol=1e-7, atol=1e-9,
                     dense_output=True, events=[all_in, one_out])
     t_end = float(sol.t[-1])
-    t = np.arange(0.0, t_end + dt / 2, dt)
+    # every dt, and the end itself: a fast final approach (a speed factor near the target) can cross
+    # from outside tol to tol/2 within one dt, and the last state is the one that converged
+    t = np.arange(0.0, t_end, dt)
+    t = np.append(t, t_end) if not len(t) or t_end - t[-1] > 1e-12 else t
     y = sol.sol(t).T.reshape(len(t), D, n)
     return [Rollout(t, y[:, d]) for d in range(D)]
