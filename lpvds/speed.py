@@ -291,8 +291,8 @@ class SpeedSettings:
     demos; and where rollouts from different starts pass the same levels of V and r at different speeds,
     the peak rows of the fast ones keep the slow ones slow: Baxter's monolithic carry); near_miss: a fit
     within this ratio is replaced by a relaxed one only if that changes f no more at the demo states
-    (panda-stack's monolithic f missed by 0.004, and the relaxed bounds met it at 1.6× the velocity error
-    and 3× the demonstrated peak speed); unfaithful: (ratio, slack): a fit within the target whose σf has
+    (a few hundredths over the target are not worth a factor that changes the field more, and may run
+    faster than the demonstrator); unfaithful: (ratio, slack): a fit within the target whose σf has
     more than ratio × f's velocity error at the demo states + slack is tried under the relaxed bounds too (the
     same f, 0.018 on Baxter's carry, got σf 0.071 within the target at σ ≤ 10 in one run, 0.018 under the relaxed
     bounds in another); rtol: of the rollouts; gate_components: K of the gate γ (1: s depends on V alone; on the state at
