@@ -55,7 +55,7 @@ def main() -> int:
         viz.close_recording(viz.open_recording(rrd=Path(tmp) / "start.rrd"))
         sdk_s = time.perf_counter() - t0
         for name, mode, push in runs:
-            res = simulate(robot, model.f, q0, model.target, mode=mode, seconds=args.seconds, push=push)
+            res = simulate(robot, model.f, q0, model.target, mode=mode, seconds=args.seconds, push=push, grad=model.dV)
             t0 = time.perf_counter()
             rec = viz.open_recording(rrd=Path(tmp) / f"{mode}.rrd")
             viz.log_joint_series(rec, demos, res)

@@ -77,6 +77,12 @@ class Field:
             return self.model.f(q - self.target + self.model.target)
         return chain.velocity(q, self.model.f(q[chain.free] - self.target[chain.free] + self.model.target))
 
+    def grad(self, q: np.ndarray) -> np.ndarray | None:
+        """∇V at q (N,), V the model's Lyapunov function moved with the target (``trackable`` slows the DS along
+        V's level sets first); None for a model in a grasp's coordinates (its V is on the free joints: scaled as
+        a whole, the follower's joints keep the grasp)."""
+        return None if self.chain is not None else self.model.dV(q - self.target + self.model.target)
+
 
 def field_of(model, seq: int, source: str, target: np.ndarray | None, chain=None) -> Field:
     """The Field of a model toward ``target`` (N,) [rad] (None: the model's own attractor). For a model in a
@@ -195,7 +201,7 @@ class Runtime:
     def _command(self, field: Field) -> np.ndarray:
         """The velocity the loop commands from ``field`` at the robot's state, (n,) [rad/s]: no faster than
         it tracks (``runtime.simulation.trackable``, within the joints' velocity limits)."""
-        return trackable(field(self.q), self.q - field.target, v_max=self.robot.v_max)
+        return trackable(field(self.q), self.q - field.target, v_max=self.robot.v_max, grad=field.grad(self.q))
 
     def _begin_swap(self, new: Field, what: str) -> None:
         from lpvds.runtime.simulation import REACTIVE_RATE, mass_matrix

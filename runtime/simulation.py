@@ -23,13 +23,14 @@ let heavy, coupled arms (Baxter, with its shoulder's gravity at 64 % of its effo
 and wander instead of converging.
 
 The reactive loop follows the DS no faster than it can track: where the DS's local rate ‖f(q)‖ / ‖q − q*‖
-exceeds ``TRACKABLE_RATE`` (λ/4 = 30 1/s) the velocity is scaled down to it, and to half of every
-joint's velocity limit (``REACTIVE_SPEED``), as a whole (``trackable``). Near its
-target a learned DS can be far stiffer than that (the speed factor σ ≤ 10 and the terminal decay rate
-make its Jacobian's eigenvalues reach −220 1/s on Baxter's carry); a velocity loop of 120 1/s chasing
-it, with the shoulders' torque margin, fell into a limit cycle 0.02-0.1 rad from the target. A
-positive scalar on f keeps V̇ = α ∇V·f < 0, so the certificate's convergence holds (at a rate at
-least α ξ, α ≥ 30 / (f's largest local rate)).
+exceeds ``TRACKABLE_RATE`` (λ/4 = 30 1/s), or a joint half its velocity limit (``REACTIVE_SPEED``), the
+velocity is slowed (``trackable``). Near its target a learned DS can be far stiffer than that (the speed
+factor and the terminal decay rate make its Jacobian's eigenvalues reach −220 1/s on Baxter's carry); a
+velocity loop of 120 1/s chasing it, with the shoulders' torque margin, fell into a limit cycle 0.02-0.1 rad
+from the target. Given ∇V (``grad``: the model's Lyapunov gradient; ``lpvds simulate`` and ``lpvds runtime``
+pass it for joint-space models) the loop keeps the part of f that lowers V and gives up the motion along
+V's level sets first; V̇ = a ∇V·f with a > 0 either way, so the certificate's convergence holds, and with
+∇V at V's own rate wherever the limits allow that part. Plan mode scales its plan as a whole (the path stays f's).
 """
 
 from __future__ import annotations
@@ -51,18 +52,48 @@ REACTIVE_SPEED = 0.5
 PLAN_RAMP_S = 0.3
 
 
-def trackable(v: np.ndarray, e: np.ndarray, rate: float = TRACKABLE_RATE, v_max: np.ndarray | None = None,
-              speed: float = REACTIVE_SPEED) -> np.ndarray:
-    """The DS's velocity v (n,) [rad/s] at the error e = q − q* (n,) [rad], scaled down (as a whole) to
-    the local rate ``rate`` [1/s] where ‖v‖ > rate · ‖e‖, and (v_max (n,) [rad/s] given) to at most
-    ``speed`` × v_max in every joint."""
-    scale = 1.0
-    norm, limit = float(np.linalg.norm(v)), rate * float(np.linalg.norm(e))
+def _within(v: np.ndarray, e: np.ndarray, rate: float, v_max: np.ndarray | None, speed: float) -> float:
+    """The largest c ≤ 1 for which c·v (n,) [rad/s] is within ``trackable``'s limits at the error e (n,) [rad]."""
+    c, norm = 1.0, float(np.linalg.norm(v))
+    limit = rate * float(np.linalg.norm(e))
     if norm > limit:
-        scale = limit / norm
+        c = limit / norm
     if v_max is not None:
-        scale = min(scale, speed / max(float(np.max(np.abs(v) / v_max)), 1e-300))
-    return v * scale if scale < 1.0 else v
+        c = min(c, speed / max(float(np.max(np.abs(v) / v_max)), 1e-300))
+    return c
+
+
+def trackable(v: np.ndarray, e: np.ndarray, rate: float = TRACKABLE_RATE, v_max: np.ndarray | None = None,
+              speed: float = REACTIVE_SPEED, grad: np.ndarray | None = None) -> np.ndarray:
+    """The DS's velocity v (n,) [rad/s] at the error e = q − q* (n,) [rad], slowed where it exceeds the local
+    rate ``rate`` [1/s] (‖v‖ > rate · ‖e‖) or (v_max (n,) [rad/s] given) ``speed`` × v_max in some joint.
+
+    grad None: scaled down as a whole (the path stays f's). grad = ∇V(q) (n,): the part of v along ∇V,
+    d = (∇V·v / ‖∇V‖²) ∇V (what lowers V), is kept as far as the limits allow (a ≤ 1), and the rest,
+    r = v − d (motion along V's level set), gets what they leave (b ≤ a): a·d + b·r. Either way V̇ is a
+    positive multiple of ∇V·v (∇V·r = 0), so the certificate's convergence holds; with grad it holds at
+    V's own rate wherever the limits allow d. Off the demonstrations a learned DS can swirl around its target
+    (Baxter's joint-space carry: ‖f‖ = 35 rad/s at 0.1 rad, at 89° to ∇V); scaled as a whole, V fell 35×
+    slower than the DS's and the arm circled for 25 s."""
+    c = _within(v, e, rate, v_max, speed)
+    if c >= 1.0:
+        return v
+    gg, gv = (0.0, 0.0) if grad is None else (float(grad @ grad), float(grad @ v))
+    if gg <= 0.0 or gv >= 0.0:
+        return v * c
+    d = (gv / gg) * grad
+    r = v - d                                            # ⟂ ∇V and ⟂ d
+    a = max(c, _within(d, e, rate, v_max, speed))        # never less descent than scaling as a whole gives
+    b = a
+    rr = float(r @ r)
+    if rr > 0.0:
+        room = (rate * float(np.linalg.norm(e))) ** 2 - a * a * float(d @ d)
+        b = min(b, float(np.sqrt(max(room, 0.0) / rr)))
+        if v_max is not None:
+            moving = np.abs(r) > 0.0
+            cap = speed * v_max[moving] - a * d[moving] * np.sign(r[moving])
+            b = min(b, float(np.min(cap / np.abs(r[moving]), initial=np.inf)))
+    return a * d + max(b, 0.0) * r
 
 
 @dataclass(frozen=True)
@@ -162,7 +193,7 @@ def _gains(robot) -> tuple[np.ndarray, np.ndarray]:
 
 def simulate(robot: Panda, f, q0: np.ndarray, target: np.ndarray, *, mode: str = "plan", seconds: float = 10.0,
              dt: float = 1e-3, push: Push | None = None, tol: float = 1e-3, ds_rate: float = 200.0,
-             settle: float = 0.2, feedforward: str = "dynamics") -> SimResult:
+             settle: float = 0.2, feedforward: str = "dynamics", grad=None) -> SimResult:
     """Run the loop from rest at q0; stops ``settle`` s after ‖q − q*‖ ≤ tol, or at ``seconds``.
 
     robot: a ``runtime.robot.Robot`` (the Panda, or any robot of ``load_robot``: its n joints).
@@ -170,8 +201,9 @@ def simulate(robot: Panda, f, q0: np.ndarray, target: np.ndarray, *, mode: str =
     hold in between); in plan mode the plan (100 Hz samples of the DS rollout) is interpolated, and
     ``feedforward`` says what the torque adds to the impedance: "dynamics" (default) the inverse dynamics
     of the plan's acceleration, M(q) q̈_d + C(q, q̇) q̇ + g(q), or "gravity" C(q, q̇) q̇ + g(q) alone
-    (the reactive mode always adds the latter).
-    wall_s counts the plan's integration and the loop."""
+    (the reactive mode always adds the latter). grad: q (n,) -> ∇V(q) (n,), the DS's Lyapunov gradient, with
+    which the reactive loop slows the DS by giving up its motion along V's level sets first (``trackable``);
+    None: as a whole. wall_s counts the plan's integration and the loop."""
     import pinocchio as pin
 
     if mode not in ("plan", "reactive"):
@@ -216,7 +248,7 @@ def simulate(robot: Panda, f, q0: np.ndarray, target: np.ndarray, *, mode: str =
             tau = impedance[k] - (K * q + Dg * v) + pin.rnea(model, data, q, v, AD[k])
         else:
             if k % ds_every == 0:
-                vd = trackable(f(q), q - target, v_max=v_max)
+                vd = trackable(f(q), q - target, v_max=v_max, grad=None if grad is None else grad(q))
             VD[k] = vd
             tau = reactive_torque(robot, q, v, vd)
         tau = np.minimum(np.maximum(tau, lo), hi)

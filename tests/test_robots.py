@@ -295,11 +295,14 @@ def test_runtime_on_a_humanoid_in_process(tmp_path):
     target = np.clip(np.zeros(robot.nq), robot.q_min, robot.q_max)
     q0 = np.clip(target + 0.15, robot.q_min, robot.q_max)
 
-    class Linear:   # a stable field q̇ = −(q − q*): enough for the loop and the logger
+    class Linear:   # a stable field q̇ = −(q − q*), V = ‖q − q*‖²: enough for the loop and the logger
         n = robot.nq
 
         def f(self, q):
             return -(q - target)
+
+        def dV(self, q):
+            return 2 * (q - target)
     m = Linear()
     m.target = target
     rec = viz.open_recording(rrd=tmp_path / "g1.rrd", kind=viz.recording_blueprint(robot, runtime=True))

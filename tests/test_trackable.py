@@ -1,0 +1,90 @@
+"""The velocity the loop commands (runtime.simulation.trackable): within the local rate and the joints' share of
+their limits, V̇ a positive multiple of the DS's, and with ∇V the descent of V kept before the swirl around the
+target: a real Baxter joint-space carry model that circled its target for 25 s in reactive mode now converges
+from every demo start within the default 20 s."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from lpvds.runtime.simulation import REACTIVE_SPEED, TRACKABLE_RATE, trackable
+
+
+def _within_limits(u, e, v_max, rate=TRACKABLE_RATE, tol=1e-9):
+    return (np.linalg.norm(u) <= rate * np.linalg.norm(e) * (1 + tol)
+            and np.all(np.abs(u) <= REACTIVE_SPEED * v_max * (1 + tol)))
+
+
+@pytest.mark.parametrize("seed", range(20))
+def test_with_the_gradient_the_command_keeps_the_descent_within_the_limits(seed):
+    rng = np.random.default_rng(seed)
+    n = int(rng.integers(2, 15))
+    e = rng.normal(size=n) * 10.0 ** rng.uniform(-3, 0)
+    L = rng.normal(size=(n, n))
+    P = L @ L.T + 0.1 * np.eye(n)
+    grad = 2 * P @ e
+    v = rng.normal(size=n) * 10.0 ** rng.uniform(-1, 2)
+    if grad @ v > 0:
+        v = -v                                              # the DS lowers V
+    v_max = rng.uniform(0.5, 4.0, size=n)
+    u, whole = trackable(v, e, v_max=v_max, grad=grad), trackable(v, e, v_max=v_max)
+    assert _within_limits(u, e, v_max) and _within_limits(whole, e, v_max)
+    # V̇ along the command is a positive multiple of the DS's, never smaller than scaling as a whole gives
+    a, c = (grad @ u) / (grad @ v), (grad @ whole) / (grad @ v)
+    assert a > 0 and a >= c * (1 - 1e-9)
+    # what is given up is motion along V's level set: u − a·v is orthogonal to ∇V
+    assert abs(grad @ (u - a * v)) <= 1e-9 * np.linalg.norm(grad) * np.linalg.norm(v)
+
+
+def test_a_velocity_within_the_limits_is_left_as_it_is():
+    e, grad = np.array([0.1, -0.2, 0.05]), np.array([1.0, -2.0, 0.3])
+    v = -0.5 * e
+    assert trackable(v, e, v_max=np.ones(3), grad=grad) is v
+
+
+def test_a_swirling_field_converges_at_its_own_rate_when_its_swirl_is_given_up():
+    """f = −ξ q + ω S q (S skew, ω ≫ ξ) with V = ‖q‖²: scaled as a whole to the local rate, V falls at
+    ξ · rate / ω; with ∇V it falls at ξ, the DS's own rate."""
+    xi, omega, dt = 1.0, 300.0, 1e-4   # a short Euler step: the swirl's own step inflates ‖q‖ by (ω' dt)²/2
+    S = np.array([[0.0, -1.0], [1.0, 0.0]])
+
+    def f(q):
+        return -xi * q + omega * S @ q
+
+    def run(with_grad):
+        q = np.array([0.1, 0.0])
+        for _ in range(20000):   # 2 s
+            q = q + dt * trackable(f(q), q, grad=2 * q if with_grad else None)
+        return np.linalg.norm(q)
+
+    assert run(True) < 0.1 * np.exp(-1.5 * xi)                   # e^(−ξ t) up to the Euler step
+    assert run(False) > 0.1 * np.exp(-0.5 * xi)                  # 10× slower
+
+
+@pytest.fixture(scope="module")
+def baxter_joint_model(tmp_path_factory):
+    pytest.importorskip("pinocchio")
+    d = tmp_path_factory.mktemp("carry-joints")
+    for line in ("demos carry --robot baxter --out carry.npz", "learn carry.npz --layout auto --out carry-auto.npz"):
+        r = subprocess.run([sys.executable, "-m", "lpvds.cli", *line.split()], capture_output=True, text=True,
+                           timeout=600, cwd=d)
+        assert r.returncode == 0, line + "\n" + r.stdout + r.stderr
+    return d
+
+
+def test_the_reactive_loop_brings_a_swirling_baxter_model_home_from_every_start(baxter_joint_model):
+    """The joint-space `auto` model of Baxter's carry (seed 0) swirls around its target off the demonstrations
+    (‖f‖ up to 35 rad/s at 0.1 rad, nearly tangent to V's level sets): start 4 took 31 s in reactive mode when the
+    command was scaled as a whole. With the descent kept first every start converges within 20 s."""
+    for k in range(6):
+        r = subprocess.run([sys.executable, "-m", "lpvds.cli", "simulate", "carry-auto.npz", "--data", "carry.npz",
+                            "--start", str(k), "--mode", "reactive", "--json", "--quiet"],
+                           capture_output=True, text=True, timeout=600, cwd=baxter_joint_model)
+        assert r.returncode == 0, r.stdout + r.stderr
+        out = json.loads(r.stdout.strip().splitlines()[-1])
+        assert out["converged"] and out["sim_seconds"] < 10.0, (k, out)
