@@ -83,7 +83,9 @@ def trackable(v: np.ndarray, e: np.ndarray, rate: float = TRACKABLE_RATE, v_max:
         return v * c
     d = (gv / gg) * grad
     r = v - d                                            # ⟂ ∇V and ⟂ d
-    a = max(c, _within(d, e, rate, v_max, speed))        # never less descent than scaling as a whole gives
+    a = _within(d, e, rate, v_max, speed)
+    if a <= c:                # d alone exceeds a joint's share where c·v does not: scaling as a whole descends more
+        return v * c
     b = a
     rr = float(r @ r)
     if rr > 0.0:

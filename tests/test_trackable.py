@@ -20,7 +20,7 @@ def _within_limits(u, e, v_max, rate=TRACKABLE_RATE, tol=1e-9):
             and np.all(np.abs(u) <= REACTIVE_SPEED * v_max * (1 + tol)))
 
 
-@pytest.mark.parametrize("seed", range(20))
+@pytest.mark.parametrize("seed", range(40))
 def test_with_the_gradient_the_command_keeps_the_descent_within_the_limits(seed):
     rng = np.random.default_rng(seed)
     n = int(rng.integers(2, 15))
@@ -31,7 +31,7 @@ def test_with_the_gradient_the_command_keeps_the_descent_within_the_limits(seed)
     v = rng.normal(size=n) * 10.0 ** rng.uniform(-1, 2)
     if grad @ v > 0:
         v = -v                                              # the DS lowers V
-    v_max = rng.uniform(0.5, 4.0, size=n)
+    v_max = rng.uniform(0.5, 4.0, size=n) * (10.0 ** rng.uniform(-2, 0) if seed % 2 else 1.0)   # odd: tight joints
     u, whole = trackable(v, e, v_max=v_max, grad=grad), trackable(v, e, v_max=v_max)
     assert _within_limits(u, e, v_max) and _within_limits(whole, e, v_max)
     # V̇ along the command is a positive multiple of the DS's, never smaller than scaling as a whole gives
@@ -39,6 +39,14 @@ def test_with_the_gradient_the_command_keeps_the_descent_within_the_limits(seed)
     assert a > 0 and a >= c * (1 - 1e-9)
     # what is given up is motion along V's level set: u − a·v is orthogonal to ∇V
     assert abs(grad @ (u - a * v)) <= 1e-9 * np.linalg.norm(grad) * np.linalg.norm(v)
+
+
+def test_where_the_descent_alone_exceeds_a_tight_joint_the_velocity_is_scaled_as_a_whole():
+    """d = (∇V·v/‖∇V‖²)∇V can load a joint v does not move (here joint 2, limit 0.01 rad/s): keeping d there
+    would break that joint's limit, so v is scaled as a whole."""
+    e, v, grad, v_max = np.ones(2), np.array([-1.9, 0.0]), np.ones(2), np.array([1.0, 0.01])
+    u = trackable(v, e, v_max=v_max, grad=grad)
+    assert _within_limits(u, e, v_max) and np.allclose(u, trackable(v, e, v_max=v_max))
 
 
 def test_a_velocity_within_the_limits_is_left_as_it_is():
