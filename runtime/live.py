@@ -201,7 +201,7 @@ class Runtime:
     def _command(self, field: Field) -> np.ndarray:
         """The velocity the loop commands from ``field`` at the robot's state, (n,) [rad/s]: no faster than
         it tracks (``runtime.simulation.trackable``, within the joints' velocity limits)."""
-        return trackable(field(self.q), self.q - field.target, v_max=self.robot.v_max, grad=field.grad(self.q))
+        return trackable(field(self.q), self.q - field.target, v_max=self.robot.v_max, grad=lambda: field.grad(self.q))
 
     def _begin_swap(self, new: Field, what: str) -> None:
         from lpvds.runtime.simulation import REACTIVE_RATE, mass_matrix

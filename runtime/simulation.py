@@ -64,11 +64,12 @@ def _within(v: np.ndarray, e: np.ndarray, rate: float, v_max: np.ndarray | None,
 
 
 def trackable(v: np.ndarray, e: np.ndarray, rate: float = TRACKABLE_RATE, v_max: np.ndarray | None = None,
-              speed: float = REACTIVE_SPEED, grad: np.ndarray | None = None) -> np.ndarray:
+              speed: float = REACTIVE_SPEED, grad=None) -> np.ndarray:
     """The DS's velocity v (n,) [rad/s] at the error e = q − q* (n,) [rad], slowed where it exceeds the local
     rate ``rate`` [1/s] (‖v‖ > rate · ‖e‖) or (v_max (n,) [rad/s] given) ``speed`` × v_max in some joint.
 
-    grad None: scaled down as a whole (the path stays f's). grad = ∇V(q) (n,): the part of v along ∇V,
+    grad None: scaled down as a whole (the path stays f's). grad = ∇V(q) (n,), or a function of no
+    argument returning it or None (called only where v must be slowed): the part of v along ∇V,
     d = (∇V·v / ‖∇V‖²) ∇V (what lowers V), is kept as far as the limits allow (a ≤ 1), and the rest,
     r = v − d (motion along V's level set), gets what they leave (b ≤ a): a·d + b·r. Either way V̇ is a
     positive multiple of ∇V·v (∇V·r = 0), so the certificate's convergence holds; with grad it holds at
@@ -78,6 +79,8 @@ def trackable(v: np.ndarray, e: np.ndarray, rate: float = TRACKABLE_RATE, v_max:
     c = _within(v, e, rate, v_max, speed)
     if c >= 1.0:
         return v
+    if callable(grad):        # asked only here: the loop's DS query needs no ∇V where f is within the limits
+        grad = grad()
     gg, gv = (0.0, 0.0) if grad is None else (float(grad @ grad), float(grad @ v))
     if gg <= 0.0 or gv >= 0.0:
         return v * c
@@ -250,7 +253,7 @@ def simulate(robot: Panda, f, q0: np.ndarray, target: np.ndarray, *, mode: str =
             tau = impedance[k] - (K * q + Dg * v) + pin.rnea(model, data, q, v, AD[k])
         else:
             if k % ds_every == 0:
-                vd = trackable(f(q), q - target, v_max=v_max, grad=None if grad is None else grad(q))
+                vd = trackable(f(q), q - target, v_max=v_max, grad=None if grad is None else (lambda: grad(q)))
             VD[k] = vd
             tau = reactive_torque(robot, q, v, vd)
         tau = np.minimum(np.maximum(tau, lo), hi)

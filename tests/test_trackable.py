@@ -49,10 +49,15 @@ def test_where_the_descent_alone_exceeds_a_tight_joint_the_velocity_is_scaled_as
     assert _within_limits(u, e, v_max) and np.allclose(u, trackable(v, e, v_max=v_max))
 
 
-def test_a_velocity_within_the_limits_is_left_as_it_is():
+def test_a_velocity_within_the_limits_is_left_as_it_is_and_its_gradient_never_asked_for():
     e, grad = np.array([0.1, -0.2, 0.05]), np.array([1.0, -2.0, 0.3])
     v = -0.5 * e
-    assert trackable(v, e, v_max=np.ones(3), grad=grad) is v
+
+    def never():
+        raise AssertionError("∇V asked for where v is within the limits")
+    assert trackable(v, e, v_max=np.ones(3), grad=grad) is v and trackable(v, e, v_max=np.ones(3), grad=never) is v
+    fast = -100.0 * e                                        # slowed: a callable ∇V is asked for, once
+    assert np.allclose(trackable(fast, e, grad=lambda: grad), trackable(fast, e, grad=grad))
 
 
 def test_a_swirling_field_converges_at_its_own_rate_when_its_swirl_is_given_up():
