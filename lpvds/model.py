@@ -17,7 +17,8 @@ Optional (a file without them has σ ≡ 1): ``speed.range`` (2,) and ``speed.pa
 the speed factor's log-V range and coefficients, with, for K > 1, its gate: either ``speed.rate`` (2,),
 the range of log r (r = −V̇/V of f, 1/s) its K splines span, or ``speed.gate.weights`` (K,),
 ``speed.gate.means`` (K, n) and ``speed.gate.precisions_cholesky`` (K, n, n), a mixture on the scaled
-state (:class:`lpvds.speed.SpeedFactor`). Optional in ``meta``:
+state (:class:`lpvds.speed.SpeedFactor`); ``speed.peak`` (1,), the demonstrations' peak speed it was fitted
+against [data unit/s]. Optional in ``meta``:
 ``exact``, the exact proof ``lpvds learn`` ran (:class:`lpvds.exact.ExactResult`, ``proved`` true or
 false; files without it: not run).
 """

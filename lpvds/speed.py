@@ -117,7 +117,9 @@ class SpeedFactor:
     :func:`lpvds.certificate.check`, not here). γ (K components, a partition of unity), one of:
     rate (lo_r, hi_r): the uniform quadratic B-splines (K − 2 intervals) on clip(log r(x), lo_r,
     hi_r), r = −V̇/V [1/s] the decay rate of the LPV-DS f at x (:func:`decay_rate`); gate: a mixture
-    on the scaled state (n,); neither: K = 1, s depends on V alone.
+    on the scaled state (n,); neither: K = 1, s depends on V alone. peak: the demonstrations' peak
+    speed ‖q̇‖ [data unit/s] the factor was fitted against (None: not recorded), which the robot's
+    loop takes as its speed scale (``runtime.simulation.speed_cap``).
     """
 
     lo: float
@@ -125,6 +127,7 @@ class SpeedFactor:
     pace: np.ndarray
     gate: Mixture | None = None
     rate: tuple[float, float] | None = None
+    peak: float | None = None
 
     def __post_init__(self):
         pace = np.asarray(self.pace, dtype=float)
@@ -142,6 +145,8 @@ class SpeedFactor:
             if len(r) != 2 or not (np.isfinite(r).all() and r[1] > r[0]):
                 raise ValueError(f"rate must be a finite range (lo, hi) of log r with lo < hi, got {self.rate}")
             object.__setattr__(self, "rate", r)
+        if self.peak is not None and not (np.isfinite(self.peak) and self.peak > 0):
+            raise ValueError(f"peak must be a finite speed > 0, got {self.peak}")
 
     @property
     def m(self) -> int:
@@ -225,9 +230,11 @@ class SpeedFactor:
     def to_arrays(self) -> dict:
         """The arrays a model file stores: speed.range (2,), speed.pace (m + 2,) or (K, m + 2), and with a
         rate gate speed.rate (2,), with a gate on the state speed.gate.weights (K,), .means (K, n),
-        .precisions_cholesky (K, n, n)."""
+        .precisions_cholesky (K, n, n); speed.peak (1,) when recorded."""
         out = {"speed.range": np.array([self.lo, self.hi]),
                "speed.pace": self.pace[0].copy() if len(self.pace) == 1 else self.pace.copy()}
+        if self.peak is not None:
+            out["speed.peak"] = np.array([self.peak])
         if self.rate is not None:
             out["speed.rate"] = np.array(self.rate)
         if self.gate is not None:
@@ -238,6 +245,12 @@ class SpeedFactor:
     @classmethod
     def from_arrays(cls, arrays: dict) -> "SpeedFactor":
         """The factor from :meth:`to_arrays`'s arrays, shapes checked (ValueError naming the field)."""
+        peak = None
+        if "speed.peak" in arrays:
+            pk = np.asarray(arrays["speed.peak"], dtype=float)
+            if pk.shape != (1,) or not (np.isfinite(pk).all() and pk[0] > 0):
+                raise ValueError(f"field speed.peak must be one finite speed > 0, got shape {pk.shape}")
+            peak = float(pk[0])
         r = np.asarray(arrays["speed.range"], dtype=float)
         if r.shape != (2,):
             raise ValueError(f"field speed.range has shape {r.shape}, expected (2,)")
@@ -268,12 +281,12 @@ class SpeedFactor:
             if p.ndim != 2 or len(p) < 3:
                 raise ValueError(f"field speed.pace must have K ≥ 3 rows with speed.rate (one per rate spline), "
                                  f"got shape {p.shape}")
-            return cls(float(r[0]), float(r[1]), p, rate=(float(rate[0]), float(rate[1])))
+            return cls(float(r[0]), float(r[1]), p, rate=(float(rate[0]), float(rate[1])), peak=peak)
         K = 1 if gate is None else gate.n_components
         if (p.shape[0] if p.ndim == 2 else 1) != K:
             raise ValueError(f"field speed.pace has {p.shape[0] if p.ndim == 2 else 1} rows of coefficients, one per "
                              f"component of the gate expected ({K})")
-        return cls(float(r[0]), float(r[1]), p, gate)
+        return cls(float(r[0]), float(r[1]), p, gate, peak=peak)
 
 
 @dataclass(frozen=True)
@@ -763,7 +776,8 @@ def _fit_factor(K, kind, st, demos_x, scale, peak, demo_s, demo_ell, demo_dt, ta
         if theta is None:        # the factor is a fit, not a certificate: without a solution, σ ≡ 1
             return SpeedFit(None, base_s, demo_s, base_s, velocity_error=velocity_error,
                             bounds=(st.s_max, st.peak_ratio))
-        speed = SpeedFactor(lo, hi, np.clip((EK @ theta).reshape(K, m + 2), 1.0 / st.s_max, 1.0), gate, rate_range)
+        speed = SpeedFactor(lo, hi, np.clip((EK @ theta).reshape(K, m + 2), 1.0 / st.s_max, 1.0), gate, rate_range,
+                            peak)
         return SpeedFit(speed, base_s, demo_s, a @ theta, times, velocity_error, (st.s_max, st.peak_ratio))
 
     return solve

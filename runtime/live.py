@@ -42,7 +42,7 @@ import numpy as np
 from lpvds import wire
 from lpvds.certificate import CHECK_SAMPLES
 from lpvds.errors import LPVDSError, WireError
-from lpvds.runtime.simulation import trackable   # the DS no faster than the loop tracks
+from lpvds.runtime.simulation import speed_cap, trackable   # the DS no faster than the loop tracks
 
 MODEL_KEY = "lpvds/model/{name}"
 RUNTIME_KEY = "lpvds/runtime/{name}/{what}"
@@ -70,6 +70,7 @@ class Field:
     source: str
     target: np.ndarray
     chain: object = None
+    peak: float | None = None   # [rad/s] the loop's cap on ‖q̇_d‖ (``runtime.simulation.speed_cap``; None: none)
 
     def __call__(self, q: np.ndarray) -> np.ndarray:
         chain = self.chain
@@ -88,8 +89,9 @@ def field_of(model, seq: int, source: str, target: np.ndarray | None, chain=None
     """The Field of a model toward ``target`` (N,) [rad] (None: the model's own attractor). For a model in a
     grasp's coordinates, the target's free joints, the follower's by the grasp's IK (continued from the
     model's attractor)."""
-    if chain is None:
-        return Field(model, seq, source, model.target if target is None else np.asarray(target, float))
+    if chain is None:   # capped at PEAK_CAP × the demonstrated peak (a grasp model's is on its free joints: none)
+        return Field(model, seq, source, model.target if target is None else np.asarray(target, float), None,
+                     speed_cap(model))
     q_t = chain.q_target if target is None else chain.start_joints(np.asarray(target, float)[chain.free])
     return Field(model, seq, source, q_t, chain)
 
@@ -201,7 +203,8 @@ class Runtime:
     def _command(self, field: Field) -> np.ndarray:
         """The velocity the loop commands from ``field`` at the robot's state, (n,) [rad/s]: no faster than
         it tracks (``runtime.simulation.trackable``, within the joints' velocity limits)."""
-        return trackable(field(self.q), self.q - field.target, v_max=self.robot.v_max, grad=lambda: field.grad(self.q))
+        return trackable(field(self.q), self.q - field.target, v_max=self.robot.v_max, grad=lambda: field.grad(self.q),
+                         peak=field.peak)
 
     def _begin_swap(self, new: Field, what: str) -> None:
         from lpvds.runtime.simulation import REACTIVE_RATE, mass_matrix
@@ -574,11 +577,13 @@ class Link:
                 return
         self.accepted += 1
         model.certificate = cert.to_dict()
+        peak = None if chain is not None else speed_cap(model)
+        cap = "" if peak is None else f"; commanded at most {peak:.3g} rad/s (1.5 × its demonstrations' peak speed)"
         if cert.certified:
             self.say(f"model #{seq} from {source or '?'} accepted: certificate re-checked here: certified, "
                      f"margin {cert.margin:.3g}, {cert.n_samples} sampled states ({check_s:.2f} s)"
                      + ("" if chain is None else f"; in the grasp's coordinates ({', '.join(chain.spec.follower)} "
-                                                 f"follow the grasp)"))
+                                                 f"follow the grasp)") + cap)
         if self.accept is not None:
             self.accept(Incoming(model, seq, source, None, chain), starts)
 

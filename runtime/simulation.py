@@ -31,6 +31,9 @@ from the target. Given ∇V (``grad``: the model's Lyapunov gradient; ``lpvds si
 pass it for joint-space models) the loop keeps the part of f that lowers V and gives up the motion along
 V's level sets first; V̇ = a ∇V·f with a > 0 either way, so the certificate's convergence holds, and with
 ∇V at V's own rate wherever the limits allow that part. Plan mode scales its plan as a whole (the path stays f's).
+The reactive loop also commands no more than ``PEAK_CAP`` × the demonstrations' peak speed, which the model's
+speed factor records (``speed_cap``): off the demonstrations a DS can ask many times the demonstrated speed, more
+than a heavy joint's effort limit can follow.
 """
 
 from __future__ import annotations
@@ -41,6 +44,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from lpvds.runtime.robot import DAMPING, REACTIVE_RATE, STIFFNESS, Panda
+from lpvds.speed import PEAK_RELAXED
 
 #: [1/s] the largest local rate ‖f(q)‖ / ‖q − q*‖ of the DS the reactive loop follows (``trackable``)
 TRACKABLE_RATE = REACTIVE_RATE / 4.0
@@ -48,14 +52,20 @@ TRACKABLE_RATE = REACTIVE_RATE / 4.0
 #: speed a heavy arm's own Coriolis and inertia torques exceed its effort limits (Baxter's shoulders, which
 #: gravity loads to 64-92 %), the correction is cut short and the arm wandered (1 start of 6, for 20 s)
 REACTIVE_SPEED = 0.5
+#: the reactive loop commands at most this × the demonstrations' peak speed ‖q̇‖ (``speed_cap``): the speed factor
+#: lets its rollouts reach PEAK_RELAXED × it, and no more (lpvds.speed). Off the demos a DS can ask far more: G1's
+#: reach model asked 6-23 rad/s after a deviation (the demos peak at 1.5), its 35 N·m waist saturated and the upper
+#: body fell away from the target (2 of 6 reactive runs diverged; all 6 converge with the cap)
+PEAK_CAP = PEAK_RELAXED
 #: [s] the plan starts from rest, reaching the DS's own speed after this (``robot_plan``)
 PLAN_RAMP_S = 0.3
 
 
-def _within(v: np.ndarray, e: np.ndarray, rate: float, v_max: np.ndarray | None, speed: float) -> float:
+def _within(v: np.ndarray, e: np.ndarray, rate: float, v_max: np.ndarray | None, speed: float,
+            peak: float | None = None) -> float:
     """The largest c ≤ 1 for which c·v (n,) [rad/s] is within ``trackable``'s limits at the error e (n,) [rad]."""
     c, norm = 1.0, float(np.linalg.norm(v))
-    limit = rate * float(np.linalg.norm(e))
+    limit = _norm_limit(e, rate, peak)
     if norm > limit:
         c = limit / norm
     if v_max is not None:
@@ -63,10 +73,17 @@ def _within(v: np.ndarray, e: np.ndarray, rate: float, v_max: np.ndarray | None,
     return c
 
 
+def _norm_limit(e: np.ndarray, rate: float, peak: float | None) -> float:
+    """The largest ‖v‖ [rad/s] ``trackable`` allows at the error e (n,) [rad]: rate · ‖e‖, and peak if given."""
+    limit = rate * float(np.linalg.norm(e))
+    return limit if peak is None else min(limit, float(peak))
+
+
 def trackable(v: np.ndarray, e: np.ndarray, rate: float = TRACKABLE_RATE, v_max: np.ndarray | None = None,
-              speed: float = REACTIVE_SPEED, grad=None) -> np.ndarray:
+              speed: float = REACTIVE_SPEED, grad=None, peak: float | None = None) -> np.ndarray:
     """The DS's velocity v (n,) [rad/s] at the error e = q − q* (n,) [rad], slowed where it exceeds the local
-    rate ``rate`` [1/s] (‖v‖ > rate · ‖e‖) or (v_max (n,) [rad/s] given) ``speed`` × v_max in some joint.
+    rate ``rate`` [1/s] (‖v‖ > rate · ‖e‖), ``peak`` [rad/s] (‖v‖ > peak, given) or (v_max (n,) [rad/s]
+    given) ``speed`` × v_max in some joint.
 
     grad None: scaled down as a whole (the path stays f's). grad = ∇V(q) (n,), or a function of no
     argument returning it or None (called only where v must be slowed): the part of v along ∇V,
@@ -76,7 +93,7 @@ def trackable(v: np.ndarray, e: np.ndarray, rate: float = TRACKABLE_RATE, v_max:
     V's own rate wherever the limits allow d. Off the demonstrations a learned DS can swirl around its target
     (Baxter's joint-space carry: ‖f‖ = 35 rad/s at 0.1 rad, at 89° to ∇V); scaled as a whole, V fell 35×
     slower than the DS's and the arm circled for 25 s."""
-    c = _within(v, e, rate, v_max, speed)
+    c = _within(v, e, rate, v_max, speed, peak)
     if c >= 1.0:
         return v
     if callable(grad):        # asked only here: the loop's DS query needs no ∇V where f is within the limits
@@ -86,13 +103,13 @@ def trackable(v: np.ndarray, e: np.ndarray, rate: float = TRACKABLE_RATE, v_max:
         return v * c
     d = (gv / gg) * grad
     r = v - d                                            # ⟂ ∇V and ⟂ d
-    a = _within(d, e, rate, v_max, speed)
+    a = _within(d, e, rate, v_max, speed, peak)
     if a <= c:                # d alone exceeds a joint's share where c·v does not: scaling as a whole descends more
         return v * c
     b = a
     rr = float(r @ r)
     if rr > 0.0:
-        room = (rate * float(np.linalg.norm(e))) ** 2 - a * a * float(d @ d)
+        room = _norm_limit(e, rate, peak) ** 2 - a * a * float(d @ d)
         b = min(b, float(np.sqrt(max(room, 0.0) / rr)))
         if v_max is not None:
             moving = np.abs(r) > 0.0
@@ -180,6 +197,14 @@ def robot_plan(f, q0: np.ndarray, target: np.ndarray, seconds: float, v_max: np.
                            ramp_s=PLAN_RAMP_S)
 
 
+def speed_cap(model) -> float | None:
+    """PEAK_CAP × the demonstrations' peak speed [rad/s] a joint-space model's speed factor was fitted against
+    (``SpeedFactor.peak``): the most the reactive loop commands (``trackable``'s ``peak``); None without one."""
+    speed = getattr(model, "speed", None)
+    peak = None if speed is None else speed.peak
+    return None if peak is None else PEAK_CAP * peak
+
+
 def _interpolate(t_plan: np.ndarray, y: np.ndarray, t: np.ndarray) -> np.ndarray:
     """y (T_p, n) sampled at the uniform t_plan, linearly interpolated at t (T,), held after the end."""
     dt = t_plan[1] - t_plan[0] if len(t_plan) > 1 else 1.0
@@ -198,7 +223,7 @@ def _gains(robot) -> tuple[np.ndarray, np.ndarray]:
 
 def simulate(robot: Panda, f, q0: np.ndarray, target: np.ndarray, *, mode: str = "plan", seconds: float = 10.0,
              dt: float = 1e-3, push: Push | None = None, tol: float = 1e-3, ds_rate: float = 200.0,
-             settle: float = 0.2, feedforward: str = "dynamics", grad=None) -> SimResult:
+             settle: float = 0.2, feedforward: str = "dynamics", grad=None, peak: float | None = None) -> SimResult:
     """Run the loop from rest at q0; stops ``settle`` s after ‖q − q*‖ ≤ tol, or at ``seconds``.
 
     robot: a ``runtime.robot.Robot`` (the Panda, or any robot of ``load_robot``: its n joints).
@@ -208,7 +233,7 @@ def simulate(robot: Panda, f, q0: np.ndarray, target: np.ndarray, *, mode: str =
     of the plan's acceleration, M(q) q̈_d + C(q, q̇) q̇ + g(q), or "gravity" C(q, q̇) q̇ + g(q) alone
     (the reactive mode always adds the latter). grad: q (n,) -> ∇V(q) (n,), the DS's Lyapunov gradient, with
     which the reactive loop slows the DS by giving up its motion along V's level sets first (``trackable``);
-    None: as a whole. wall_s counts the plan's integration and the loop."""
+    None: as a whole. peak: the reactive loop's cap on ‖q̇_d‖ [rad/s] (``speed_cap``; None: none). wall_s counts the plan's integration and the loop."""
     import pinocchio as pin
 
     if mode not in ("plan", "reactive"):
@@ -253,7 +278,8 @@ def simulate(robot: Panda, f, q0: np.ndarray, target: np.ndarray, *, mode: str =
             tau = impedance[k] - (K * q + Dg * v) + pin.rnea(model, data, q, v, AD[k])
         else:
             if k % ds_every == 0:
-                vd = trackable(f(q), q - target, v_max=v_max, grad=None if grad is None else (lambda: grad(q)))
+                vd = trackable(f(q), q - target, v_max=v_max, grad=None if grad is None else (lambda: grad(q)),
+                               peak=peak)
             VD[k] = vd
             tau = reactive_torque(robot, q, v, vd)
         tau = np.minimum(np.maximum(tau, lo), hi)

@@ -211,6 +211,14 @@ def test_reach_learn_and_simulate_g1(folder):
     assert r.returncode == 0, r.stderr
     out = json.loads(r.stdout.strip().splitlines()[-1])
     assert out["robot"] == "g1" and out["converged"]
+    # reactive from every start: 2 of 6 diverged (the 35 N·m waist saturated under 6-23 rad/s asked off the
+    # demos, the upper body fell) and 4 had not settled by 20 s, before the loop kept the descent first and
+    # capped ‖q̇_d‖ at PEAK_CAP × the demonstrations' peak speed (runtime.simulation.speed_cap)
+    for k in range(6):
+        r = typed(f"lpvds simulate reach-model.npz --data reach.npz --start {k} --mode reactive --json", folder)
+        assert r.returncode == 0, r.stderr
+        out = json.loads(r.stdout.strip().splitlines()[-1])
+        assert out["converged"] and out["sim_seconds"] < 12.0, (k, out)
 
 
 def test_rerun_entities_per_limb():

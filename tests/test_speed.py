@@ -305,7 +305,8 @@ def test_file_without_speed_factor_loads_with_sigma_one(example, tmp_path):
 
 
 @pytest.mark.parametrize("field,value", [("speed.pace", np.ones((2, 3))), ("speed.range", np.array([1.0])),
-                                         ("speed.pace", np.array([1.0, np.nan, 1.0]))])
+                                         ("speed.pace", np.array([1.0, np.nan, 1.0])), ("speed.peak", np.array([0.0])),
+                                         ("speed.peak", np.array([np.inf])), ("speed.peak", np.ones(2))])
 def test_malformed_speed_arrays_are_named(example, tmp_path, field, value):
     path = example[0].model_.save(tmp_path / "m.npz")
     a = _arrays(path)

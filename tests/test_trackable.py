@@ -12,11 +12,11 @@ import sys
 import numpy as np
 import pytest
 
-from lpvds.runtime.simulation import REACTIVE_SPEED, TRACKABLE_RATE, trackable
+from lpvds.runtime.simulation import PEAK_CAP, REACTIVE_SPEED, TRACKABLE_RATE, speed_cap, trackable
 
 
-def _within_limits(u, e, v_max, rate=TRACKABLE_RATE, tol=1e-9):
-    return (np.linalg.norm(u) <= rate * np.linalg.norm(e) * (1 + tol)
+def _within_limits(u, e, v_max, rate=TRACKABLE_RATE, tol=1e-9, peak=np.inf):
+    return (np.linalg.norm(u) <= min(rate * np.linalg.norm(e), peak) * (1 + tol)
             and np.all(np.abs(u) <= REACTIVE_SPEED * v_max * (1 + tol)))
 
 
@@ -32,8 +32,10 @@ def test_with_the_gradient_the_command_keeps_the_descent_within_the_limits(seed)
     if grad @ v > 0:
         v = -v                                              # the DS lowers V
     v_max = rng.uniform(0.5, 4.0, size=n) * (10.0 ** rng.uniform(-2, 0) if seed % 2 else 1.0)   # odd: tight joints
-    u, whole = trackable(v, e, v_max=v_max, grad=grad), trackable(v, e, v_max=v_max)
-    assert _within_limits(u, e, v_max) and _within_limits(whole, e, v_max)
+    peak = float(np.linalg.norm(v)) * rng.uniform(0.01, 1.0) if seed % 3 == 0 else None   # a cap on ‖v‖ too
+    u, whole = trackable(v, e, v_max=v_max, grad=grad, peak=peak), trackable(v, e, v_max=v_max, peak=peak)
+    cap = np.inf if peak is None else peak
+    assert _within_limits(u, e, v_max, peak=cap) and _within_limits(whole, e, v_max, peak=cap)
     # V̇ along the command is a positive multiple of the DS's, never smaller than scaling as a whole gives
     a, c = (grad @ u) / (grad @ v), (grad @ whole) / (grad @ v)
     assert a > 0 and a >= c * (1 - 1e-9)
@@ -77,6 +79,27 @@ def test_a_swirling_field_converges_at_its_own_rate_when_its_swirl_is_given_up()
 
     assert run(True) < 0.1 * np.exp(-1.5 * xi)                   # e^(−ξ t) up to the Euler step
     assert run(False) > 0.1 * np.exp(-0.5 * xi)                  # 10× slower
+
+
+def test_the_reactive_cap_is_peak_cap_times_the_demonstrated_peak_speed_the_model_records(tmp_path):
+    """A learned model's speed factor records the demos' peak ‖q̇‖ (speed.peak; the model file and the wire carry it):
+    ``speed_cap`` is PEAK_CAP × it, the most the speed factor lets its rollouts reach; trackable holds ‖q̇_d‖ to it."""
+    from lpvds import LPVDS, load_demos
+    from lpvds.examples import OPENBOX
+    from lpvds.model import Model
+    demos = load_demos(OPENBOX)
+    model = LPVDS().fit_demos(demos).model_
+    peak = max(float(np.linalg.norm(v, axis=1).max()) for v in demos.x_dot)
+    assert model.speed.peak == pytest.approx(peak) and speed_cap(model) == pytest.approx(PEAK_CAP * peak)
+    v = np.full(7, 30.0)
+    assert np.linalg.norm(trackable(v, np.ones(7), peak=speed_cap(model))) == pytest.approx(PEAK_CAP * peak)
+    assert speed_cap(object()) is None
+    model.save(tmp_path / "m.npz")                                          # the file keeps it, and so does the wire
+    assert Model.load(tmp_path / "m.npz").speed.peak == pytest.approx(peak)
+    from lpvds import wire
+    box, starts = np.array([demos.x[0].min(0) - 1, demos.x[0].max(0) + 1]), np.array([x[0] for x in demos.x])
+    sent = wire.decode_model(wire.encode_model("m", 1, model, box=box, starts=starts))[2]
+    assert sent.speed.peak == pytest.approx(peak)
 
 
 @pytest.fixture(scope="module")

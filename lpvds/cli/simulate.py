@@ -98,7 +98,7 @@ def cmd_simulate(args) -> int:
     extras.require("simulate", "runtime", ("pinocchio", "rerun"))
     from lpvds.model import Model
     from lpvds.runtime import viz
-    from lpvds.runtime.simulation import Push, simulate
+    from lpvds.runtime.simulation import Push, simulate, speed_cap
 
     model = Model.load(args.model)
     chain = closed_chain(args, model)
@@ -136,7 +136,8 @@ def cmd_simulate(args) -> int:
         tau[[k for k in (1, 3) if k < robot.nq]] = args.push_torque   # joints 2 and 4 (those there are)
         push = Push(args.push, tau, args.push_duration)
     result = simulate(robot, f, q0, target, mode=args.mode, seconds=args.seconds, push=push,
-                      feedforward=args.feedforward, grad=None if chain is not None else model.dV)
+                      feedforward=args.feedforward, grad=None if chain is not None else model.dV,
+                      peak=None if chain is not None else speed_cap(model))
     rec, viewer = rerun_target(args, Path(args.model).with_suffix(".sim.rrd"), kind=viz.recording_blueprint(robot))
     limb_figures = {}
     try:
