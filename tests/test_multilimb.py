@@ -215,10 +215,11 @@ def test_reach_learn_and_simulate_g1(folder):
     # demos, the upper body fell) and 4 had not settled by 20 s, before the loop kept the descent first and
     # capped ‖q̇_d‖ at PEAK_CAP × the demonstrations' peak speed (runtime.simulation.speed_cap)
     for k in range(6):
-        r = typed(f"lpvds simulate reach-model.npz --data reach.npz --start {k} --mode reactive --json", folder)
+        r = typed(f"lpvds simulate reach-model.npz --data reach.npz --start {k} --mode reactive --seconds 12 --json",
+                  folder)
         assert r.returncode == 0, r.stderr
         out = json.loads(r.stdout.strip().splitlines()[-1])
-        assert out["converged"] and out["sim_seconds"] < 12.0, (k, out)
+        assert out["converged"], (k, out)   # within 12 s of simulated time (--seconds 12)
 
 
 def test_rerun_entities_per_limb():

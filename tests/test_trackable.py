@@ -119,8 +119,8 @@ def test_the_reactive_loop_brings_a_swirling_baxter_model_home_from_every_start(
     command was scaled as a whole. With the descent kept first every start converges within 20 s."""
     for k in range(6):
         r = subprocess.run([sys.executable, "-m", "lpvds.cli", "simulate", "carry-auto.npz", "--data", "carry.npz",
-                            "--start", str(k), "--mode", "reactive", "--json", "--quiet"],
+                            "--start", str(k), "--mode", "reactive", "--seconds", "10", "--json", "--quiet"],
                            capture_output=True, text=True, timeout=600, cwd=baxter_joint_model)
         assert r.returncode == 0, r.stdout + r.stderr
         out = json.loads(r.stdout.strip().splitlines()[-1])
-        assert out["converged"] and out["sim_seconds"] < 10.0, (k, out)
+        assert out["converged"], (k, out)   # within 10 s of simulated time (--seconds 10)
