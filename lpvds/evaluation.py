@@ -1,4 +1,5 @@
-"""Rollouts from every demo start, scored against the demos (converged, RMSE, DTW, time)."""
+"""Rollouts from every demo start, scored against the demos (converged, RMSE, DTW, time) and checked
+against a box (the demos' own range, a robot's joint limits)."""
 
 from __future__ import annotations
 
@@ -29,13 +30,18 @@ class RolloutScores:
                 "time_to_converge": [float(t) if np.isfinite(t) else None for t in self.time_to_converge]}
 
 
-def score_rollouts(model, demos, *, tol: float = 1e-3, t_max: float | None = None) -> RolloutScores:
-    """Roll ``model`` out from each demo's first sample and compare with that demo; tol [data unit],
+def demo_rollouts(model, demos, *, tol: float = 1e-3, t_max: float | None = None) -> list[Rollout]:
+    """``model`` rolled out from each demo's first sample, sampled at the demos' step; tol [data unit],
     t_max [s] (default: the longer of 120 s and 10× the longest demo)."""
     duration = max(float(t[-1] - t[0]) for t in demos.t)
     dt = float(np.median(np.diff(demos.t[0])))
     t_max = t_max if t_max is not None else max(120.0, 10 * duration)
-    runs = rollout(model.f, np.array([x[0] for x in demos.x]), model.target, t_max=t_max, dt=dt, tol=tol)
+    return rollout(model.f, np.array([x[0] for x in demos.x]), model.target, t_max=t_max, dt=dt, tol=tol)
+
+
+def score_rollouts(model, demos, *, tol: float = 1e-3, t_max: float | None = None) -> RolloutScores:
+    """Roll ``model`` out from each demo's first sample (``demo_rollouts``) and compare with that demo."""
+    runs = demo_rollouts(model, demos, tol=tol, t_max=t_max)
     err, dtws, ttc, conv = [], [], [], []
     for run, x, t in zip(runs, demos.x, demos.t):
         t_rel = t - t[0]
@@ -51,3 +57,28 @@ def _until_converged(run: Rollout, target, tol) -> np.ndarray:
     d = np.linalg.norm(run.q - target, axis=1)
     inside = np.flatnonzero(d <= tol)
     return run.q[: inside[0] + 1] if len(inside) else run.q
+
+
+@dataclass(frozen=True)
+class Excursion:
+    """Where a rollout comes nearest to leaving a box, or goes farthest past it: by [data unit] (> 0: that far
+    outside; ≤ 0: it stays inside, that close at its closest), coordinate (index), t [s] (when)."""
+
+    by: float
+    coordinate: int
+    t: float
+
+
+def excursions(runs, lo: np.ndarray, hi: np.ndarray) -> list[Excursion]:
+    """One Excursion per rollout of ``runs`` against the box lo ≤ q ≤ hi (each (n,), data units)."""
+    out = []
+    for run in runs:
+        over = np.maximum(lo - run.q, run.q - hi)                    # (T, n): > 0 outside
+        k, j = np.unravel_index(int(np.argmax(over)), over.shape)
+        out.append(Excursion(float(over[k, j]), int(j), float(run.t[k])))
+    return out
+
+
+def demo_range(demos) -> tuple[np.ndarray, np.ndarray]:
+    """(lo, hi), each (n,): the smallest and largest value of each coordinate over every demo sample."""
+    return np.min([x.min(axis=0) for x in demos.x], axis=0), np.max([x.max(axis=0) for x in demos.x], axis=0)

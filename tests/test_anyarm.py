@@ -193,6 +193,7 @@ def test_learn_with_robot_none_applies_no_limits(readme_runs):
     assert json.loads(r.stdout)["certified"] is True
     assert "data: joint limits: none applied" in r.stderr and "rests on its" not in r.stderr
     assert "declared by recording.json" not in r.stderr
+    assert json.loads(r.stdout)["rollouts"]["limits"] is None   # nor does its check of the rollouts
 
 
 def test_learn_without_robot_uses_the_robot_the_recording_declares(readme_runs, tmp_path):
@@ -201,6 +202,9 @@ def test_learn_without_robot_uses_the_robot_the_recording_declares(readme_runs, 
     assert r.returncode == 0, r.stderr
     assert "data: robot xarm7 declared by recording.json" in r.stderr
     assert "joint limits: the xarm7's" in r.stderr and "joint 4 rests on its lower limit" in r.stderr
+    checked = json.loads(r.stdout)["rollouts"]       # the rollouts checked against the limits declared
+    assert checked["limits"] == "the xarm7's" and len(checked["beyond_limits"]) == checked["starts"]
+    assert checked["leave_limits"] == [k for k, by in enumerate(checked["beyond_limits"]) if by > 0]
     explicit = runs["lpvds learn xarm7-pour --robot xarm7 --out xarm7-pour.npz --json"]
     assert json.loads(r.stdout)["fit_rel_error"] == json.loads(explicit.stdout)["fit_rel_error"]
     # check re-reads the data the way learn did: the declaration again
@@ -226,6 +230,9 @@ def test_learn_with_a_urdf_path_and_a_robot_of_the_wrong_size(xarm, tmp_path):
     r = lpvds("learn", folder, "--robot", urdf, "--out", tmp_path / "m.npz", "--json", "--workers", "0")
     assert r.returncode == 0, r.stderr
     assert "joint limits: the xarm7's" in r.stderr and "joint 4 rests on its lower limit" in r.stderr
+    checked = json.loads(r.stdout)["rollouts"]       # the rollouts checked against the limits declared
+    assert checked["limits"] == "the xarm7's" and len(checked["beyond_limits"]) == checked["starts"]
+    assert checked["leave_limits"] == [k for k, by in enumerate(checked["beyond_limits"]) if by > 0]
     r = lpvds("learn", folder, "--robot", "ur5", "--out", tmp_path / "m6.npz")
     assert r.returncode == 2 and "7 joints, but the ur5's joint limits are for 6" in r.stderr
     assert not (tmp_path / "m6.npz").exists()

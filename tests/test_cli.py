@@ -34,6 +34,11 @@ def test_learn_json_then_check(tmp_path, small_file):
     assert out["certified"] is True and out["n"] == 3
     assert sorted(c for s in out["subsystems"] for c in s["owns"]) == [0, 1, 2]   # every coordinate owned once
     assert "round" in r.stderr  # progress and the table go to stderr with --json
+    checked = out["rollouts"]     # the rollouts from the demo starts against the demos' range; no robot, no limits
+    D = len(np.load(small_file)["x"])
+    assert checked["starts"] == D and len(checked["beyond_demos"]) == D
+    assert checked["limits"] is None and checked["beyond_limits"] is None and checked["leave_limits"] == []
+    assert f"rollouts from the {D} demo starts" in r.stderr
     c = lpvds("check", model, small_file, "--json", "--samples", "5000")
     assert c.returncode == 0, c.stderr
     res = json.loads(c.stdout)
@@ -74,11 +79,17 @@ def test_check_fails_on_a_planted_unstable_model(tmp_path, small_file):
 
 
 def test_panda_example_per_joint(tmp_path):
-    """The built-in Panda example: certified, every rollout reaches the target (≤ 1e-3 rad)."""
+    """The built-in Panda example: certified, every rollout reaches the target (≤ 1e-3 rad), and with
+    --robot panda learn checks them against the Panda's joint limits."""
     model = tmp_path / "m.npz"
-    r = lpvds("learn", OPENBOX, "--out", model, "--json")
+    r = lpvds("learn", OPENBOX, "--out", model, "--json", "--robot", "panda")
     assert r.returncode == 0, r.stderr
-    assert json.loads(r.stdout)["certified"] is True
+    out = json.loads(r.stdout)
+    assert out["certified"] is True
+    checked = out["rollouts"]
+    assert checked["limits"] == "the Panda's" and checked["leave_limits"] == []
+    assert len(checked["beyond_limits"]) == checked["starts"] and max(checked["beyond_limits"]) < 0
+    assert "stays within the Panda's joint limits" in r.stderr and "WARNING" not in r.stderr
     c = lpvds("check", model, OPENBOX, "--json")
     assert c.returncode == 0, c.stderr
     assert json.loads(c.stdout)["converged"] is True and json.loads(c.stdout)["converged_fraction"] == 1.0

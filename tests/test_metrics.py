@@ -119,3 +119,21 @@ def test_time_to_converge_edge_cases():
     assert time_to_converge(t, x, [0.0]) == np.inf
     x[-1], x[5] = 0.0, 1.0  # leaves the ball and comes back
     assert time_to_converge(t, x, [0.0]) == pytest.approx(0.6)
+
+
+def test_excursions_past_a_box_and_inside_it():
+    """A rollout that swings to 1.2 in coordinate 1 leaves the box [-1, 1]² by 0.2 where it peaks; one that
+    stays within 0.7 is 0.3 inside at its closest. The demos' range is their samples' min and max."""
+    from lpvds.evaluation import demo_range, excursions
+    from lpvds.rollout import Rollout
+    t = np.linspace(0.0, np.pi, 2001)
+    out = Rollout(t, np.c_[0.5 * np.cos(t), 1.2 * np.sin(t)])
+    inside = Rollout(t, np.c_[0.7 * np.cos(t), 0.3 * np.sin(t)])
+    lo, hi = -np.ones(2), np.ones(2)
+    e_out, e_in = excursions([out, inside], lo, hi)
+    assert e_out.coordinate == 1 and abs(e_out.by - 0.2) < 1e-6 and abs(e_out.t - np.pi / 2) < 2e-3
+    assert e_in.coordinate == 0 and abs(e_in.by + 0.3) < 1e-12 and e_in.t in (0.0, t[-1])
+    demos = type("D", (), {"x": (out.q, inside.q)})()
+    lo, hi = demo_range(demos)
+    assert np.allclose(lo, [-0.7, 0.0]) and np.allclose(hi, [0.7, 1.2], atol=1e-6)
+    assert np.all(np.array([e.by for e in excursions([out, inside], lo, hi)]) <= 1e-12)

@@ -240,3 +240,31 @@ def test_rerun_entities_per_limb():
     assert bp is not None
     poses = limbs.ee_poses(robot, res.q[::100])
     assert set(poses) == set(robot.limbs) and all(p[0].shape == (len(res.q[::100]), 3) for p in poses.values())
+
+
+#: the README's G1 --seed 1 example ("Multi-limb robots"), run as typed
+SEED1 = ["lpvds demos reach --robot g1 --seed 1 --out reach1.npz",
+         "lpvds learn reach1.npz --out reach1-model.npz",
+         "lpvds simulate reach1-model.npz --data reach1.npz --start 1"]
+
+
+@pytest.mark.slow
+def test_learn_names_the_starts_simulate_refuses(folder):
+    """G1 reach, --seed 1: the rollouts from two demo starts bend the right knee past its limit (the DS
+    overshoots the straightened knee the demos end at). learn warns about those starts; simulate refuses
+    exactly those and runs the others to the target."""
+    r = typed(SEED1[0], folder)
+    assert r.returncode == 0, r.stderr
+    r = typed(SEED1[1], folder, timeout=600)
+    assert r.returncode == 0, r.stderr
+    leave = sorted(int(k) for k in re.findall(r"rollout from demo (\d+)'s start leaves the g1's joint limits", r.stderr))
+    assert 1 in leave, r.stderr     # the start the README shows refused
+    r = typed(SEED1[2], folder)
+    assert r.returncode == 2 and "leaves the g1's joint limits" in r.stderr, r.stderr
+    for k in range(6):
+        s = run("simulate", "reach1-model.npz", "--data", "reach1.npz", "--start", str(k), "--json", cwd=folder)
+        if k in leave:
+            assert s.returncode == 2 and "leaves the g1's joint limits" in s.stderr, (k, s.stderr)
+        else:
+            assert s.returncode == 0, (k, s.stderr)
+            assert json.loads(s.stdout.strip().splitlines()[-1])["converged"], k

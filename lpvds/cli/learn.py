@@ -60,6 +60,71 @@ def speed_line(sp: dict, fitted: bool) -> str:
             f"(without σ: {sp['ratio_before']:.2f} ×){relaxed}")
 
 
+def rollout_limits(demos, kw: dict):
+    """(q_min, q_max, whose) the demo-start rollouts are checked against, each limit (n,) [rad]: the limits
+    loading used (--robot, a recording's declaration), the Panda's for data that are a Panda's, else those of
+    the robot the data declare (its URDF, when Pinocchio is installed: the joints the data name); None when
+    no limits are known or --robot none."""
+    if kw.get("robot") == "none":
+        return None
+    if kw.get("q_min") is None and kw.get("robot") is None:   # CSV recordings: the limits they declare
+        from lpvds.data import declared_robot
+        source = Path(demos.source)
+        declared = declared_robot(source) if source.is_dir() or source.suffix.lower() == ".csv" else None
+        if declared is not None and declared["q_min"].shape == (demos.n,):
+            kw = declared
+    if kw.get("q_min") is not None:
+        return np.asarray(kw["q_min"], float), np.asarray(kw["q_max"], float), f"the {kw.get('robot') or 'given'}'s"
+    robot = kw.get("robot") or (demos.chain.robot if demos.chain is not None else demos.robot)
+    if not robot:
+        return None
+    if robot == "panda":
+        from lpvds.limits import PANDA_Q_MAX, PANDA_Q_MIN
+        return (PANDA_Q_MIN, PANDA_Q_MAX, "the Panda's") if demos.n == 7 else None
+    if not extras.installed("pinocchio"):
+        return None
+    from lpvds.runtime.robot import robot_for
+    try:
+        r = robot_for(robot, demos.n, tuple(demos.names), what=str(demos.source))
+    except (LPVDSError, ValueError, OSError):
+        return None
+    return r.q_min, r.q_max, f"the {r.name}'s"
+
+
+def rollout_check(model, demos, kw: dict) -> tuple[dict, list[str], list[str]]:
+    """The model's rollouts from the demo starts against the demos' own range and the joint limits
+    (``rollout_limits``): (JSON figures, summary lines, warnings). A start whose rollout leaves the limits
+    is one ``lpvds simulate`` and the runtime refuse."""
+    from lpvds.evaluation import demo_range, demo_rollouts, excursions
+    runs = demo_rollouts(model, demos)
+    past_demos = excursions(runs, *demo_range(demos))
+    limits = rollout_limits(demos, kw)
+    past_limits = excursions(runs, limits[0], limits[1]) if limits is not None else None
+    names = demos.names
+    worst = int(np.argmax([e.by for e in past_demos]))
+    e = past_demos[worst]
+    lines = [f"rollouts from the {len(runs)} demo starts: "
+             + ("within the demonstrated range of every coordinate" if e.by <= 0 else
+                f"at most {e.by:.3g} past the demonstrated range ({names[e.coordinate]}, demo {worst}'s start, "
+                f"t = {e.t:.2f} s)")]
+    warnings = []
+    if past_limits is not None:
+        out = [d for d, x in enumerate(past_limits) if x.by > 0]
+        for d in out:
+            x = past_limits[d]
+            warnings.append(f"WARNING: the rollout from demo {d}'s start leaves {limits[2]} joint limits: "
+                            f"{names[x.coordinate]} by {x.by:.3g} rad at t = {x.t:.2f} s (lpvds simulate and the "
+                            f"runtime refuse that start)")
+        if not out:
+            closest = min(x.by for x in past_limits)
+            lines.append(f"  every one stays within {limits[2]} joint limits (by {-closest:.3g} rad at the closest)")
+    figures = {"starts": len(runs), "beyond_demos": [x.by for x in past_demos],
+               "beyond_limits": None if past_limits is None else [x.by for x in past_limits],
+               "limits": None if limits is None else limits[2],
+               "leave_limits": [] if past_limits is None else [d for d, x in enumerate(past_limits) if x.by > 0]}
+    return figures, lines, warnings
+
+
 def uncertified_line(args) -> str:
     """The warning printed when an uncertified model is written (--allow-uncertified)."""
     lstsq = " (--method lstsq has no stability constraint)" if args.method == "lstsq" else ""
@@ -181,6 +246,7 @@ def cmd_learn(args) -> int:
     if round_logger:
         round_logger.final(cert)
 
+    checked, checked_lines, warnings = rollout_check(model, demos, kw) if cert.certified else (None, [], [])
     rows = []
     for i, (sub, sol) in enumerate(zip(learner.layout_.subsystems, learner.solutions_)):
         rows.append({"subsystem": i, "owns": list(sub.owns), "reads": list(sub.reads), "K": sol.mixture.n_components,
@@ -198,6 +264,7 @@ def cmd_learn(args) -> int:
          + ("" if model.speed is None else f" (of σf; f alone {learner.fit_rel_error_lpv_:.4f})")
          + f"  MSE {learner.mse_:.4g}  ({args.method}, {learner.layout_.name}, {len(learner.rounds_)} rounds)",
          *([] if learner.speed_fit_ is None else [speed_line(model.provenance["speed"], model.speed is not None)]),
+         *checked_lines,
          f"time: data {tm.data_s:.3f} s, mixtures {tm.mixtures_s:.3f} s, subsystem solves {tm.solves_s:.3f} s, "
          f"composition {tm.composition_s:.3f} s (speed factor {tm.speed_s:.3f} s), check {tm.check_s:.3f} s  (learn {tm.total_s:.3f} s; "
          f"+ {tm.imports_s + getattr(args, 'startup_s', 0.0):.2f} s start-up: importing and warming cvxpy, scikit-learn)",
@@ -205,6 +272,8 @@ def cmd_learn(args) -> int:
          *([] if cert.certified else [uncertified_line(args)]))
     if not cert.certified and getattr(args, "quiet", False):   # said even with --quiet
         print(uncertified_line(args), file=sys.stderr)
+    for w in warnings:   # said even with --quiet, and on stderr
+        print(w, file=sys.stderr)
     published = publish(args, model, cert) if getattr(args, "publish", None) is not None else None
     if args.json:
         print(to_json({"certified": cert.certified, "fit_rel_error": learner.fit_rel_error_, "mse": learner.mse_,
@@ -218,7 +287,7 @@ def cmd_learn(args) -> int:
                      "round_history": [{"round": r.round, "fit": r.fit, "certified_fit": r.certified_fit,
                                         "primal": r.primal, "dual": r.dual, "margin": r.margin, "wall_s": r.wall_s} for r in learner.rounds_],
                      "certificate": {k: v for k, v in cert.to_dict().items() if k != "failures"},
-                     "failures": list(cert.failures), "out": str(args.out)}))
+                     "failures": list(cert.failures), "rollouts": checked, "out": str(args.out)}))
     if rec is not None:
         finish_rerun(args, rec, viewer)
     return EXIT_OK if cert.certified and exact.proved else EXIT_NOT_CERTIFIED
