@@ -403,7 +403,8 @@ def _integrate(f_scaled, x0: np.ndarray, scale: np.ndarray, tol: float, t_max: f
     all_in.terminal = True
     sol = solve_ivp(rhs, (0.0, t_max), x0.ravel(), method="RK45", rtol=rtol, atol=rtol * 1e-3,
                     dense_output=True, events=[all_in])
-    t = np.arange(0.0, float(sol.t[-1]) + dt / 2, dt)
+    end = float(sol.t[-1])
+    t = np.minimum(np.arange(0.0, end + dt / 2, dt), end)   # the last sample at the end, not extrapolated past it
     return t, sol.sol(t).T.reshape(len(t), D, n)
 
 

@@ -162,7 +162,7 @@ class SimResult:
 def plan_trajectory(f, q0: np.ndarray, target: np.ndarray, seconds: float, dt: float = 0.01,
                     tol: float = 1e-4, ramp_s: float = 0.0) -> np.ndarray:
     """The DS integrated from q0 (adaptive RK45, dense output sampled every dt [s]) until
-    ‖q − q*‖ ≤ tol or ``seconds``: (T, n), T ≤ seconds/dt + 1. ramp_s [s]: q̇ = α(t) f(q) with α rising
+    ‖q − q*‖ ≤ tol or ``seconds``: (T, n), T ≤ seconds/dt + 1, the last sample at that end. ramp_s [s]: q̇ = α(t) f(q) with α rising
     from 0 to 1 over ramp_s (C¹, 3s² − 2s³): the same path, started from rest."""
     from scipy.integrate import solve_ivp
 
@@ -178,7 +178,10 @@ def plan_trajectory(f, q0: np.ndarray, target: np.ndarray, seconds: float, dt: f
     inside.terminal = True
     sol = solve_ivp(rhs, (0.0, seconds), np.array(q0, dtype=float), method="RK45", rtol=1e-6,
                     atol=1e-8, dense_output=True, events=inside)
-    t = np.arange(0.0, min(float(sol.t[-1]), seconds) + dt / 2, dt)
+    end = min(float(sol.t[-1]), seconds)
+    # every dt up to the end, and the last sample at the end itself: the dense output past it is an
+    # extrapolation (on a G1 reach model it put the plan's last state 4.8 mrad from the target, 1e-4 at the end)
+    t = np.minimum(np.arange(0.0, end + dt / 2, dt), end)
     return sol.sol(t).T
 
 

@@ -124,3 +124,16 @@ def test_the_reactive_loop_brings_a_swirling_baxter_model_home_from_every_start(
         assert r.returncode == 0, r.stdout + r.stderr
         out = json.loads(r.stdout.strip().splitlines()[-1])
         assert out["converged"], (k, out)   # within 10 s of simulated time (--seconds 10)
+
+
+def test_the_plan_ends_where_its_integration_ends():
+    """plan_trajectory's last sample is the state where the integration stopped (within tol of the target),
+    not the dense output extrapolated up to dt/2 past it: on a G1 reach model (--seed 3) that put the plan's
+    last state, which the robot then holds, 4.8 mrad from the target. q̇ = −q from ‖q0‖ = 1 reaches tol at
+    ln(1/tol) = 9.21 s, which the 0.8 s grid passes at 9.6 s."""
+    from lpvds.runtime.simulation import plan_trajectory
+    tol = 1e-4
+    plan = plan_trajectory(lambda q: -q, np.array([0.6, 0.8]), np.zeros(2), 20.0, dt=0.8, tol=tol)
+    assert len(plan) == 13                                          # 0, 0.8, ..., 9.6: the grid past the end
+    assert abs(np.linalg.norm(plan[-1]) / tol - 1.0) < 1e-6          # the end: exactly tol from the target
+    assert np.allclose(plan[:-1], np.exp(-0.8 * np.arange(12))[:, None] * [0.6, 0.8], rtol=1e-4)
