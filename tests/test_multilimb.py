@@ -258,7 +258,8 @@ def test_learn_names_the_starts_simulate_refuses(folder):
     r = typed(SEED1[1], folder, timeout=600)
     assert r.returncode == 0, r.stderr
     leave = sorted(int(k) for k in re.findall(r"rollout from demo (\d+)'s start leaves the g1's joint limits", r.stderr))
-    assert 1 in leave, r.stderr     # the start the README shows refused
+    shown = int(SEED1[2].split("--start ")[1])      # the start the README shows refused
+    assert shown in leave, r.stderr
     r = typed(SEED1[2], folder)
     assert r.returncode == 2 and "leaves the g1's joint limits" in r.stderr, r.stderr
     for k in range(6):
