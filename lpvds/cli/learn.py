@@ -246,6 +246,8 @@ def cmd_learn(args) -> int:
     if round_logger:
         round_logger.final(cert)
 
+    if cert.certified:
+        args.ticker.at("the rollouts from the demo starts, against the demos' range and the joint limits")
     checked, checked_lines, warnings = rollout_check(model, demos, kw) if cert.certified else (None, [], [])
     rows = []
     for i, (sub, sol) in enumerate(zip(learner.layout_.subsystems, learner.solutions_)):
