@@ -269,3 +269,27 @@ def test_learn_names_the_starts_simulate_refuses(folder):
         else:
             assert s.returncode == 0, (k, s.stderr)
             assert json.loads(s.stdout.strip().splitlines()[-1])["converged"], k
+
+
+#: bench/bench_seeds.py as the README shows it (its quickest form: one seed, plan mode)
+BENCH_SEEDS = "python bench/bench_seeds.py --task carry --coordinates grasp --seeds 1 --modes plan"
+
+
+@pytest.mark.slow
+def test_bench_seeds_runs_every_start(tmp_path):
+    """The seed bench as typed: one row, every demo start either converged, not, or refused (exit 2), and its
+    JSON holds every start's figures."""
+    root = Path(__file__).resolve().parents[1]
+    cmd = BENCH_SEEDS.split()
+    assert cmd[0] == "python"
+    out = tmp_path / "seeds.json"
+    r = subprocess.run([sys.executable, *cmd[1:], "--dir", str(tmp_path / "work"), "--json", str(out)],
+                       capture_output=True, text=True, cwd=root, timeout=900)
+    assert r.returncode == 0, r.stderr
+    assert re.search(r"^\| 1 \| yes \| ", r.stdout, re.M), r.stdout
+    (row,) = json.loads(out.read_text())
+    runs = row["modes"]["plan"]
+    assert [run["start"] for run in runs] == list(range(6))
+    for run in runs:
+        assert run["refused"] or (run["converged"] in (True, False) and run["sim_seconds"] > 0)
+        assert run["refused"] == (run["start"] in row["warned"])   # learn warns of exactly the starts refused
