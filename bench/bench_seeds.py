@@ -9,7 +9,7 @@ baxter for carry), ``lpvds learn DATA --out MODEL --layout L --json`` and, from 
 
 Columns: cert (certified and proved exactly), fit (relative velocity error of σf / of f alone), past demos
 (the rollouts' largest excursion past the demonstrated range, data units, learn's ``rollouts``), warned (the
-starts learn says leave the joint limits), then per mode: conv (starts converged / starts), refused (simulate
+starts learn says leave the joint limits or, in a grasp's coordinates, fail the grasp), then per mode: conv (starts converged / starts), refused (simulate
 exit 2: the plan leaves the joint limits), t s (simulated time to converge, fastest-slowest start), drift
 (the worst change of the hands' relative pose, two-arm robots, or of the feet's, legged ones: mm / °).
 """
@@ -60,7 +60,8 @@ def run_seed(task: str, seed: int, args, folder: Path) -> dict:
     checked = learned.get("rollouts") or {}
     row = {"seed": seed, "certified": bool(learned["certified"] and learned["exact"]),
            "fit": learned["fit_rel_error"], "fit_f": learned["fit_rel_error_lpv"],
-           "past_demos": max(checked.get("beyond_demos") or [float("nan")]), "warned": checked.get("leave_limits", []),
+           "past_demos": max(checked.get("beyond_demos") or [float("nan")]),
+           "warned": sorted(set(checked.get("leave_limits", [])) | set(checked.get("grasp_fails", []))),
            "modes": {}}
     for mode in args.modes:
         runs = []

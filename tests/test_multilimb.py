@@ -293,3 +293,13 @@ def test_bench_seeds_runs_every_start(tmp_path):
     for run in runs:
         assert run["refused"] or (run["converged"] in (True, False) and run["sim_seconds"] > 0)
         assert run["refused"] == (run["start"] in row["warned"])   # learn warns of exactly the starts refused
+    # seed 5 with --layout auto: the DS passes where the grasp's inverse kinematics is singular from start 5
+    # on every joint of the chain: learn warns of it (on the free joints alone it did not), simulate refuses
+    r = subprocess.run([sys.executable, "bench/bench_seeds.py", "--task", "carry", "--coordinates", "grasp", "--seeds", "5",
+                        "--modes", "plan", "--dir", str(tmp_path / "work5"), "--json", str(out)],
+                       capture_output=True, text=True, cwd=root, timeout=900)
+    assert r.returncode == 0, r.stderr
+    (row,) = json.loads(out.read_text())
+    assert row["warned"], r.stdout
+    for run in row["modes"]["plan"]:
+        assert run["refused"] == (run["start"] in row["warned"]), (run, row["warned"])

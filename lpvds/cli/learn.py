@@ -91,16 +91,47 @@ def rollout_limits(demos, kw: dict):
     return r.q_min, r.q_max, f"the {r.name}'s"
 
 
+def on_every_joint(runs, demos):
+    """A closed chain's rollouts (in the grasp's coordinates) on every joint of the chain, as simulate drives
+    them: (runs on all N joints, or None where the grasp's inverse kinematics fails along one, with why;
+    (q_min, q_max, whose) of the N joints; their names). None for other data or without Pinocchio."""
+    if demos.chain is None or not extras.installed("pinocchio"):
+        return None
+    from lpvds.rollout import Rollout
+    from lpvds.runtime.chain import ClosedChain
+    try:
+        chain = ClosedChain(demos.chain)
+    except (LPVDSError, ValueError, OSError):
+        return None
+    out = []
+    for run in runs:
+        try:
+            out.append((Rollout(run.t, chain.joints_along(run.q)), None))
+        except LPVDSError as e:
+            out.append((None, str(e)))
+    r = chain.robot
+    return out, (r.q_min, r.q_max, f"the {r.name}'s"), tuple(demos.chain.joints)
+
+
 def rollout_check(model, demos, kw: dict) -> tuple[dict, list[str], list[str]]:
     """The model's rollouts from the demo starts against the demos' own range and the joint limits
-    (``rollout_limits``): (JSON figures, summary lines, warnings). A start whose rollout leaves the limits
-    is one ``lpvds simulate`` and the runtime refuse."""
-    from lpvds.evaluation import demo_range, demo_rollouts, excursions
+    (``rollout_limits``; a closed chain's on every joint, the follower's from the grasp's inverse kinematics):
+    (JSON figures, summary lines, warnings). A start whose rollout leaves the limits, or passes where the
+    grasp's inverse kinematics fails, is one ``lpvds simulate`` and the runtime refuse."""
+    from lpvds.evaluation import Excursion, demo_range, demo_rollouts, excursions
     runs = demo_rollouts(model, demos)
     past_demos = excursions(runs, *demo_range(demos))
     limits = rollout_limits(demos, kw)
-    past_limits = excursions(runs, limits[0], limits[1]) if limits is not None else None
     names = demos.names
+    chained = on_every_joint(runs, demos) if limits is not None else None
+    failed = {}
+    if chained is not None:   # every joint of the chain: the follower's too
+        joint_runs, limits, names_all = chained
+        failed = {d: why for d, (_, why) in enumerate(joint_runs) if why is not None}
+        past_limits = [Excursion(float("inf"), 0, float("nan")) if why is not None else
+                       excursions([run], limits[0], limits[1])[0] for run, why in joint_runs]
+    else:
+        past_limits = excursions(runs, limits[0], limits[1]) if limits is not None else None
     worst = int(np.argmax([e.by for e in past_demos]))
     e = past_demos[worst]
     lines = [f"rollouts from the {len(runs)} demo starts: "
@@ -110,18 +141,24 @@ def rollout_check(model, demos, kw: dict) -> tuple[dict, list[str], list[str]]:
     warnings = []
     if past_limits is not None:
         out = [d for d, x in enumerate(past_limits) if x.by > 0]
+        joint_names = names_all if chained is not None else names
         for d in out:
             x = past_limits[d]
-            warnings.append(f"WARNING: the rollout from demo {d}'s start leaves {limits[2]} joint limits: "
-                            f"{names[x.coordinate]} by {x.by:.3g} rad at t = {x.t:.2f} s (lpvds simulate and the "
-                            f"runtime refuse that start)")
+            warnings.append(f"WARNING: the rollout from demo {d}'s start fails the grasp: {failed[d]} (lpvds simulate "
+                            f"and the runtime refuse that start)" if d in failed else
+                            f"WARNING: the rollout from demo {d}'s start leaves {limits[2]} joint limits: "
+                            f"{joint_names[x.coordinate]} by {x.by:.3g} rad at t = {x.t:.2f} s (lpvds simulate and "
+                            f"the runtime refuse that start)")
         if not out:
             closest = min(x.by for x in past_limits)
             lines.append(f"  every one stays within {limits[2]} joint limits (by {-closest:.3g} rad at the closest)")
     figures = {"starts": len(runs), "beyond_demos": [x.by for x in past_demos],
-               "beyond_limits": None if past_limits is None else [x.by for x in past_limits],
+               "beyond_limits": None if past_limits is None else [x.by if np.isfinite(x.by) else None
+                                                                  for x in past_limits],
+               "grasp_fails": sorted(failed),
                "limits": None if limits is None else limits[2],
-               "leave_limits": [] if past_limits is None else [d for d, x in enumerate(past_limits) if x.by > 0]}
+               "leave_limits": [] if past_limits is None else [d for d, x in enumerate(past_limits)
+                                                               if x.by > 0 and d not in failed]}
     return figures, lines, warnings
 
 
