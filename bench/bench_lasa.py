@@ -135,7 +135,7 @@ def evaluate(est, demos, spread: float) -> tuple[dict, object]:
     durations = np.array([float(t[-1] - t[0]) for t in demos.t])
     ttc = np.array([time_to_converge(r.t, r.q, model.target, TOL) for r in scores.rollouts])
     sc = model.scaling
-    f_lpv = model.f_lpv_scaled(sc.to_scaled(X)) * sc.scale     # the LPV-DS alone, σ ≡ 1 [mm/s]
+    f_lpv = sc.velocity_from_scaled(model.f_lpv_scaled(sc.to_scaled(X)))    # the LPV-DS alone, σ ≡ 1 [mm/s]
     row = {"layout": est.layout_.name, "K": [p.mixture.n_components for p in model.parts],
            "fit": est.fit_rel_error_, "fit_f": est.fit_rel_error_lpv_, "vel_rmse": rmse(V, model.f(X)), "vel_rmse_f": rmse(V, f_lpv), "path_rmse": scores.rmse,
            "dtw": scores.dtw, "dtw_ratio": scores.dtw / spread if spread > 0 else float("inf"),

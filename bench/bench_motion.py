@@ -154,7 +154,7 @@ def main() -> int:
             cert = check(model, q)
             sc = score_rollouts(model, demos)
             ratio = rollout_times(sc.rollouts, demos.target, r) / times
-            fit_f = relative_error(q_dot, model.f_lpv_scaled(model.scaling.to_scaled(q)) * model.scaling.scale)
+            fit_f = relative_error(q_dot, model.scaling.velocity_from_scaled(model.f_lpv_scaled(model.scaling.to_scaled(q))))
             f_alone = copy.copy(model)
             f_alone.speed = None                                  # the LPV-DS f alone: the rollouts without σ
             sc_off = score_rollouts(f_alone, demos) if model.speed is not None else sc

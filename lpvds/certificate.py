@@ -18,6 +18,7 @@ from dataclasses import asdict, dataclass
 import numpy as np
 
 from lpvds.composition import composition_matrix
+from lpvds.preprocessing import basis_problem
 from lpvds.subsystem import dissipativity_lmi
 
 #: Relative round-off allowance for V̇ + ξV ≤ 0 (ratio to V) and for λ_max of the μ-LMI.
@@ -85,6 +86,9 @@ def check(model, data_q: np.ndarray | None = None, *, n_samples: int = CHECK_SAM
     scale = max(1.0, float(np.abs(comp).max()))
     if not comp_max <= TOLERANCE * scale:
         failures.append(f"composition μ-LMI has eigenvalue {comp_max:.3g} > 0")
+    basis = getattr(model.scaling, "basis", None)
+    if basis is not None and (problem := basis_problem(basis, model.n)):   # else V̇ in data units is not V̇ in scaled
+        failures.append(f"the scaling's basis {problem}")
     speed_min = 1.0
     speed = getattr(model, "speed", None)
     if speed is not None:
@@ -135,4 +139,4 @@ def mixture_box(model, n_sigma: float = 3.0) -> tuple[np.ndarray, np.ndarray]:
         sd = np.sqrt(np.stack([np.diag(np.linalg.inv(u @ u.T)) for u in U]))    # (K, d)
         lo[cols] = np.minimum(lo[cols], (mix.means - n_sigma * sd).min(axis=0))
         hi[cols] = np.maximum(hi[cols], (mix.means + n_sigma * sd).max(axis=0))
-    return model.scaling.from_scaled(lo), model.scaling.from_scaled(hi)
+    return model.scaling.box_from_scaled(lo, hi)

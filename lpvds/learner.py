@@ -31,6 +31,7 @@ from lpvds.layout import Layout, default_layout, monolithic, parse_layout
 from lpvds.metrics import mse, relative_error
 from lpvds.model import Model, SubsystemModel
 from lpvds.negotiation import NegotiationSettings, RoundReport, SolveRequest, negotiate
+from lpvds.principal import is_principal, principal_layout, requested_modes
 from lpvds.preprocessing import MAX_POINTS, TrainingSet, training_set
 from lpvds.speed import PEAK_RELAXED, SpeedSettings, fit_speed
 from lpvds.subsystem import SolverSettings, SubsystemData, SubsystemSolution, SubsystemSolver
@@ -184,7 +185,9 @@ class LPVDS(RegressorMixin, BaseEstimator):
 
     layout: "default" (:func:`lpvds.layout.default_layout`: "auto" from 4 demonstrations on; one
     subsystem, or one per arm, with fewer), "per-joint", "per-arm", "monolithic", "groups=[[0,1,2],[3,4],[5,6]]", a layout file, a Layout,
-    or "auto" (proposed from the demos by :mod:`lpvds.autolayout`; the proposal is kept in auto_layout_).
+    or "auto" (proposed from the demos by :mod:`lpvds.autolayout`; the proposal is kept in auto_layout_),
+    or "principal" / "principal=M" (subsystems of the demos' principal directions, :mod:`lpvds.principal`;
+    kept in principal_; the model's scaling then carries the basis).
     method: "compositional" (negotiated supply rates, the default), "coupled" (all subsystems in one
     SDP, the reference), "monolithic" (one LPV-DS on the full state) or "lstsq" (unconstrained floor:
     no stability constraint; the check decides, and it usually fails). n_components: K per subsystem, or "auto" (BIC). xi: decay rate ξ [1/s].
@@ -312,9 +315,8 @@ class LPVDS(RegressorMixin, BaseEstimator):
             raise ValueError(f"method must be one of {', '.join(METHODS)}, got {self.method!r}")
         t_imports = import_solvers()
         t_start += t_imports
-        ts = training_set(demos, max_points=self.max_points)
-        n = ts.x.shape[1]
-        self.auto_layout_ = None
+        n = demos.n
+        self.auto_layout_ = self.principal_ = None
         spec = (default_layout(n, demos.n_demos, demos.chain is not None)
                 if isinstance(self.layout, str) and self.layout.strip() == "default"
                 else self.layout)
@@ -322,8 +324,13 @@ class LPVDS(RegressorMixin, BaseEstimator):
             self.auto_layout_ = (propose_chain_layout(demos) if demos.chain is not None and demos.joints
                                  else propose_layout(demos))
             layout = self.auto_layout_.layout
+        elif isinstance(spec, str) and is_principal(spec):   # subsystems of modes: the state turns onto U
+            self.principal_ = principal_layout(demos, modes=requested_modes(spec))
+            layout = self.principal_.layout
         else:
             layout = spec if isinstance(spec, Layout) else parse_layout(spec, n)
+        ts = training_set(demos, max_points=self.max_points,
+                          basis=None if self.principal_ is None else self.principal_.basis)
         if layout.n != n:
             raise DataError(f"layout is for {layout.n} coordinates, the data has {n}")
         if self.method in ("monolithic", "lstsq"):
@@ -405,7 +412,7 @@ class LPVDS(RegressorMixin, BaseEstimator):
                 model.f_lpv_scaled, model.V_scaled, [sc.to_scaled(x) for x in demos.x], list(demos.t), sc.scale,
                 SpeedSettings() if self.speed_max is None else SpeedSettings(
                     s_max=self.speed_max, relaxed=((self.speed_max, PEAK_RELAXED),)),
-                [v / sc.scale for v in demos.x_dot],
+                [sc.velocity_to_scaled(v) for v in demos.x_dot],
                 limit=lambda speed: limit_speed(speed, model, ts), rate=model.decay_rate_scaled)
         model.provenance["speed"] = ({**self.speed_fit_.summary(),
                                       "limited_by_fit": model.speed is not self.speed_fit_.speed}
@@ -416,7 +423,7 @@ class LPVDS(RegressorMixin, BaseEstimator):
                                              ratio_after=self.speed_fit_.ratio(model.speed))
         t_speed = time.perf_counter()
         q = ts.scaling.from_scaled(ts.x)
-        q_dot = ts.x_dot * ts.scaling.scale
+        q_dot = ts.scaling.velocity_from_scaled(ts.x_dot)
         cert = check(model, q, n_samples=self.check_samples, seed=self.seed)
         model.certificate = cert.to_dict()
         t_check = time.perf_counter()
@@ -425,7 +432,7 @@ class LPVDS(RegressorMixin, BaseEstimator):
         self.layout_, self.model_, self.certificate_, self.rounds_ = layout, model, cert, rounds
         self.fit_rel_error_ = relative_error(q_dot, f_q)
         self.fit_rel_error_lpv_ = (self.fit_rel_error_ if model.speed is None else
-                                   relative_error(q_dot, model.f_lpv_scaled(ts.x) * ts.scaling.scale))
+                                   relative_error(q_dot, ts.scaling.velocity_from_scaled(model.f_lpv_scaled(ts.x))))
         self.mse_ = mse(q_dot, f_q)
         self.timings_ = Timings(t_imports, t_data - t_start, t_mix - t_data, t_solve - t_mix, t_speed - t_solve,
                                 t_check - t_speed, t_speed - t_speed0)
@@ -470,14 +477,15 @@ def limit_speed(speed, model: Model, ts: TrainingSet, *, ratio: float = 3.0, sla
     field worse than useless there. Every pace stays in (0, 1], so σ ≥ 1 still holds."""
     if speed is None:
         return None
-    q_dot = ts.x_dot * ts.scaling.scale
+    to_q = ts.scaling.velocity_from_scaled
+    q_dot = to_q(ts.x_dot)
     f = model.f_lpv_scaled(ts.x)
-    base = relative_error(q_dot, f * ts.scaling.scale)
+    base = relative_error(q_dot, to_q(f))
     bound = min(1.0, max(ratio * base, base + slack))
     V = model.V_scaled(ts.x)
     r = None if speed.rate is None else model.decay_rate_scaled(ts.x)
     for alpha in (1.0, 0.5, 0.25, 0.125, 0.0625):
         trial = speed if alpha == 1.0 else replace(speed, pace=1.0 - alpha * (1.0 - speed.pace))
-        if relative_error(q_dot, trial(V, ts.x, r)[:, None] * f * ts.scaling.scale) <= bound:
+        if relative_error(q_dot, to_q(trial(V, ts.x, r)[:, None] * f)) <= bound:
             return trial
     return None

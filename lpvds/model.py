@@ -1,8 +1,8 @@
 """The learned model: f(q), V(q), ∇V(q), and its file format (npz + JSON metadata, no pickle).
 
-In scaled coordinates x = (q − q*) / s (``Scaling``), subsystem i evaluates
+In scaled coordinates x = Uᵀ(q − q*) / s (``Scaling``; U = I unless the layout is "principal"), subsystem i evaluates
 f_i = Σ_k γ_k(x_i)(A_k x_i + B_k w_i) and V_i = x_iᵀ P_i x_i; V = Σ μ_i V_i. Velocities come
-back in data units (q̇ = s ⊙ ẋ); V is dimensionless (scaled units). With a speed factor
+back in data units (q̇ = U(s ⊙ ẋ)); V is dimensionless (scaled units). With a speed factor
 (:mod:`lpvds.speed`, ``Model.speed``) the model's field is σ(x) f(x), σ ≥ 1: ``f``, ``f_scaled``
 and everything that rolls out use it; ``f_lpv_scaled`` is the LPV-DS alone.
 
@@ -13,7 +13,7 @@ File layout (version 1): arrays ``target``, ``scale``, ``mu`` and for each subsy
 ``precisions_cholesky`` (K, d_i, d_i) with d_i = n_i (γ of x_i, gating "own", every file written
 before gating existed) or d_i = n_i + p_i (γ of (x_i, w_i), gating "inputs"); and ``meta``, a JSON string with ``format``,
 ``version``, ``xi``, ``names``, ``layout`` (name), ``certificate`` (margins) and ``provenance``.
-Optional (a file without them has σ ≡ 1): ``speed.range`` (2,) and ``speed.pace`` (m + 2,) or (K, m + 2),
+Optional: ``basis`` (n, n), U, orthonormal columns (a file without it has U = I). Optional (a file without them has σ ≡ 1): ``speed.range`` (2,) and ``speed.pace`` (m + 2,) or (K, m + 2),
 the speed factor's log-V range and coefficients, with, for K > 1, its gate: either ``speed.rate`` (2,),
 the range of log r (r = −V̇/V of f, 1/s) its K splines span, or ``speed.gate.weights`` (K,),
 ``speed.gate.means`` (K, n) and ``speed.gate.precisions_cholesky`` (K, n, n), a mixture on the scaled
@@ -39,7 +39,7 @@ from lpvds.errors import ModelFileError
 from lpvds.field import PaddedField
 from lpvds.layout import Layout, Subsystem
 from lpvds.mixture import Mixture, gate_input
-from lpvds.preprocessing import Scaling
+from lpvds.preprocessing import Scaling, basis_problem
 from lpvds.speed import SpeedFactor, decay_rate
 
 FORMAT = "lpvds-model"
@@ -186,7 +186,7 @@ class Model:
         """q̇ = f(q) in data units/s, for q of shape (n,) or (M, n)."""
         q = np.asarray(q, dtype=float)
         x = self.scaling.to_scaled(np.atleast_2d(q))
-        v = self.f_scaled(x) * self.scaling.scale
+        v = self.scaling.velocity_from_scaled(self.f_scaled(x))
         return v[0] if q.ndim == 1 else v
 
     def V_scaled(self, x: np.ndarray) -> np.ndarray:
@@ -213,7 +213,7 @@ class Model:
     def dV(self, q: np.ndarray) -> np.ndarray:
         """∇V(q) [1/data unit], same shape as q."""
         q = np.asarray(q, dtype=float)
-        g = self.dV_scaled(self.scaling.to_scaled(np.atleast_2d(q))) / self.scaling.scale
+        g = self.scaling.gradient_from_scaled(self.dV_scaled(self.scaling.to_scaled(np.atleast_2d(q))))
         return g[0] if q.ndim == 1 else g
 
     def predict(self, q: np.ndarray) -> np.ndarray:
@@ -225,6 +225,8 @@ class Model:
         """Write atomically (temporary file in the same folder, then rename)."""
         path = Path(path)
         arrays = {"target": self.scaling.target, "scale": self.scaling.scale, "mu": np.asarray(self.mu, float)}
+        if self.scaling.basis is not None:
+            arrays["basis"] = self.scaling.basis
         for i, (sub, part) in enumerate(zip(self.layout.subsystems, self.parts)):
             arrays.update({f"s{i}.owns": np.array(sub.owns, dtype=np.int64), f"s{i}.reads": np.array(sub.reads, dtype=np.int64),
                            f"s{i}.weights": part.mixture.weights, f"s{i}.means": part.mixture.means,
@@ -287,6 +289,9 @@ class Model:
                         raise ModelFileError(f"{path}: subsystem {i} field {k} has shape {g(k).shape}, expected {want}")
             layout = Layout(n, tuple(subs), meta.get("layout", "custom"))
             _check_finite(path, a, meta)
+            basis = a.get("basis")
+            if basis is not None and (problem := basis_problem(basis, n)):
+                raise ModelFileError(f"{path}: field basis {problem}")
             # optional: files without a speed factor (older ones) run with σ ≡ 1
             speed = SpeedFactor.from_arrays(a) if ("speed.pace" in a or "speed.range" in a) else None
         except ModelFileError:
@@ -295,7 +300,7 @@ class Model:
             raise ModelFileError(f"{path}: model file lacks {e}") from None
         except (ValueError, TypeError) as e:
             raise ModelFileError(f"{path}: inconsistent model file ({e})") from None
-        return cls(Scaling(a["target"], a["scale"]), layout, parts, a["mu"], float(meta["xi"]),
+        return cls(Scaling(a["target"], a["scale"], basis), layout, parts, a["mu"], float(meta["xi"]),
                    tuple(meta.get("names", ())), meta.get("certificate", {}), meta.get("provenance", {}), speed,
                    _exact_record(path, meta.get("exact")))
 

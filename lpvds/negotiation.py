@@ -10,7 +10,8 @@ subsystems own their fits. The loop is ADMM on the supply rates D_i:
 
 with D̂ = α D + (1 − α) Z_prev (over-relaxation, α = 1.8)
 
-and every ``certify_every`` rounds (not the first), and at the end, each subsystem fits under the cap
+and every ``certify_every`` rounds (not the first), and at the end (a layout without reads: only
+then, under the loosest composing budgets D_i = −eps I), each subsystem fits under the cap
 D_i ⪯ Z_i: since the Z_i compose, those answers form a certifiable model whatever the round.
 The best certified round is kept. A round is a list of :class:`SolveRequest` handed to
 ``solve_subsystems(requests) -> solutions``, so a coordinator can serve them from remote workers.
@@ -118,14 +119,19 @@ def negotiate(layout: Layout, solve_subsystems: SolveSubsystems, *, rate: float 
     N = len(layout.subsystems)
     project = BudgetProjection(layout, eps=settings.eps, s_min=settings.s_min, chordal=settings.chordal)
     Z = project(small_gain_budgets(layout, settings.budget_scale * rate))
+    max_rounds = settings.max_rounds
+    if not any(s.reads for s in layout.subsystems):
+        # nothing couples the subsystems: the loosest budgets that compose, D_i = −eps I, are the
+        # answer, and one certified round under them is the negotiation's optimum
+        Z, max_rounds = [-settings.eps * np.eye(s.n) for s in layout.subsystems], 0
     U = [np.zeros_like(z) for z in Z]
     rounds: list[RoundReport] = []
     result: NegotiationResult | None = None
     best_fit = np.inf
-    for r in range(settings.max_rounds + 1):
+    for r in range(max_rounds + 1):
         t0 = time.perf_counter()
         budgets_used = Z
-        last = r == settings.max_rounds
+        last = r == max_rounds
         certify = (r > 0 and r % settings.certify_every == 0) or last
         requests = [SolveRequest(i, r, Z[i], Z[i]) for i in range(N)] if certify else []
         if not last:

@@ -9,21 +9,65 @@ import numpy as np
 
 @dataclass(frozen=True)
 class Scaling:
-    """x = (q − target) / scale, and ẋ = q̇ / scale (time keeps its unit, seconds).
+    """x = Uᵀ(q − target) / scale, and ẋ = Uᵀq̇ / scale (time keeps its unit, seconds).
 
-    target: (n,) in data units; scale: (n,) data units per scaled unit.
+    target: (n,) in data units; scale: (n,) data units per scaled unit; basis U: (n, n) orthonormal
+    columns, the directions the scaled coordinates run along (None: the data's own coordinates, U = I;
+    :mod:`lpvds.principal`'s directions for the "principal" layout). U is orthogonal, so distances and
+    velocity errors in data units are those of x ⊙ scale.
     """
 
     target: np.ndarray
     scale: np.ndarray
+    basis: np.ndarray | None = None
 
     def to_scaled(self, q: np.ndarray) -> np.ndarray:
         """x (dimensionless), same shape as q: (n,) or (M, n) in data units."""
-        return (np.asarray(q, dtype=float) - self.target) / self.scale
+        d = np.asarray(q, dtype=float) - self.target
+        return (d if self.basis is None else d @ self.basis) / self.scale
 
     def from_scaled(self, x: np.ndarray) -> np.ndarray:
         """q in data units, same shape as the scaled x: (n,) or (M, n)."""
-        return np.asarray(x, dtype=float) * self.scale + self.target
+        return self.velocity_from_scaled(x) + self.target
+
+    def velocity_to_scaled(self, q_dot: np.ndarray) -> np.ndarray:
+        """ẋ [1/s], same shape as q̇: (n,) or (M, n) [data unit/s]."""
+        v = np.asarray(q_dot, dtype=float)
+        return (v if self.basis is None else v @ self.basis) / self.scale
+
+    def velocity_from_scaled(self, x_dot: np.ndarray) -> np.ndarray:
+        """q̇ [data unit/s], same shape as ẋ: (n,) or (M, n) [1/s]."""
+        v = np.asarray(x_dot, dtype=float) * self.scale
+        return v if self.basis is None else v @ self.basis.T
+
+    def gradient_from_scaled(self, g: np.ndarray) -> np.ndarray:
+        """∂V/∂q [1/data unit] from ∂V/∂x, same shape: (n,) or (M, n)."""
+        g = np.asarray(g, dtype=float) / self.scale
+        return g if self.basis is None else g @ self.basis.T
+
+    def box_from_scaled(self, lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The smallest box (lo, hi) in data units, each (n,), that holds the scaled box [lo, hi]."""
+        c, h = self.from_scaled((lo + hi) / 2), (np.asarray(hi) - lo) / 2 * self.scale
+        h = h if self.basis is None else np.abs(self.basis) @ h
+        return c - h, c + h
+
+
+#: how far UᵀU may be from I (largest entry) for a basis to count as orthonormal
+ORTHONORMAL_TOL = 1e-10
+
+
+def basis_problem(basis: np.ndarray, n: int) -> str | None:
+    """What is wrong with ``basis`` as a Scaling's U for n coordinates (shape, finiteness, orthonormal
+    columns: the certificate in scaled units carries over to data units only then), or None."""
+    basis = np.asarray(basis)
+    if basis.shape != (n, n):
+        return f"has shape {basis.shape}, expected ({n}, {n})"
+    if not np.all(np.isfinite(basis)):
+        return "has non-finite values"
+    err = float(np.abs(basis.T @ basis - np.eye(n)).max())
+    if not err <= ORTHONORMAL_TOL:
+        return f"is not orthonormal (|UᵀU − I| up to {err:.3g} > {ORTHONORMAL_TOL:g})"
+    return None
 
 
 @dataclass(frozen=True)
@@ -36,12 +80,19 @@ class TrainingSet:
     scaling: Scaling
 
 
+#: the least spread of a basis direction, relative to the largest: a direction the demos barely leave is
+#: scaled as if it spread that much, so that its small motion is magnified at most 1/MODE_SPREAD_FLOOR
+#: into the field's gains (on G1 reach, 1e-6 fitted f to 0.0014 but gave gains of 700x the leading
+#: mode's, 1.8 rad/s at 0.06 rad off the demos, and the reactive loop did not converge; 0.05: 0.0020, converged)
+MODE_SPREAD_FLOOR = 0.05
+
 #: training samples kept by default (every s-th sample of each demo)
 MAX_POINTS = 4000
 
 
-def training_set(demos, *, max_points: int = MAX_POINTS) -> TrainingSet:
-    """Shift and scale ``demos`` (a :class:`lpvds.data.Demos`), keeping at most ``max_points``
+def training_set(demos, *, max_points: int = MAX_POINTS, basis: np.ndarray | None = None) -> TrainingSet:
+    """Shift, turn onto ``basis`` (:class:`Scaling`; None: none) and scale ``demos`` (a :class:`lpvds.data.Demos`);
+    with a basis, each direction's spread is floored at MODE_SPREAD_FLOOR × the largest. Keeps at most ``max_points``
     samples by taking every s-th sample of each demo (the final sample of each demo is kept)."""
     total = demos.n_samples
     stride = max(1, int(np.ceil(total / max_points)))
@@ -51,6 +102,9 @@ def training_set(demos, *, max_points: int = MAX_POINTS) -> TrainingSet:
         xs.append(x[keep]); vs.append(v[keep]); ids.append(np.full(len(keep), d))
     q, q_dot = np.concatenate(xs), np.concatenate(vs)
     target = np.asarray(demos.target, dtype=float)
-    scale = np.sqrt(np.mean((q - target) ** 2, axis=0))  # spread about the target
-    scaling = Scaling(target, scale)
-    return TrainingSet(scaling.to_scaled(q), q_dot / scale, np.concatenate(ids), scaling)
+    d = q - target if basis is None else (q - target) @ basis
+    scale = np.sqrt(np.mean(d ** 2, axis=0))  # spread about the target
+    if basis is not None:   # directions the demos barely or never leave (validate checks only the data's own coordinates)
+        scale = np.maximum(scale, MODE_SPREAD_FLOOR * scale.max())
+    scaling = Scaling(target, scale, basis)
+    return TrainingSet(scaling.to_scaled(q), scaling.velocity_to_scaled(q_dot), np.concatenate(ids), scaling)

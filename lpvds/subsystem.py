@@ -82,6 +82,8 @@ GATINGS = ("inputs", "own")
 #: What γ_k is fitted on (``SolverSettings.mixture``) and how P is chosen (``SolverSettings.p_init``).
 MIXTURES = ("position", "direction")
 P_INITS = ("lyapunov", "data", "best")
+#: a slice's fit of the zero field below which its SDP objective is scaled up (weighted (1/s)², scaled units)
+TINY_ENERGY = 1e-4
 
 
 @dataclass(frozen=True)
@@ -336,8 +338,12 @@ class SubsystemSolver:
                               shape=(m * m, K * m * n))
             L = cp.reshape(H @ vec_theta, (m, m), order="F") + offset - D
             cons.append((L + L.T) / 2 << -s.eps * np.eye(m))
-        cost = (cp.sum_squares(self.R.T @ theta @ np.diag(self.sqrt_w) - self.C)
-                + s.rho / 2 * cp.sum_squares(D - center))
+        # a slice whose velocities barely move (a principal layout's trailing modes: 1e-9 of the energy) has
+        # its whole objective scaled up to TINY_ENERGY: the same minimiser, inside Clarabel's tolerances
+        energy = float(np.sum(self.C ** 2) + self.c0)    # the zero field's fit of the slice
+        c = max(1.0, TINY_ENERGY / max(energy, 1e-300))
+        cost = c * (cp.sum_squares(self.R.T @ theta @ np.diag(self.sqrt_w) - self.C)
+                    + s.rho / 2 * cp.sum_squares(D - center))
         self._problem = (cp.Problem(cp.Minimize(cost), cons), theta, D, center, cap)
         self._problem_P = P.copy()
 

@@ -223,7 +223,7 @@ def training_fit(model, ts) -> float:
     as the learner reports it (``fit_rel_error``)."""
     from lpvds.metrics import relative_error
     q = ts.scaling.from_scaled(ts.x)
-    return relative_error(ts.x_dot * ts.scaling.scale, model.f(q))
+    return relative_error(ts.scaling.velocity_from_scaled(ts.x_dot), model.f(q))
 
 
 def provenance_check(model, demos) -> tuple[dict, list[str]]:
@@ -241,7 +241,7 @@ def provenance_check(model, demos) -> tuple[dict, list[str]]:
     facts = {"data_sha256": digest, "data_matches": None if recorded is None else digest == recorded}
     if recorded is not None and digest != recorded:
         causes.append(f"the data's sha256 {digest[:16]}… differs from the recorded {str(recorded)[:16]}…")
-    ts = training_set(demos, max_points=int(prov.get("max_points", 4000)))
+    ts = training_set(demos, max_points=int(prov.get("max_points", 4000)), basis=model.scaling.basis)
     d_target = float(np.max(np.abs(model.scaling.target - ts.scaling.target)))
     rel_scale = float(np.max(np.abs(model.scaling.scale / ts.scaling.scale - 1.0)))
     facts["scaling_matches"] = bool(d_target <= 1e-9 * max(1.0, float(np.abs(ts.scaling.target).max()))

@@ -64,7 +64,7 @@ SCHEMA = {
                  "job": "str", "subsystem": "int", "busy_s": "float"},
     # runtime messages (lpvds learn --publish, lpvds runtime; see encode_model and below)
     "model": {"name": "str", "seq": "int", "source": "str", "claims_certified": "bool", "xi": "float",
-              "target": "array", "scale": "array", "mu": "array", "layout": "map", "parts": "list",
+              "target": "array", "scale": "array", "basis": "array?", "mu": "array", "layout": "map", "parts": "list",
               "speed": "map", "chain": "map", "box": "array", "starts": "array"},
     "target": {"name": "str", "q": "array"},
     "push": {"name": "str", "tau": "array", "duration": "float"},
@@ -354,6 +354,7 @@ def encode_model(name: str, seq: int, model, *, box, starts, source: str = "") -
     speed = {} if model.speed is None else {k: _pack_array(v) for k, v in model.speed.to_arrays().items()}
     return encode("model", name=name, seq=seq, source=str(source)[-200:], claims_certified=model.certified,
                   xi=model.xi, target=model.scaling.target, scale=model.scaling.scale, mu=model.mu,
+                  basis=model.scaling.basis,
                   layout=model.layout.to_dict(), parts=parts, speed=speed,
                   chain=(model.provenance or {}).get("chain") or {}, box=np.asarray(box, float), starts=np.asarray(starts, float).reshape(-1, model.n))
 
@@ -368,7 +369,7 @@ def model_fields(m: dict):
     from lpvds.errors import LayoutError
     from lpvds.layout import Layout
     from lpvds.model import Model, SubsystemModel
-    from lpvds.preprocessing import Scaling
+    from lpvds.preprocessing import Scaling, basis_problem
     from lpvds.speed import SpeedFactor
 
     try:
@@ -409,6 +410,8 @@ def model_fields(m: dict):
             raise WireError(f"model: {key} has non-finite values")
     if not (m["scale"] > 0).all():
         raise WireError("model: scale has non-positive values")
+    if m["basis"] is not None and (problem := basis_problem(m["basis"], n)):
+        raise WireError(f"model: basis {problem}")
     if not (np.isfinite(m["xi"]) and m["xi"] > 0):
         raise WireError(f"model: xi = {m['xi']!r} (a decay rate > 0)")
     lo, hi = m["box"]
@@ -437,7 +440,7 @@ def model_fields(m: dict):
         except DataError as e:
             raise WireError(str(e)) from None
         provenance["chain"] = spec.to_dict()
-    model = Model(Scaling(m["target"], m["scale"]), layout, parts, m["mu"], float(m["xi"]),
+    model = Model(Scaling(m["target"], m["scale"], m["basis"]), layout, parts, m["mu"], float(m["xi"]),
                   provenance=provenance, speed=speed)
     return m["name"], m["seq"], model, (lo.copy(), hi.copy()), m["starts"], m["source"]
 

@@ -222,6 +222,49 @@ def test_reach_learn_and_simulate_g1(folder):
         assert out["converged"], (k, out)   # within 12 s of simulated time (--seconds 12)
 
 
+#: the README's whole-body example ("Whole-body motions: the principal layout"), run as typed
+PRINCIPAL = ["lpvds demos reach --robot g1 --out reach.npz",
+             "lpvds learn reach.npz --layout principal --out reach-principal.npz",
+             "lpvds simulate reach-principal.npz --data reach.npz --start 1 --mode reactive"]
+
+
+@pytest.mark.slow
+def test_principal_layout_on_g1_certifies_and_runs_reactive_from_every_start(tmp_path):
+    """G1 reach in the demos' principal directions: certified (and proved), the leading subsystem one
+    block of modes, no reads, one round, a fit far closer to the demos than auto's (25x monolithic's
+    with auto); the reactive loop reaches the target from every demo start, the feet kept in place."""
+    from lpvds.model import Model
+    from lpvds.principal import is_principal
+    for line in PRINCIPAL[:2]:
+        r = typed(line, tmp_path, timeout=600)
+        assert r.returncode == 0, r.stdout + r.stderr
+    assert "principal layout: the demos' 29 principal directions" in r.stdout and "proved" in r.stdout
+    model = Model.load(tmp_path / "reach-principal.npz")
+    assert model.certified and is_principal(model.layout.name) and model.scaling.basis is not None
+    assert not any(s.reads for s in model.layout.subsystems) and model.provenance["rounds"] == 1
+    assert model.provenance["fit_rel_error_lpv"] < 0.01
+    # principal=20 leaves modes 28-29 (1e-9 of the velocity energy) to a subsystem of their own: before its
+    # SDP objective was scaled up (lpvds.subsystem.TINY_ENERGY), Clarabel stopped at optimal_inaccurate on it
+    from lpvds.data import load_demos
+    from lpvds.learner import subsystem_slices
+    from lpvds.preprocessing import training_set
+    from lpvds.principal import principal_layout
+    from lpvds.subsystem import SolverSettings, SubsystemSolver
+    demos = load_demos(tmp_path / "reach.npz")
+    pl = principal_layout(demos, modes=20)
+    last = subsystem_slices(pl.layout, training_set(demos, basis=pl.basis))[-1]
+    assert last.x.shape[1] == 2 and np.sqrt(np.mean(last.x ** 2)) < 1e-4
+    cap = -1e-3 * np.eye(2)
+    assert SubsystemSolver(last, SolverSettings(n_components=2)).solve(cap, None, cap).lmi_max < 0
+    shown = int(PRINCIPAL[2].split("--start ")[1].split()[0])
+    for k in sorted(range(6), key=lambda k: k != shown):
+        line = PRINCIPAL[2].replace(f"--start {shown}", f"--start {k}")
+        r = typed(line + " --json", tmp_path)
+        assert r.returncode == 0, (k, r.stderr)
+        out = json.loads(r.stdout.strip().splitlines()[-1])
+        assert out["converged"], (k, out)
+
+
 def test_rerun_entities_per_limb():
     """The multi-limb recording has one path per end effector and the joints grouped by limb."""
     pytest.importorskip("rerun")

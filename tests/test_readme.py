@@ -44,7 +44,7 @@ def _commands_tests_run() -> list[str]:
             lasa.MAKE_SYNTHETIC, lasa.BENCH, lasa.LEARN, lasa.PLOT, lasa.INSTALL_REAL, lasa.BENCH_REAL, lasa.BENCH_ALL,
             *WHAT_YOU_GET, *hygiene.README_COMMANDS,
             *live.README_LIVE.values(), *pictures.README_SAVED,
-            *grasp.NOTE, *grasp.live_commands("tcp/127.0.0.1:7447"), *grasp.CONVERT, *multilimb.SEED1, multilimb.BENCH_SEEDS]
+            *grasp.NOTE, *grasp.live_commands("tcp/127.0.0.1:7447"), *grasp.CONVERT, *multilimb.SEED1, multilimb.BENCH_SEEDS, *multilimb.PRINCIPAL]
 
 
 def test_readme_shows_the_commands_the_tests_run_verbatim():

@@ -17,6 +17,7 @@ from lpvds.coordinator.backend import WORKER_TIMEOUT_S
 from lpvds.layout import coordinate_runs, default_layout
 from lpvds.negotiation import NegotiationSettings
 from lpvds.preprocessing import MAX_POINTS
+from lpvds.principal import is_principal
 from lpvds.speed import PEAK_RELAXED, S_MAX, S_MAX_RAISED
 from lpvds.subsystem import SolverSettings
 from lpvds.cli.common import (EXIT_NOT_CERTIFIED, EXIT_OK, add_tls_flags, exact_line, say, stoppable, ticking, to_json,
@@ -190,6 +191,10 @@ def cmd_learn(args) -> int:
             kw["target"] = [float(v) for v in args.target.split(",")]
         except ValueError:
             raise LPVDSError(f"--target takes comma-separated joint values [rad], not {args.target!r}") from None
+    if args.save_layout is not None and args.layout is not None and is_principal(args.layout):
+        raise LPVDSError("--save-layout: the principal layout's subsystems own modes (principal directions), "
+                         "not coordinates, and a layout file cannot hold their directions; "
+                         "--layout principal chooses them again from the same demos")
     if args.save_layout is not None and not Path(args.save_layout).parent.is_dir():
         raise LPVDSError(f"--save-layout {args.save_layout}: folder {Path(args.save_layout).parent} does not exist")
     kw.update(robot_limits(getattr(args, "robot", None)))
@@ -269,6 +274,8 @@ def cmd_learn(args) -> int:
     model, cert, tm = learner.model_, learner.certificate_, learner.timings_
     if learner.auto_layout_ is not None:
         say(args, learner.auto_layout_.describe(tuple(demos.names)))
+    if learner.principal_ is not None:
+        say(args, learner.principal_.describe())
     if args.save_layout is not None:
         write_atomic(args.save_layout, json.dumps(learner.layout_.to_dict(), indent=1) + "\n")
         say(args, f"layout written to {args.save_layout} (use it with --layout {args.save_layout})")
@@ -291,7 +298,8 @@ def cmd_learn(args) -> int:
         rows.append({"subsystem": i, "owns": list(sub.owns), "reads": list(sub.reads), "K": sol.mixture.n_components,
                      "fit": learner.subsystem_fit_[i], "lmi_max": cert.lmi_max[i], "mu": float(model.mu[i]),
                      "solve_s": sol.solve_s})
-    say(args, "", f"{'sub':>3} {'owns joints':<12} {'reads':>5} {'K':>2} {'rel. err':>9} {'λmax LMI':>10} {'μ':>7}",
+    owned = "owns modes" if learner.principal_ is not None else "owns joints"
+    say(args, "", f"{'sub':>3} {owned:<12} {'reads':>5} {'K':>2} {'rel. err':>9} {'λmax LMI':>10} {'μ':>7}",
          *[f"{r['subsystem']:>3} {coordinate_runs(r['owns']):<12} {len(r['reads']):>5} {r['K']:>2} {r['fit']:>9.4g} "
            f"{r['lmi_max']:>10.3g} {r['mu']:>7.3g}" for r in rows],
          "", f"{'certified' if cert.certified else 'NOT CERTIFIED'}: margin {cert.margin:.3g}, "
@@ -394,6 +402,8 @@ def register(sub) -> None:
     lp.add_argument("data", type=Path, help="demonstrations: .npz, LASA .mat, libfranka .csv or a folder of .csv")
     lp.add_argument("--layout", default=None,
                     help='per-joint | per-arm | monolithic | auto (proposed from the demos) | '
+                         'principal or principal=M (subsystems of the demos\' principal directions, M of them '
+                         'in the first; for whole-body motions) | '
                          '"groups=[[0,1,2],[3,4],[5,6]]" (0-based indices) | "joints=[[1,2,3],[4,5],[6,7]]" '
                          '(the same, joints numbered from 1) | a .json/.toml layout file '
                          '(default: auto; with fewer than 4 demos one subsystem, or one per arm above 7 joints)')
