@@ -1,7 +1,7 @@
 """How brisk and how faithful the learned motion is: per task, per method, rollouts from every demo
 start against the demos, and leave-one-demonstration-out.
 
-    python bench/bench_motion.py [--data FILE ...] [--methods per-joint,groups,auto,monolithic] [--speed on|off]
+    python bench/bench_motion.py [--data FILE ...] [--methods per-joint,groups,auto,principal,monolithic] [--speed on|off]
                                  [--xi-terminal RATE] [--refine-p] [--components K] [--gating inputs|own]
                                  [--no-loo] [--json FILE]
 
@@ -46,7 +46,8 @@ from lpvds.rollout import rollout  # noqa: E402
 
 SHARED = ROOT.parent / "shared" / "data" / "panda_joint"
 METHODS = [("per-joint", "per-joint", "compositional"), ("groups", "groups", "compositional"),
-           ("auto", "auto", "compositional"), ("monolithic", "monolithic", "monolithic")]
+           ("auto", "auto", "compositional"), ("principal", "principal", "compositional"),
+           ("monolithic", "monolithic", "monolithic")]
 
 
 def groups_layout(n: int) -> str:
@@ -120,7 +121,7 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--data", type=Path, action="append",
                     help="demonstrations (repeatable; default the shared openbox and pouring, else the built-in example)")
-    ap.add_argument("--methods", default=",".join(m[0] for m in METHODS), help="per-joint,groups,auto,monolithic")
+    ap.add_argument("--methods", default="per-joint,groups,auto,monolithic", help="per-joint,groups,auto,principal,monolithic")
     ap.add_argument("--speed", default="on", choices=["on", "off"])
     ap.add_argument("--xi-terminal", type=float, default=None)
     ap.add_argument("--refine-p", action="store_true", help="alternate P-steps and re-fits (LPVDS refine_p)")
