@@ -82,8 +82,8 @@ class TrainingSet:
 
 #: the least spread of a basis direction, relative to the largest: a direction the demos barely leave is
 #: scaled as if it spread that much, so that its small motion is magnified at most 1/MODE_SPREAD_FLOOR
-#: into the field's gains (on G1 reach, 1e-6 fitted f to 0.0014 but gave gains of 700x the leading
-#: mode's, 1.8 rad/s at 0.06 rad off the demos, and the reactive loop did not converge; 0.05: 0.0020, converged)
+#: into the field's gains (G1 reach with 16 leading modes: 1e-6 fitted f to 0.0014, but f asked 1.8 rad/s
+#: 0.06 rad from the target, and the reactive loop did not converge; 0.05: 0.0020, converged; README)
 MODE_SPREAD_FLOOR = 0.05
 
 #: training samples kept by default (every s-th sample of each demo)
