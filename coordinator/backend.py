@@ -189,11 +189,16 @@ class ZenohSubsystems:
                 self._presence.wait(left)
             return sorted(live)
 
-    def _wait_for_workers(self) -> list[str]:
+    def _wait_for_workers(self, lost: str | None = None) -> list[str]:
+        """The live workers, once there is one within wait_s; lost: why the work in hand needs one (a
+        worker holding it left): with none, that is a worker time-out (exit 4), not a missing worker."""
         if not (workers := self.wait_until(bool, self.wait_s)):
             if self.excluded:
                 raise LPVDSError(f"no worker left whose replies pass verification (excluded for this job: "
                                  f"{', '.join(sorted(self.excluded))}); no model is written")
+            if lost is not None:
+                raise WorkerTimeout(f"{lost}; no other worker came within {self.wait_s:g} s to take its work, "
+                                    f"no model is written")
             raise LPVDSError(f"no subsystem workers answered on {KEY_PREFIX}/* within {self.wait_s:g} s: "
                              f"start some with `lpvds worker --connect ENDPOINT`, or learn with --workers N")
         return workers
@@ -357,7 +362,7 @@ class ZenohSubsystems:
         if silent and not self.live_workers():
             raise WorkerTimeout(f"{why}; no other worker is left to take its work, no model is written "
                                 f"(a slower worker: raise the time-out, lpvds learn --worker-timeout SECONDS)")
-        workers = self.live_workers() or self._wait_for_workers()
+        workers = self.live_workers() or self._wait_for_workers(lost=why)
         load = {w: sum(1 for v in self.assignment.values() if v == w) for w in workers}
         target = min(workers, key=lambda w: (w == p.worker, load[w], w))
         self.assignment = {k: (target if v == p.worker else v) for k, v in self.assignment.items()}

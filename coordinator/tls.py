@@ -23,9 +23,9 @@ from pathlib import Path
 
 from lpvds.atomic import write_atomic
 from lpvds.errors import LPVDSError
+from lpvds.identity import ROLES, role_of  # noqa: F401  (ROLES, role_of: this module's names for the CLI)
 
 CA_NAME = "lpvds-ca"
-ROLES = ("router", "worker", "coordinator")
 _NAME = re.compile(r"^[A-Za-z0-9](?:[A-Za-z0-9.-]{0,62}[A-Za-z0-9])?$")
 _RESERVED = {"ca", "acl"}
 
@@ -48,16 +48,6 @@ def _is_ip(text: str) -> bool:
         return True
     except ValueError:
         return False
-
-
-def role_of(name: str) -> str | None:
-    """The role a name implies by its prefix (worker*, coordinator*/coord*, router*), else None."""
-    low = name.lower()
-    for prefix, role in (("worker", "worker"), ("coordinator", "coordinator"), ("coord", "coordinator"),
-                         ("router", "router")):
-        if low.startswith(prefix):
-            return role
-    return None
 
 
 def _new_key():
@@ -133,7 +123,7 @@ def _san_entries(name: str, extra: list[str]) -> list:
     return out
 
 
-def _make_leaf(name: str, extra: list[str], ca_cert, ca_key, days: int):
+def _make_leaf(name: str, extra: list[str], ca_cert, ca_key, days: int, role: str | None = None):
     from cryptography import x509
     from cryptography.hazmat.primitives import hashes
     from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
@@ -141,7 +131,8 @@ def _make_leaf(name: str, extra: list[str], ca_cert, ca_key, days: int):
     now = _dt.datetime.now(_dt.timezone.utc)
     ski = ca_cert.extensions.get_extension_for_class(x509.SubjectKeyIdentifier).value
     cert = (x509.CertificateBuilder()
-            .subject_name(x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, name)]))
+            .subject_name(x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, name)]
+                                    + ([x509.NameAttribute(NameOID.ORGANIZATIONAL_UNIT_NAME, role)] if role else [])))
             .issuer_name(ca_cert.subject).public_key(key.public_key()).serial_number(x509.random_serial_number())
             .not_valid_before(now - _dt.timedelta(minutes=5)).not_valid_after(now + _dt.timedelta(days=days))
             .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
@@ -158,8 +149,12 @@ def _make_leaf(name: str, extra: list[str], ca_cert, ca_key, days: int):
 
 
 def make_certs(folder: Path | str, names: list[str], *, hosts: dict[str, list[str]] | None = None,
-               days: int = 825, ca_days: int = 3650, force: bool = False) -> dict[str, list[Path]]:
+               roles: dict[str, str | None] | None = None, days: int = 825, ca_days: int = 3650,
+               force: bool = False) -> dict[str, list[Path]]:
     """Write the CA (made unless folder has one) and one certificate and key per name.
+
+    roles: name -> router, worker or coordinator, written into the certificate as its subject's OU
+    (:mod:`lpvds.identity`; default: the role the name's prefix implies, none for other names).
 
     hosts: extra subjectAltName entries per name (IP addresses or DNS names), e.g. the address
     the router listens on. An existing NAME.pem is replaced only with force. Returns
@@ -196,7 +191,8 @@ def make_certs(folder: Path | str, names: list[str], *, hosts: dict[str, list[st
         write_atomic(folder / "ca.pem", _cert_pem(ca_cert), mode=0o644)
         written["ca"] = [folder / "ca.pem", folder / "ca-key.pem"]
     for n in names:
-        cert, key = _make_leaf(n, hosts.get(n, []), ca_cert, ca_key, days)
+        role = (roles or {}).get(n) or role_of(n)
+        cert, key = _make_leaf(n, hosts.get(n, []), ca_cert, ca_key, days, role)
         write_atomic(folder / f"{n}-key.pem", _key_pem(key), mode=0o600)
         write_atomic(folder / f"{n}.pem", _cert_pem(cert), mode=0o644)
         written[n] = [folder / f"{n}.pem", folder / f"{n}-key.pem"]

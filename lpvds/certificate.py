@@ -1,6 +1,7 @@
 """The independent stability check, in plain numpy: no solver's word is taken.
 
 A model is certified only when all of these hold:
+  * the decay rate ξ > 0 (finite);
   * every Theorem-2 LMI: λ_max(L_ki) < 0 for every subsystem i and component k;
   * the μ-LMI: λ_max(Σ μ_i T_iᵀ D_i T_i) ≤ 0, with every μ_i > 0;
   * every P_i ≻ 0;
@@ -19,7 +20,7 @@ import numpy as np
 
 from lpvds.composition import composition_matrix
 from lpvds.preprocessing import basis_problem
-from lpvds.subsystem import dissipativity_lmi
+from lpvds.subsystem import SOLVER_CONSTRAINTS, dissipativity_lmi
 
 #: Relative round-off allowance for V̇ + ξV ≤ 0 (ratio to V) and for λ_max of the μ-LMI.
 TOLERANCE = 1e-9
@@ -69,6 +70,8 @@ def check(model, data_q: np.ndarray | None = None, *, n_samples: int = CHECK_SAM
     samples are drawn uniformly in ``box`` (lo, hi), each (n,) in data units, by default the bounding
     box of data_q."""
     failures = []
+    if not SOLVER_CONSTRAINTS["xi"].holds(model.xi):   # with ξ ≤ 0 the LMIs below prove no decrease of V
+        failures.append(f"decay rate ξ ≤ 0 (ξ = {model.xi!r}; the certificate needs ξ > 0)")
     lmi_max = []
     for i, (sub, part) in enumerate(zip(model.layout.subsystems, model.parts)):
         worst = max(float(np.linalg.eigvalsh(dissipativity_lmi(part.A[k], part.B[k], part.P, part.D, model.xi, sub.p)).max())

@@ -12,7 +12,7 @@ import json
 import re
 import zipfile
 import zlib
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -54,6 +54,15 @@ class Demos:
     chain : lpvds.chain.ChainSpec or None
         The closed chain the coordinates are of (two hands holding one object: the joints the grasp leaves
         free; :mod:`lpvds.chain`), or None (the coordinates are all the joints they name).
+    kept : tuple of str
+        The labels of the demos, in order (raw recordings: their index among the files, "0", "1", ...;
+        every other loader: "0" .. "D-1", all kept).
+    dropped : dict
+        label -> why, of every recording the loader dropped (too short for a velocity, never moves); {}
+        when none was.
+    tails : dict
+        label -> duration [s] of the tail that joins that demo to the attractor (:mod:`lpvds.repair`:
+        a demo that ended away from it); {} when none was joined.
     """
 
     x: tuple[np.ndarray, ...]
@@ -66,6 +75,9 @@ class Demos:
     robot: str = ""
     chain: "ChainSpec | None" = None
     joints: tuple[np.ndarray, ...] = ()
+    kept: tuple[str, ...] = ()
+    dropped: dict = field(default_factory=dict)
+    tails: dict = field(default_factory=dict)
 
     @property
     def n(self) -> int:
@@ -175,9 +187,23 @@ def from_arrays(x, x_dot=None, t=None, *, dt=None, target=None, source: str = "<
     names = tuple(f"x{i}" for i in range(n)) if names is None else tuple(str(s) for s in names)
     demos = Demos(x=tuple(map(_readonly, xs)), x_dot=tuple(map(_readonly, xds)),
                   t=tuple(map(_readonly, ts)), target=_readonly(target), source=str(source),
-                  names=names, notes=tuple(notes))
+                  names=names, notes=tuple(notes), kept=tuple(str(d) for d in range(len(xs))))
     validate(demos, end_tolerance=end_tolerance, extent=extent)
+    still = constant_coordinates(demos)
+    if still.size:
+        which = ", ".join(f"'{names[j]}' ({float(demos.x[0][0, j]):.6g})" for j in still)
+        demos = replace(demos, notes=demos.notes + (
+            f"{'coordinate' if still.size == 1 else 'coordinates'} {which} never "
+            f"{'moves' if still.size == 1 else 'move'} in any demo: kept at that value (the model holds it "
+            f"there, its velocity 0)",))
     return demos
+
+
+def constant_coordinates(demos: Demos) -> np.ndarray:
+    """Indices (k,) of the coordinates that never change over all demos (to 1e-12 relative), ascending."""
+    allx = np.concatenate(demos.x)
+    mean, std = allx.mean(axis=0), allx.std(axis=0)
+    return np.flatnonzero(std <= 1e-12 * (1 + np.abs(mean)))
 
 
 def _nonfinite(a: np.ndarray) -> str | None:
@@ -207,8 +233,9 @@ def validate(demos: Demos, *, end_tolerance: float = 0.05, extent: float | None 
     DataError
         Naming ``demos.source``, the demo (0-based) and the field, for: zero demos; shapes that
         disagree between x, x_dot, t, target or across demos; fewer than two samples; non-finite
-        values; t not strictly increasing; a demo ending too far from the target; a coordinate
-        constant over all demos.
+        values; t not strictly increasing; a demo ending too far from the target. A coordinate constant
+        over all demos is no error: it is kept at its value (`constant_coordinates`; the scaling gives it
+        a safe scale, :func:`lpvds.preprocessing.training_set`).
     """
     src = demos.source
 
@@ -259,13 +286,6 @@ def validate(demos: Demos, *, end_tolerance: float = 0.05, extent: float | None 
         if dist > tol:
             fail(d, "x", f"last sample is {dist:.4g} from the target, more than the tolerance "
                          f"{tol:.4g} (= {end_tolerance} x extent {extent:.4g})")
-    mean, std = allx.mean(axis=0), allx.std(axis=0)
-    const = np.flatnonzero(std <= 1e-12 * (1 + np.abs(mean)))
-    if const.size:
-        names = demos.names or tuple(f"x{i}" for i in range(n))
-        i = int(const[0])
-        raise DataError(f"{src}: all demos: field 'x': coordinate '{names[i]}' (index {i}) is "
-                        f"constant ({mean[i]:.6g}) over all demos; scaling would divide by zero")
 
 
 # ---------------------------------------------------------------------------------------------
@@ -445,8 +465,9 @@ def load_franka_csv(path, *, end_tolerance: float = 0.05, target=None, repair: b
     estimated with a Savitzky-Golay derivative (window about 51 ms, polyorder 3). With ``repair``
     (the default), raw-recording problems are repaired as :mod:`lpvds.repair` describes (recordings
     too short for the filter dropped, rest trimmed, non-stopping demos cut, joint-limit stretches
-    left out, attractor chosen: ``target``, or the mean final configuration, recomputed after
-    drops). Joint limits: ``q_min``/``q_max`` [rad] (``robot`` names whose), ``robot="panda"`` for
+    left out, attractor chosen: ``target``, or the mean final configuration; a demo ending away from
+    it joined to it by a tail). ``Demos.kept``, ``dropped`` and ``tails`` say which recordings were kept,
+    which dropped and why, and which were joined. Joint limits: ``q_min``/``q_max`` [rad] (``robot`` names whose), ``robot="panda"`` for
     the Panda's, or none (the default: the notes say so). All of this is recorded in the notes; a
     DataError raised by the repair or the validation carries the notes so far as ``.notes``.
     """
@@ -498,7 +519,7 @@ def load_franka_csv(path, *, end_tolerance: float = 0.05, target=None, repair: b
                      f"{window * step * 1e3:.3g} ms, polyorder={SAVGOL_ORDER}, deriv=1)")
     if not xs:
         raise _with_notes(DataError(f"{path}: field 'x': no recording long enough to estimate a velocity"), notes)
-    extent = None
+    extent, tails = None, {}
     try:
         if repair:
             from lpvds.repair import repair as repair_recordings
@@ -507,13 +528,15 @@ def load_franka_csv(path, *, end_tolerance: float = 0.05, target=None, repair: b
                                       dropped=dropped,
                                       names=names, end_tolerance=end_tolerance, min_samples=max(windows))
             xs, xds, ts, target, extent = fixed.x, fixed.x_dot, fixed.t, fixed.target, fixed.extent
+            labels, dropped, tails = list(fixed.kept), dict(fixed.dropped), dict(fixed.tails)
             notes += fixed.notes
         demos = from_arrays(xs, xds, ts, source=str(path), names=names, target=target,
                             end_tolerance=end_tolerance, extent=extent)
     except DataError as e:
         raise _with_notes(e, notes + list(getattr(e, "notes", ()))) from None
     notes = list(dict.fromkeys(notes + list(demos.notes)))  # drop repeats, keep order
-    return replace(demos, notes=tuple(notes))
+    return replace(demos, notes=tuple(notes), kept=tuple(labels), dropped=dropped,
+                   tails=tails)
 
 
 #: The file beside raw recordings (CSV) that declares the robot they come from (``lpvds record-demos``

@@ -11,6 +11,17 @@ class DataError(LPVDSError, ValueError):
     """Demonstration data that cannot be learned from (names the source, demo and field)."""
 
 
+class SettingsError(LPVDSError, ValueError):
+    """A setting (ξ, ε, κ, ρ, ...) outside its range; ``parameter`` names it, ``value`` is what was given,
+    ``requirement`` says what it must be (e.g. "the decay rate ξ [1/s] must be a finite number > 0")."""
+
+    def __init__(self, message: str, parameter: str = "", value=None, requirement: str = ""):
+        super().__init__(message)
+        self.parameter = parameter
+        self.value = value
+        self.requirement = requirement or message
+
+
 class LayoutError(LPVDSError, ValueError):
     """A decomposition into subsystems that is malformed for the data's dimension."""
 

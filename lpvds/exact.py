@@ -389,15 +389,15 @@ def prove(model) -> ExactResult:
     """Prove ``model``'s certificate (a :class:`lpvds.model.Model`) exactly: every −L_k (p_i + n_i, p_i + n_i),
     every P_i (n_i, n_i), the μ-LMI (n, n), μ and the speed factor; see the module docstring."""
     from lpvds.composition import composition_matrix
-    from lpvds.subsystem import lmi_stack
+    from lpvds.subsystem import SOLVER_CONSTRAINTS, lmi_stack
 
     t0 = time.perf_counter()
     failures: list[str] = []
     proofs = {"ldl": 0, "congruence": 0, "semidefinite": 0}
     count = 0
     xi = float(model.xi)
-    if not (np.isfinite(xi) and xi >= 0):
-        failures.append(f"the decay rate ξ = {xi!r} is not ≥ 0")
+    if not SOLVER_CONSTRAINTS["xi"].holds(xi):   # the one rule for ξ (lpvds.subsystem), strictly > 0
+        failures.append(f"the decay rate ξ = {xi!r} is not > 0")
         xi = 0.0 if not np.isfinite(xi) else xi
     Dq = [Dyadic.of(part.D) for part in model.parts]
     for i, (sub, part) in enumerate(zip(model.layout.subsystems, model.parts)):

@@ -25,9 +25,10 @@ from lpvds.certificate import CHECK_SAMPLES, check
 from lpvds.composition import solve_mu
 from lpvds.coupled import solve_coupled
 from lpvds.data import Demos, validate
-from lpvds.errors import DataError
+from lpvds.constraints import Interval, check_settings
+from lpvds.errors import DataError, SettingsError
 from lpvds.autolayout import propose_chain_layout, propose_layout
-from lpvds.layout import Layout, default_layout, monolithic, parse_layout
+from lpvds.layout import Layout, Subsystem, default_layout, monolithic, parse_layout
 from lpvds.metrics import mse, relative_error
 from lpvds.model import Model, SubsystemModel
 from lpvds.negotiation import NegotiationSettings, RoundReport, SolveRequest, negotiate
@@ -38,6 +39,13 @@ from lpvds.subsystem import SolverSettings, SubsystemData, SubsystemSolution, Su
 from lpvds.verify import check_model_fit, data_digest
 
 METHODS = ("compositional", "monolithic", "coupled", "lstsq")
+#: The ranges of the learner's own numeric settings (the solver's are SolverSettings', the negotiation's
+#: NegotiationSettings'; LPVDS.solver_settings checks all three).
+LEARNER_CONSTRAINTS = {
+    "max_points": Interval(2, None, "left", "the most training samples", integer=True),
+    "check_samples": Interval(0, None, "left", "the states the check samples", integer=True),
+    "speed_max": Interval(1, None, "left", "the bound on the speed factor σ", optional=True),
+}
 
 
 def subsystem_slices(layout: Layout, ts: TrainingSet) -> list[SubsystemData]:
@@ -46,6 +54,35 @@ def subsystem_slices(layout: Layout, ts: TrainingSet) -> list[SubsystemData]:
     w = ts.scaling.scale ** 2 / np.mean(ts.scaling.scale ** 2)
     return [SubsystemData(ts.x[:, s.owns], ts.x[:, s.reads], ts.x_dot[:, s.owns], w[list(s.owns)])
             for s in layout.subsystems]
+
+
+#: a subsystem whose own velocities hold at most this fraction of the training set's velocity energy never
+#: moves (round-off: coordinates constant over all demos, or modes along them)
+STILL_ENERGY = 1e-20
+
+
+def join_still(layout: Layout, ts: TrainingSet) -> tuple[Layout, tuple[int, ...]]:
+    """The layout with every subsystem that owns only coordinates that never move (their velocities are 0 in
+    every sample: a joint constant over all demos) joined to the first subsystem that moves, which owns them
+    then (and no longer reads them): such a subsystem alone has nothing to fit (its fit is exactly 0), and its
+    coordinates stay where they are (ẋ = 0 at x = 0) as part of the other. Returns (layout, the indices of the
+    subsystems joined); the layout itself when none is still, or when none moves."""
+    total = float(np.sum(ts.x_dot ** 2))
+    energy = [float(np.sum(ts.x_dot[:, list(s.owns)] ** 2)) for s in layout.subsystems]
+    still = [i for i, e in enumerate(energy) if e <= STILL_ENERGY * total]
+    moving = [i for i in range(len(layout.subsystems)) if i not in still]
+    if not still or not moving or len(layout.subsystems) == 1:
+        return layout, ()
+    into = moving[0]
+    owns = layout.subsystems[into].owns + tuple(c for i in still for c in layout.subsystems[i].owns)
+    subs = []
+    for i, sub in enumerate(layout.subsystems):
+        if i == into:
+            subs.append(Subsystem(owns, tuple(c for c in sub.reads if c not in owns)))
+        elif i not in still:
+            subs.append(sub)
+    return Layout(layout.n, tuple(subs), f"{layout.name} (still subsystems {', '.join(map(str, still))} "
+                                         f"joined to {into})"), tuple(still)
 
 
 @dataclass(frozen=True)
@@ -310,9 +347,20 @@ class LPVDS(RegressorMixin, BaseEstimator):
         except _SklearnNotFittedError:
             raise NotFittedError("this LPVDS is not fitted yet: call fit or fit_demos first") from None
 
-    def _fit(self, demos: Demos, t_start: float) -> "LPVDS":
+    def solver_settings(self) -> tuple[SolverSettings, NegotiationSettings]:
+        """The solver's and the negotiation's settings made from this learner's; raises SettingsError
+        (a ValueError) naming the first setting outside its range (``fit`` calls it before any work)."""
         if self.method not in METHODS:
-            raise ValueError(f"method must be one of {', '.join(METHODS)}, got {self.method!r}")
+            raise SettingsError(f"method must be one of {', '.join(METHODS)}, got {self.method!r}", "method", self.method)
+        check_settings(self, LEARNER_CONSTRAINTS)
+        settings = SolverSettings(xi=self.xi, n_components=self.n_components, seed=self.seed,
+                                  xi_terminal=self.xi_terminal,
+                                  terminal_radius=self.terminal_radius, gating=self.gating,
+                                  mixture=self.mixture, k_max=self.k_max, p_init=self.p_init)
+        return settings, NegotiationSettings(max_rounds=self.max_rounds, rho=settings.rho, refine_p=self.refine_p)
+
+    def _fit(self, demos: Demos, t_start: float) -> "LPVDS":
+        settings, negotiation = self.solver_settings()
         t_imports = import_solvers()
         t_start += t_imports
         n = demos.n
@@ -335,10 +383,7 @@ class LPVDS(RegressorMixin, BaseEstimator):
             raise DataError(f"layout is for {layout.n} coordinates, the data has {n}")
         if self.method in ("monolithic", "lstsq"):
             layout = monolithic(n)
-        settings = SolverSettings(xi=self.xi, n_components=self.n_components, seed=self.seed,
-                                  xi_terminal=self.xi_terminal,
-                                  terminal_radius=self.terminal_radius, gating=self.gating,
-                                  mixture=self.mixture, k_max=self.k_max, p_init=self.p_init)
+        layout, self.still_subsystems_ = join_still(layout, ts)   # coordinates no demo moves: nothing to fit alone
         slices = subsystem_slices(layout, ts)
         t_data = time.perf_counter()
 
@@ -367,8 +412,7 @@ class LPVDS(RegressorMixin, BaseEstimator):
                     return r
 
                 result = negotiate(layout, backend, rate=rate,
-                                   settings=NegotiationSettings(max_rounds=self.max_rounds, rho=settings.rho,
-                                                                refine_p=self.refine_p),
+                                   settings=negotiation,
                                    on_round=relative)
                 sols = result.solutions
             elif self.method == "coupled":

@@ -20,7 +20,8 @@ the range of log r (r = −V̇/V of f, 1/s) its K splines span, or ``speed.gate.
 state (:class:`lpvds.speed.SpeedFactor`); ``speed.peak`` (1,), the demonstrations' peak speed it was fitted
 against [data unit/s]. Optional in ``meta``:
 ``exact``, the exact proof ``lpvds learn`` ran (:class:`lpvds.exact.ExactResult`, ``proved`` true or
-false; files without it: not run).
+false; files without it: not run). Optional: ``signature`` and ``signer``, a coordinator's signature of every
+other field and its certificate (:mod:`lpvds.signing`).
 """
 
 from __future__ import annotations
@@ -34,7 +35,7 @@ from pathlib import Path
 
 import numpy as np
 
-from lpvds.atomic import atomic_path
+from lpvds.atomic import atomic_file
 from lpvds.errors import ModelFileError
 from lpvds.field import PaddedField
 from lpvds.layout import Layout, Subsystem
@@ -221,8 +222,9 @@ class Model:
         return self.f(q)
 
     # -- file --------------------------------------------------------------------------------
-    def save(self, path: str | os.PathLike) -> Path:
-        """Write atomically (temporary file in the same folder, then rename)."""
+    def save(self, path: str | os.PathLike, signer=None) -> Path:
+        """Write atomically (temporary file in the same folder, then rename); with ``signer`` (a
+        :class:`lpvds.signing.Signer`) signed: ``lpvds check --trust CA`` then refuses any edit."""
         path = Path(path)
         arrays = {"target": self.scaling.target, "scale": self.scaling.scale, "mu": np.asarray(self.mu, float)}
         if self.scaling.basis is not None:
@@ -240,8 +242,10 @@ class Model:
         if self.exact is not None:
             meta["exact"] = self.exact
         arrays["meta"] = np.array(json.dumps(meta, default=_json_default))
+        if signer is not None:
+            arrays.update(signer.sign(arrays))
         path.parent.mkdir(parents=True, exist_ok=True)
-        with atomic_path(path) as tmp, open(tmp, "wb") as fh:   # a file object: np.savez adds no ".npz"
+        with atomic_file(path) as fh:   # a file object: np.savez adds no ".npz"
             np.savez(fh, **arrays)
         return path
 

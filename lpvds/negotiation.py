@@ -27,6 +27,8 @@ import numpy as np
 
 from lpvds.composition import BudgetProjection, composition_matrix, small_gain_budgets
 from lpvds.layout import Layout
+from lpvds.constraints import Interval, check_settings
+from lpvds.errors import SettingsError
 from lpvds.subsystem import SolverSettings, SubsystemSolution
 
 
@@ -110,6 +112,25 @@ class NegotiationSettings:
     relaxation: float = 1.8
     refine_p: bool = False
     chordal: bool | None = None
+
+    def __post_init__(self):
+        check_settings(self, NEGOTIATION_CONSTRAINTS)
+        if not isinstance(self.tol, (int, float)) or self.tol != self.tol or self.tol == float("inf"):
+            raise SettingsError(f"tol (the relative improvement that stops the negotiation) must be a number < inf "
+                                f"(-inf: never stop early), got {self.tol!r}", "tol", self.tol,
+                                "tol must be a number < inf")
+
+
+#: The range of every numeric NegotiationSettings field.
+NEGOTIATION_CONSTRAINTS = {
+    "max_rounds": Interval(1, None, "left", "the most negotiation rounds", integer=True),
+    "rho": Interval(0, None, "neither", "the ADMM penalty ρ"),
+    "certify_every": Interval(1, None, "left", "rounds between certifications", integer=True),
+    "budget_scale": Interval(0, None, "neither", "the first budgets, relative to the data's rate"),
+    "eps": Interval(0, None, "neither", "the composition margin"),
+    "s_min": Interval(0, None, "neither", "the least D11 eigenvalue handed out"),
+    "relaxation": Interval(0, 2, "neither", "the ADMM over-relaxation α"),
+}
 
 
 def negotiate(layout: Layout, solve_subsystems: SolveSubsystems, *, rate: float = 1.0,

@@ -90,9 +90,23 @@ MODE_SPREAD_FLOOR = 0.05
 MAX_POINTS = 4000
 
 
+def safe_scale(scale: np.ndarray, target: np.ndarray | None = None) -> np.ndarray:
+    """``scale`` with every zero (or round-off) spread — a coordinate no demo moves, held at the target —
+    replaced by the mean of the others (1 when none spreads), so that nothing divides by zero: such a
+    coordinate is 0 in scaled units, its velocity 0. Round-off: at most 1e-12 × (1 + |target|) (or × the
+    largest spread, without a target)."""
+    scale = np.asarray(scale, dtype=float).copy()
+    floor = 1e-12 * (1.0 + (np.abs(target) if target is not None else scale.max(initial=0.0)))
+    still = ~(scale > floor)
+    if still.any():
+        scale[still] = float(np.mean(scale[~still])) if (~still).any() else 1.0
+    return scale
+
+
 def training_set(demos, *, max_points: int = MAX_POINTS, basis: np.ndarray | None = None) -> TrainingSet:
     """Shift, turn onto ``basis`` (:class:`Scaling`; None: none) and scale ``demos`` (a :class:`lpvds.data.Demos`);
-    with a basis, each direction's spread is floored at MODE_SPREAD_FLOOR × the largest. Keeps at most ``max_points``
+    with a basis, each direction's spread is floored at MODE_SPREAD_FLOOR × the largest; a coordinate that never
+    moves gets a safe scale (:func:`safe_scale`). Keeps at most ``max_points``
     samples by taking every s-th sample of each demo (the final sample of each demo is kept)."""
     total = demos.n_samples
     stride = max(1, int(np.ceil(total / max_points)))
@@ -104,6 +118,7 @@ def training_set(demos, *, max_points: int = MAX_POINTS, basis: np.ndarray | Non
     target = np.asarray(demos.target, dtype=float)
     d = q - target if basis is None else (q - target) @ basis
     scale = np.sqrt(np.mean(d ** 2, axis=0))  # spread about the target
+    scale = safe_scale(scale, target if basis is None else None)
     if basis is not None:   # directions the demos barely or never leave (validate checks only the data's own coordinates)
         scale = np.maximum(scale, MODE_SPREAD_FLOOR * scale.max())
     scaling = Scaling(target, scale, basis)

@@ -29,7 +29,8 @@ import numpy as np
 import scipy.linalg as sla
 import scipy.sparse as sp
 
-from lpvds.errors import SolverError
+from lpvds.constraints import Interval, check_settings
+from lpvds.errors import SettingsError, SolverError
 from lpvds.sdp import CLARABEL_OPTIONS, PROPOSAL_OPTIONS, solve as solve_sdp
 from lpvds.mixture import Mixture, fit_mixture, fit_mixture_canonical, gate_input
 
@@ -67,15 +68,32 @@ class SolverSettings:
     p_init: str = "lyapunov"
 
     def __post_init__(self):
+        check_settings(self, SOLVER_CONSTRAINTS)
+        if not (self.n_components == "auto" or SOLVER_K.holds(self.n_components)):
+            raise SettingsError(f"n_components (mixture components K) must be \"auto\" or {SOLVER_K.describe()}, "
+                                f"got {self.n_components!r}", "n_components", self.n_components)
         if self.gating not in GATINGS:
-            raise ValueError(f"gating must be one of {', '.join(GATINGS)}, got {self.gating!r}")
+            raise SettingsError(f"gating must be one of {', '.join(GATINGS)}, got {self.gating!r}", "gating", self.gating)
         if self.mixture not in MIXTURES:
-            raise ValueError(f"mixture must be one of {', '.join(MIXTURES)}, got {self.mixture!r}")
+            raise SettingsError(f"mixture must be one of {', '.join(MIXTURES)}, got {self.mixture!r}", "mixture", self.mixture)
         if self.p_init not in P_INITS:
-            raise ValueError(f"p_init must be one of {', '.join(P_INITS)}, got {self.p_init!r}")
-        if isinstance(self.k_max, bool) or not isinstance(self.k_max, int) or self.k_max < 2:
-            raise ValueError(f"k_max must be an integer of at least 2, got {self.k_max!r}")
+            raise SettingsError(f"p_init must be one of {', '.join(P_INITS)}, got {self.p_init!r}", "p_init", self.p_init)
 
+
+#: The range of every numeric SolverSettings field (checked when the settings are made).
+SOLVER_CONSTRAINTS = {
+    "xi": Interval(0, None, "neither", "the decay rate ξ in V̇ ≤ −ξV [1/s]"),
+    "eps": Interval(0, None, "neither", "the strict-LMI margin ε"),
+    "kappa": Interval(1, None, "left", "the largest condition number κ of P"),
+    "ridge": Interval(0, None, "left", "the Tikhonov weight"),
+    "seed": Interval(0, None, "left", "the mixture seed", integer=True),
+    "d_max": Interval(0, None, "neither", "the bound on the supply rates"),
+    "rho": Interval(0, None, "left", "the proximal weight ρ (0: no proximal term; the negotiation needs > 0)"),
+    "xi_terminal": Interval(0, None, "neither", "the terminal decay rate [1/s]", optional=True),
+    "terminal_radius": Interval(0, None, "left", "the terminal region's radius, scaled units"),
+    "k_max": Interval(2, None, "left", "the largest K that n_components \"auto\" tries", integer=True),
+}
+SOLVER_K = Interval(1, None, "left", integer=True)
 
 #: What a subsystem's mixture activations γ_k are functions of (``SolverSettings.gating``).
 GATINGS = ("inputs", "own")

@@ -230,15 +230,19 @@ def provenance_check(model, demos) -> tuple[dict, list[str]]:
     """Compare ``model`` with the demonstrations it claims to be learned from (its provenance:
     ``data_sha256``, ``max_points``, ``fit_rel_error``). Returns (facts, causes): facts for JSON
     (``data_sha256``, ``data_matches``, ``fit_on_data``, ``fit_recorded``, ``scaling_matches``),
-    causes a list of sentences, empty when the model is the one learned from these data (a model
-    file from before digests were recorded has data_matches None and is compared by scaling and
-    by fit where it records one)."""
+    causes a list of sentences, empty when the model is the one learned from these data. A model file
+    that records no digest or no fit (data_matches None) cannot be matched with any data: that is a
+    cause too, never a pass."""
     from lpvds.preprocessing import training_set
     prov = model.provenance or {}
     digest = data_digest(demos)
     recorded = prov.get("data_sha256")
     causes = []
     facts = {"data_sha256": digest, "data_matches": None if recorded is None else digest == recorded}
+    missing = [k for k in ("data_sha256", "fit_rel_error") if prov.get(k) is None]
+    if missing:
+        causes.append(f"no provenance ({' and '.join(missing)} missing from the model file): cannot tell whether "
+                      f"this model was learned from {demos.source}")
     if recorded is not None and digest != recorded:
         causes.append(f"the data's sha256 {digest[:16]}… differs from the recorded {str(recorded)[:16]}…")
     ts = training_set(demos, max_points=int(prov.get("max_points", 4000)), basis=model.scaling.basis)

@@ -32,7 +32,7 @@ import numpy as np
 from lpvds.errors import WireError
 from lpvds.mixture import Mixture
 from lpvds.negotiation import SolveRequest
-from lpvds.subsystem import SolverSettings, SubsystemData, SubsystemSolution
+from lpvds.subsystem import SOLVER_CONSTRAINTS, SolverSettings, SubsystemData, SubsystemSolution
 
 VERSION = 3
 MAX_BYTES = 256 * 2**20          # a message above this is refused (a 56-D slice is ~10 MB)
@@ -239,7 +239,7 @@ def setup_fields(m: dict) -> tuple[str, int, SubsystemData, SolverSettings, str]
             raise WireError(f"setup: setting {k} = {v!r} is not allowed")
     try:
         settings = SolverSettings(**m["settings"])
-    except TypeError as e:
+    except (TypeError, ValueError) as e:   # ValueError: lpvds.errors.SettingsError, a setting out of its range
         raise WireError(f"setup: bad settings ({e})") from None
     return m["job"], m["subsystem"], SubsystemData(x, w, x_dot, weight), settings, m["secret"]
 
@@ -412,7 +412,7 @@ def model_fields(m: dict):
         raise WireError("model: scale has non-positive values")
     if m["basis"] is not None and (problem := basis_problem(m["basis"], n)):
         raise WireError(f"model: basis {problem}")
-    if not (np.isfinite(m["xi"]) and m["xi"] > 0):
+    if not SOLVER_CONSTRAINTS["xi"].holds(m["xi"]):
         raise WireError(f"model: xi = {m['xi']!r} (a decay rate > 0)")
     lo, hi = m["box"]
     if not (lo < hi).all():

@@ -28,7 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
-from lpvds.atomic import atomic_path
+from lpvds.atomic import atomic_file
 from lpvds.runtime.viz import BLACK, BLUE, GREY, RED, TIMELINE, _series, joint_colors
 
 os.environ.setdefault("TELEMETRY_ENABLED", "false")
@@ -188,7 +188,7 @@ class Visuals:
                          f"color{i}": color, f"name{i}": np.array(name), **{f"{i}.{k}": v for k, v in arrays.items()}})
         try:
             path.parent.mkdir(parents=True, exist_ok=True)
-            with atomic_path(path) as tmp, open(tmp, "wb") as fh:
+            with atomic_file(path) as fh:
                 np.savez(fh, **flat)
         except OSError:
             pass   # no cache: the next run loads the meshes again

@@ -25,7 +25,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from lpvds.atomic import atomic_path
+from lpvds.atomic import atomic_file
 from lpvds.errors import LPVDSError
 from lpvds.runtime.ik import quat_to_rot, rot_to_quat
 
@@ -484,7 +484,7 @@ def write_demos(task: str, robot: str, out, n_demos: int = 6, seed: int = 0, coo
     if not out.parent.is_dir():
         raise LPVDSError(f"--out {out}: folder {out.parent} does not exist")
     fields = make_demos(task, robot, n_demos, seed, coordinates)
-    with atomic_path(out) as tmp, open(tmp, "wb") as fh:
+    with atomic_file(out) as fh:
         np.savez_compressed(fh, **fields)
     summary = {"task": task, "robot": robot, "coordinates": coordinates, "names": [str(j) for j in fields["names"]],
                "n": int(fields["q"].shape[-1]), "demos": int(len(fields["q"])),

@@ -404,6 +404,42 @@ def test_check_refuses_an_edited_model(learned_file, tmp_path, edit, cause):
     assert json.loads(r.stdout)["learned_from_data"] is False
 
 
+def _meta(edit):
+    def edit_meta(a):
+        meta = json.loads(str(a["meta"]))
+        edit(meta)
+        a["meta"] = np.array(json.dumps(meta))
+    return edit_meta
+
+
+def _no_provenance(meta):
+    for k in ("data_sha256", "fit_rel_error"):
+        meta["provenance"].pop(k)
+
+
+def test_check_refuses_a_model_without_provenance(learned_file, tmp_path):
+    # deleting the digest and the fit (once read as "an older lpvds") matches no data: exit 3, never 0
+    data, model = learned_file
+    r = _check(_edited(model, tmp_path / "bare.npz", _meta(_no_provenance)), data)
+    assert r.returncode == 3, r.stderr
+    assert "no provenance" in r.stderr and json.loads(r.stdout)["learned_from_data"] is False
+
+
+def test_a_model_edited_to_a_negative_decay_rate_is_refused(learned_file, tmp_path):
+    # ξ = −1 turns "V̇ ≤ −ξV" into "V may grow": check exits 3 naming it, and simulate will not drive it
+    data, model = learned_file
+    bad = _edited(model, tmp_path / "xi.npz", _meta(lambda meta: meta.update(xi=-1.0)))
+    r = _check(bad, data)
+    assert r.returncode == 3 and "decay rate ξ ≤ 0" in r.stderr
+    assert any("decay rate ξ ≤ 0" in f for f in json.loads(r.stdout)["failures"])
+    from lpvds.cli import build_parser
+    from lpvds.cli.check import certified_or_refuse
+    from lpvds.model import Model
+    args = build_parser().parse_args(["simulate", str(bad)])
+    certified, refusal = certified_or_refuse(args, Model.load(bad), "simulate")
+    assert not certified and "decay rate ξ ≤ 0" in refusal
+
+
 def test_check_refuses_other_data(learned_file, tmp_path, demos):
     data, model = learned_file
     other = tmp_path / "other.npz"

@@ -1,5 +1,5 @@
-"""Raw recordings of any arm: the robot's own joint limits (or none), one end tolerance, the
-attractor recomputed after drops, short recordings dropped by name, notes printed on failure,
+"""Raw recordings of any arm: the robot's own joint limits (or none), one end tolerance, demos ending
+away from the attractor joined to it by tails, short recordings dropped by name, notes printed on failure,
 and `simulate` refusing a target or plan outside the Panda's limits. Data from the generator."""
 
 from __future__ import annotations
@@ -17,7 +17,7 @@ from lpvds.data import from_arrays, load_demos  # noqa: E402
 from lpvds.errors import DataError  # noqa: E402
 from lpvds.limits import PANDA_Q_MAX, PANDA_Q_MIN  # noqa: E402
 from lpvds.repair import repair  # noqa: E402
-from lpvds.runtime.recordings import TASKS, write_recording  # noqa: E402
+from lpvds.runtime.recordings import CLASSIC_TASKS, write_recording  # noqa: E402
 from lpvds.runtime.robot import load_robot, robot_urdf  # noqa: E402
 
 
@@ -108,7 +108,7 @@ def test_no_limit_cuts_without_robot_and_panda_limits_warned_on_another_arm(xarm
     assert notes.count("rests on its") > len(plain.x) and "joint 4 (q_3_) is outside the limits" in notes
 
 
-def test_short_demos_dropped_by_name_and_attractor_recomputed(xarm):
+def test_short_demos_dropped_by_name_and_the_far_one_joined(xarm):
     folder, meta = xarm
     demos = load_demos(folder)
     notes = "\n".join(demos.notes)
@@ -116,36 +116,37 @@ def test_short_demos_dropped_by_name_and_attractor_recomputed(xarm):
     for i, role in enumerate(r):
         if role.startswith("aborted"):
             assert f"demo {i} ({meta['demos'][i]['file']}): " in notes and "too few to estimate a velocity" in notes
-    far = r.index("far")
-    assert f"demo {far}: it ends" in notes and "recomputed after dropping demo(s) " + str(far) in notes
-    kept = [role for role in r if role not in ("far", "aborted0", "aborted1")]
-    assert demos.n_demos == len(kept)
-    resting = [x[-1] for x, role in zip(demos.x, kept) if role in ("normal", "limit")]
-    assert np.allclose(demos.target, np.mean(resting, axis=0), atol=1e-12, rtol=0)
-    far_end = np.loadtxt(folder / meta["demos"][far]["file"], delimiter=",", skiprows=1)[-1, 1:8]
-    with_far = np.mean(resting + [far_end], axis=0)
-    assert np.linalg.norm(with_far - demos.target) > 0.1   # the first attractor would have been elsewhere
-    for x, role in zip(demos.x, kept):
-        assert np.linalg.norm(x[-1] - demos.target) <= 0.05 * 4.5   # every kept demo ends near it
+    assert sorted(demos.dropped) == sorted(str(i) for i, role in enumerate(r) if role.startswith("aborted"))
+    far = r.index("far")   # kept: its end counts in the attractor, and a tail joins it to that
+    assert f"demo {far}: it ends" in notes and "joined to it by a" in notes and "recomputed" not in notes
+    kept = [role for role in r if role not in ("aborted0", "aborted1")]
+    assert demos.n_demos == len(kept) and list(demos.kept) == [str(i) for i, role in enumerate(r) if role in kept]
+    assert str(far) in demos.tails
+    ends = [np.loadtxt(folder / meta["demos"][i]["file"], delimiter=",", skiprows=1)[-1, 1:8]
+            for i, role in enumerate(r) if role in ("normal", "limit", "far")]
+    assert np.allclose(demos.target, np.mean(ends, axis=0), atol=1e-4, rtol=0)   # the mean of the resting ends
+    for x in demos.x:
+        assert np.linalg.norm(x[-1] - demos.target) <= 0.05 * 4.5   # every kept demo ends near it (or on it)
 
 
 def test_one_tolerance_for_repair_and_validation():
-    """A long demo that ends far is dropped; the two short ones left end 0.1 rad apart: within the
-    tolerance of the recordings (0.05 x their extent) but not of the kept demos' own, smaller extent."""
+    """A long demo never comes to rest: it passes the goal and goes on (cut where it comes closest); the two
+    short ones end 0.1 rad apart: within the tolerance of the recordings (0.05 x their extent, the long
+    one's whole way included) and joined by no tail, but not within that of the kept demos' own extent."""
     t = np.arange(0, 3.0, 0.01)
     s = (10 * (t / 3) ** 3 - 15 * (t / 3) ** 4 + 6 * (t / 3) ** 5)[:, None]
     goal = np.zeros(2)
-    ends = [goal + [0.05, 0.0], goal - [0.05, 0.0], goal + [3.0, 3.0]]
-    starts = [goal + [0.3, 0.4], goal + [0.4, 0.3], goal - [3.0, 3.0]]
+    starts, ends = [goal + [0.3, 0.4], goal + [0.4, 0.3]], [goal + [0.05, 0.0], goal - [0.05, 0.0]]
     xs = [a + (b - a) * s for a, b in zip(starts, ends)]
     xs = [np.vstack([x, np.repeat(x[-1:], 60, axis=0)]) for x in xs]       # come to rest
+    xs.append(goal + [0.3, 0.3] - (t / 3)[:, None] * [10.3, 10.3])          # through the goal, never at rest
     ts = [np.arange(len(x)) * 0.01 for x in xs]
     vs = [np.gradient(x, tt, axis=0) for x, tt in zip(xs, ts)]
     fixed = repair(xs, vs, ts, source="<test>")
-    assert fixed.kept == ["0", "1"] and "2" in fixed.dropped
+    assert fixed.kept == ["0", "1", "2"] and fixed.dropped == {} and fixed.tails == {}
     assert fixed.tolerance == pytest.approx(0.05 * fixed.extent) and fixed.tolerance > 0.05
     demos = from_arrays(fixed.x, fixed.x_dot, fixed.t, target=fixed.target, extent=fixed.extent)
-    assert demos.n_demos == 2
+    assert demos.n_demos == 3
     with pytest.raises(DataError, match="more than the tolerance"):   # the kept demos' own extent is smaller
         from_arrays(fixed.x, fixed.x_dot, fixed.t, target=fixed.target)
 
@@ -169,7 +170,7 @@ def readme_runs(tmp_path_factory):
     return cwd, {line: lpvds_typed(line, cwd) for line in README}
 
 
-@pytest.mark.parametrize("robot,task", list(TASKS))
+@pytest.mark.parametrize("robot,task", CLASSIC_TASKS)
 def test_every_generated_recording_is_learned_and_certified(readme_runs, robot, task):
     cwd, runs = readme_runs
     rec = runs[f"lpvds record-demos {robot} {task} --out {robot}-{task}"]
@@ -180,7 +181,7 @@ def test_every_generated_recording_is_learned_and_certified(readme_runs, robot, 
     assert out["certified"] is True and out["fit_rel_error"] < 0.5
     printed = r.stderr
     for repair_note in ("of rest at the start trimmed", "never comes to rest", "cut at its closest approach",
-                        "rests on its", "attractor: mean final configuration", "recomputed after dropping",
+                        "rests on its", "attractor: mean final configuration", "joined to it by a",
                         "too few to estimate a velocity", f"joint limits: the {robot}'s"):
         assert "data: " in printed and repair_note in printed, repair_note
     assert (cwd / f"{robot}-{task}.npz").is_file()
@@ -240,15 +241,14 @@ def test_learn_with_a_urdf_path_and_a_robot_of_the_wrong_size(xarm, tmp_path):
 
 def test_notes_printed_before_the_error_when_learning_fails(xarm, tmp_path):
     folder, _ = xarm
-    r = lpvds("learn", folder, "--robot", "xarm7", "--target", "3,1,0,2,0,2,4", "--out", tmp_path / "m.npz",
+    r = lpvds("learn", folder, "--robot", "xarm7", "--target", "3,1,0,2,0,2", "--out", tmp_path / "m.npz",
               "--json", "--workers", "0")
     assert r.returncode == 2 and r.stdout == "" and not (tmp_path / "m.npz").exists()
     lines = r.stderr.strip().splitlines()
-    assert lines[-1].startswith("lpvds learn: error: ") and "every demo was dropped" in lines[-1]
+    assert lines[-1].startswith("lpvds learn: error: ") and "the given attractor has 6 values" in lines[-1]
     data = [ln for ln in lines[:-1] if ln.startswith("data: ")]
     assert any("of rest at the start trimmed" in ln for ln in data)
     assert any("too few to estimate a velocity" in ln for ln in data)
-    assert any("ends" in ln and "dropped" in ln for ln in data)
 
 
 # simulate: the target and the planned path inside the Panda's limits ----------------------------

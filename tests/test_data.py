@@ -92,9 +92,6 @@ BAD = {
                          ["demo 1", "'t'", "strictly increasing", "sample 10"]),
     "ends far from target": (_with("x", 2, lambda a: _set(a, -1, [0.5, 0.0])),
                              ["demo 2", "'x'", "0.5 from the target", "tolerance"]),
-    "constant coordinate": ({"x": tuple(np.column_stack([a[:, 0], np.full(len(a), 0.3)])
-                                        for a in _demos().x), "target": np.array([0.0, 0.3])},
-                            ["all demos", "'x'", "'elbow'", "constant"]),
     "target shape": ({"target": np.zeros(3)}, ["'target'", "(3,)"]),
     "target nan": ({"target": np.array([0.0, np.nan])}, ["'target'", "non-finite"]),
     "x_dot missing a demo": ({"x_dot": _demos().x_dot[:2]}, ["demo 2", "'x_dot'"]),
@@ -111,6 +108,25 @@ def test_validate_rejects(case):
     msg = str(err.value)
     for word in [SRC, *words]:
         assert word in msg, f"{word!r} not in {msg!r}"
+
+
+def test_a_constant_coordinate_is_kept_at_its_value_and_scaled_safely():
+    """A coordinate no demo moves is no error: a note names it, the scaling gives it a finite scale (x = 0,
+    ẋ = 0 there) and the learned model holds it (certified)."""
+    from lpvds import LPVDS
+    from lpvds.preprocessing import training_set
+    x, xd, t = _arrays()
+    xs = [np.column_stack([a[:, 0], np.full(len(a), 0.3), a[:, 1]]) for a in x]
+    vs = [np.column_stack([v[:, 0], np.zeros(len(v)), v[:, 1]]) for v in xd]
+    demos = from_arrays(xs, vs, t, target=np.array([0.0, 0.3, 0.0]), names=["shoulder", "elbow", "wrist"])
+    validate(demos)
+    assert any("'elbow' (0.3) never moves" in n for n in demos.notes)
+    ts = training_set(demos)
+    assert np.all(np.isfinite(ts.scaling.scale)) and ts.scaling.scale[1] > 0
+    assert np.all(ts.x[:, 1] == 0) and np.all(ts.x_dot[:, 1] == 0)
+    est = LPVDS("per-joint", n_components=1).fit_demos(demos)
+    assert est.certificate_.certified and est.still_subsystems_ == (1,)
+    assert abs(est.predict(np.array([[0.5, 0.3, -0.5]]))[0, 1]) < 1e-9   # it stays where it is
 
 
 def test_validate_accepts_valid_and_respects_end_tolerance():

@@ -63,9 +63,24 @@ def test_no_limits_unless_the_robot_is_given(recordings):
     assert "joint limits: none applied" in notes and "rests on its" not in notes
 
 
-def test_given_attractor_and_far_demos_dropped(recordings):
+def test_given_attractor_and_far_ends_joined_by_tails(recordings):
+    """At the given attractor nothing is joined; far from every demo's end, every demo is kept and joined
+    to it by a smooth tail: at the demo's step, ending there at rest, never faster than the demo."""
+    near = load_franka_csv(recordings, target=TARGET)
+    assert "attractor: the one given" in " ".join(near.notes)
+    assert near.tails == {} and near.kept == ("0", "1", "2", "3") and near.dropped == {}
     far = TARGET + 0.8
-    demos = load_franka_csv(recordings, target=TARGET)
-    assert "attractor: the one given" in " ".join(demos.notes)
-    with pytest.raises(DataError, match="every demo was dropped"):
-        load_franka_csv(recordings, target=far)
+    demos = load_franka_csv(recordings, target=far)
+    assert demos.kept == ("0", "1", "2", "3") and set(demos.tails) == set(demos.kept)
+    notes = "\n".join(demos.notes)
+    assert "kept 4 of 4 demos (4 joined to the attractor by a tail)" in notes
+    for label, x, v, t in zip(demos.kept, demos.x, demos.x_dot, demos.t):
+        assert f"demo {label}: " in notes and "joined to it by a" in notes
+        assert np.array_equal(x[-1], far) and np.array_equal(v[-1], np.zeros(7))
+        n_tail = int(round(demos.tails[label] / np.median(np.diff(t))))
+        tail = slice(len(x) - n_tail - 1, None)
+        assert np.allclose(np.diff(t[tail]), np.median(np.diff(t)))
+        speed = np.linalg.norm(v, axis=1)
+        if label != "2":   # (demo 2, never at rest, is cut where it comes closest: at its start)
+            assert speed[tail].max() <= 0.5 * speed[:tail.start + 1].max() + 1e-9   # brisk, slower than the demo
+        assert np.linalg.norm(np.diff(x[tail], axis=0), axis=1).max() <= speed.max() * np.diff(t).max() * 1.01

@@ -203,3 +203,11 @@ def test_shipped_acl_refuses_a_non_worker_identity_queryable(procs, certs, data,
         fake_token.undeclare()
         for s in (fake, sneaky, coord):
             s.close()
+
+
+def test_a_certificate_of_another_role_is_refused_before_connecting(certs):
+    """The role is in the certificate (OU): a worker with the coordinator's, a router with a worker's: exit 2."""
+    for cmd, name, role in (("worker", "coordinator", "coordinator"), ("router", "worker-1", "worker")):
+        r = cli(cmd, "--connect" if cmd == "worker" else "--listen", "tls/127.0.0.1:1", "--tls", certs,
+                "--tls-name", name)
+        assert r.returncode == 2 and f"its certificate is a {role}'s, and this is a {cmd}" in r.stderr, r.stderr

@@ -38,7 +38,7 @@ def cmd_certs(args) -> int:
         raise LPVDSError("--days must be at least 1")
     acl_path = args.dir / "acl.json5"
     known = {**acl_roles(acl_path), **{n: r for n, r in roles.items() if r is not None}}  # names made before stay
-    written = make_certs(args.dir, args.name, hosts=hosts, days=args.days, force=args.force)
+    written = make_certs(args.dir, args.name, hosts=hosts, roles=roles, days=args.days, force=args.force)
     write_atomic(acl_path, acl_json5(known))
     print(f"lpvds certs: CA {'made' if written['ca'] else 'reused'}: {args.dir / 'ca.pem'}"
           + (f" (its key {args.dir / 'ca-key.pem'} stays on this machine)" if written["ca"] else ""))

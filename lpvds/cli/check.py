@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
+from lpvds import extras
 from lpvds.certificate import CHECK_SAMPLES
 from lpvds.errors import LPVDSError
 from lpvds.cli.common import (EXIT_NOT_CERTIFIED, EXIT_OK, exact_line, finite_or_none, say, to_json)
@@ -29,6 +30,20 @@ def sampling_box(model, q: np.ndarray | None) -> tuple[tuple[np.ndarray, np.ndar
     if box:
         return (np.asarray(box[0], float), np.asarray(box[1], float)), "recorded"
     return mixture_box(model), "mixtures"
+
+
+def signed_or_refuse(args, what: str) -> tuple[str | None, str | None]:
+    """With ``--trust CA.pem``: (the signer's name, None) when ``args.model`` is signed by a coordinator
+    the CA issued and unchanged since (:mod:`lpvds.signing`), else (None, the refusal: exit 3);
+    without --trust: (None, None), nothing checked."""
+    if getattr(args, "trust", None) is None:
+        return None, None
+    from lpvds.signing import SignatureError, verify_file
+    extras.require(f"{what} --trust", "certs", ("cryptography",))
+    try:
+        return verify_file(args.model, args.trust).name, None
+    except SignatureError as e:
+        return None, f"lpvds {what}: refused: not trusted: {e}"
 
 
 def certified_or_refuse(args, model, what: str) -> tuple[bool, str | None]:
@@ -58,6 +73,12 @@ def cmd_check(args) -> int:
     from lpvds.certificate import check
     from lpvds.model import Model, NonFiniteModelError
 
+    signed_by, refusal = signed_or_refuse(args, "check")
+    if refusal:   # an edited or foreign model file: nothing in it is believed, not even its numbers
+        say(args, f"NOT CERTIFIED: {refusal.split('refused: ', 1)[1]}")
+        if args.json:
+            print(to_json({"certified": False, "trusted": False, "margin": None, "failures": [refusal]}))
+        return EXIT_NOT_CERTIFIED
     try:
         model = Model.load(args.model)
     except NonFiniteModelError as e:  # a model with NaN/inf certifies nothing: exit 3, one line
@@ -94,6 +115,9 @@ def cmd_check(args) -> int:
              f"  sampled in {BOX_SOURCES[box_source]}",
              *[f"  - {f}" for f in cert.failures]]
     out.update(box_source=box_source, box=[box[0].tolist(), box[1].tolist()])
+    if signed_by is not None:
+        out.update(trusted=True, signed_by=signed_by)
+        lines.append(f"  signed by {signed_by} (a coordinator of {args.trust}), unchanged since")
     exact_line = check_exact(args, model, out)
     lines.append(exact_line)
     causes = []
@@ -101,8 +125,6 @@ def cmd_check(args) -> int:
         from lpvds.verify import provenance_check
         facts, causes = provenance_check(model, demos)
         out.update(facts, learned_from_data=not causes, provenance_failures=causes)
-        if facts["data_matches"] is None:
-            lines.append("  the model file records no digest of its training data (an older lpvds)")
         if causes:
             lines.append(f"not the model learned from this data: {'; '.join(causes)}")
         elif facts["data_matches"]:
@@ -151,6 +173,14 @@ def register(sub) -> None:
     cp.add_argument("--samples", type=int, default=CHECK_SAMPLES, help="states sampled in the data's bounding box")
     cp.add_argument("--exact", action="store_true",
                     help="also prove every Theorem-2 LMI, the μ-LMI and every P_i in exact rational arithmetic")
+    add_trust_flag(cp)
     cp.add_argument("--json", action="store_true")
     cp.add_argument("--quiet", action="store_true")
     cp.set_defaults(run=cmd_check)
+
+
+def add_trust_flag(parser) -> None:
+    """Add --trust CA.pem (the model must be signed by a coordinator that CA issued) to ``parser``."""
+    parser.add_argument("--trust", type=Path, metavar="CA.pem",
+                        help="refuse (exit 3) a model file not signed by a coordinator whose certificate this CA "
+                             "issued, or changed since it was signed (learn --tls DIR --tls-name COORDINATOR signs)")

@@ -119,12 +119,27 @@ def zenoh_conf(mode: str, listen: list[str], connect: list[str], config: Path | 
     if tls_name and not tls_dir:
         raise LPVDSError("--tls-name NAME needs --tls DIR (the folder written by `lpvds certs DIR --name NAME`)")
     tls = TlsFiles(Path(tls_dir), tls_name) if tls_dir else None
+    if tls is not None and tls_name and role is not None:
+        check_role(tls.check(), role)
     acl = None
     if getattr(args, "acl", None) is not None:
         acl = acl_section(Path(args.acl), ZenohConfigError)
     if config is not None:
         return config_from_file(config, role=role, tls=tls, acl=acl)
     return zenoh_config(mode=mode, listen=listen, connect=connect, role=role, tls=tls, acl=acl)
+
+
+def check_role(tls, role: str) -> None:
+    """Refuse (LPVDSError, exit 2) a certificate whose role (:mod:`lpvds.identity`) is another than
+    ``role``: a coordinator's used by a worker, a worker's by a router, ... (no role: the router's ACL decides)."""
+    from lpvds.identity import file_identity
+    try:
+        who = file_identity(tls.cert)
+    except ValueError as e:
+        raise LPVDSError(f"TLS file {tls.cert}: not a PEM certificate ({e})") from None
+    if who.role is not None and who.role != role:
+        raise LPVDSError(f"--tls-name {tls.name}: its certificate is a {who.role}'s, and this is a {role} "
+                         f"(make one with: lpvds certs {tls.folder} --name {role}-NAME)")
 
 
 def acl_section(path: Path, error) -> dict:

@@ -16,7 +16,7 @@ def cmd_grasp(args) -> int:
     """Read joint demos (.npz), check that the hands hold one object along them, write them in the grasp's
     coordinates (atomically) and say which joints stayed free."""
     extras.require("grasp", "runtime", ("pinocchio",))
-    from lpvds.atomic import atomic_path
+    from lpvds.atomic import atomic_file
     from lpvds.data import load_demos
     from lpvds.runtime.chain import grasp_fields
     from lpvds.runtime.robot import load_robot
@@ -44,7 +44,7 @@ def cmd_grasp(args) -> int:
     Q, dQ = np.array(demos.x), np.array(demos.x_dot)
     fields = grasp_fields(robot, Q, dQ, np.asarray(demos.target, float), (leader, follower), str(args.data))
     fields["t"], fields["robot"] = np.array(demos.t), np.array(robot.name)
-    with atomic_path(args.out) as tmp, open(tmp, "wb") as fh:
+    with atomic_file(args.out) as fh:
         np.savez_compressed(fh, **fields)
     state = [str(j) for j in fields["names"]]
     say(args, f"{len(Q)} demos of {robot.name}'s {leader} and {follower} holding one object: {len(state)} coordinates, "

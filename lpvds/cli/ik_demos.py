@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 
 from lpvds import extras
-from lpvds.atomic import atomic_path
+from lpvds.atomic import atomic_file
 from lpvds.cli.common import (EXIT_OK, say, to_json)
 
 
@@ -45,7 +45,7 @@ def cmd_ik_demos(args) -> int:
     dq = np.gradient(q, dt, axis=1)
     dq[:, -1] = 0.0
     out = Path(args.out)
-    with atomic_path(out) as tmp, open(tmp, "wb") as fh:
+    with atomic_file(out) as fh:
         np.savez(fh, q=q, dq=dq, t=t, q_target=q[0, -1], ee_pos=pos, ee_quat=quat, dt=np.array(dt))
     rows = [{"demo": d, "fk_pos_err_max_m": r.fk_pos_err_max, "fk_rot_err_max_rad": r.fk_rot_err_max,
              "min_limit_margin_rad": r.min_limit_margin, "peak_speed_rad_s": r.peak_speed} for d, r in enumerate(reports)]

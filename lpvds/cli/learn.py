@@ -12,7 +12,7 @@ import numpy as np
 
 from lpvds import extras
 from lpvds.atomic import write_atomic
-from lpvds.errors import LPVDSError
+from lpvds.errors import LPVDSError, SettingsError
 from lpvds.coordinator.backend import WORKER_TIMEOUT_S
 from lpvds.layout import coordinate_runs, default_layout
 from lpvds.negotiation import NegotiationSettings
@@ -163,11 +163,52 @@ def rollout_check(model, demos, kw: dict) -> tuple[dict, list[str], list[str]]:
     return figures, lines, warnings
 
 
+def demos_line(demos) -> str:
+    """'demos: kept 9 of 11 (3 joined to the attractor by a tail); dropped demo 4: why; ...' (the JSON's
+    demos_kept: the labels of the demos learned from; demos_dropped: each recording left out, with why)."""
+    kept = len(demos.kept) or demos.n_demos
+    tails = f" ({len(demos.tails)} joined to the attractor by a tail)" if demos.tails else ""
+    dropped = "".join(f"; dropped demo {k}: {why}" for k, why in demos.dropped.items())
+    return f"demos: kept {kept} of {kept + len(demos.dropped)}{tails}{dropped}"
+
+
 def uncertified_line(args) -> str:
     """The warning printed when an uncertified model is written (--allow-uncertified)."""
     lstsq = " (--method lstsq has no stability constraint)" if args.method == "lstsq" else ""
     return (f"{args.out} is NOT CERTIFIED{lstsq}: written because you asked for it, but nothing proves that "
             f"its motions converge; `lpvds simulate` refuses it (exit 3) unless given --allow-uncertified")
+
+
+def make_signer(args):
+    """The coordinator's Signer of ``--tls DIR --tls-name NAME`` (None without them); LPVDSError (exit 2,
+    before any work) when the files are missing or are not a coordinator's. Local workers talk over
+    loopback without TLS: there the flags only sign the model."""
+    if not getattr(args, "tls", None):
+        return None
+    from lpvds.coordinator.tls import TlsFiles
+    from lpvds.signing import Signer
+    extras.require("learn --tls", "certs", ("cryptography",))
+    if not args.tls_name:
+        if args.connect or args.zenoh_config or getattr(args, "listen", None):
+            return None   # a connection without an own certificate (the router decides); nothing signed
+        raise LPVDSError("--tls DIR without --tls-name NAME: name the coordinator's certificate, which signs the model")
+    files = TlsFiles(Path(args.tls), args.tls_name).check()
+    return Signer(files.cert, files.key)
+
+
+def make_learner(args):
+    """The LPVDS that ``learn``'s flags describe (its layout may still be None: the default, chosen from the demos)."""
+    from lpvds.learner import LPVDS
+    try:
+        n_comp = args.components if args.components == "auto" else int(args.components)
+    except ValueError:
+        raise SettingsError(f"--components {args.components!r}: an integer ≥ 1, or auto", "components",
+                            args.components) from None
+    return LPVDS(args.layout, args.method, n_components=n_comp, xi=args.xi, max_points=args.max_points,
+                 max_rounds=args.rounds, seed=args.seed, refine_p=args.refine_p,
+                 xi_terminal=args.xi_terminal, terminal_radius=args.terminal_radius,
+                 speed=args.speed == "on", speed_max=args.speed_max, gating=args.gating, mixture=args.mixture,
+                 k_max=args.k_max, p_init=args.p_init)
 
 
 @stoppable
@@ -176,12 +217,18 @@ def cmd_learn(args) -> int:
     """``lpvds learn DATA --out MODEL``: learn, check (and prove exactly), write the model; exit 0
     certified, 3 not certified, 2 bad input, 4 worker time-out."""
     from lpvds.data import load_demos
-    from lpvds.learner import LPVDS
 
     if args.rerun:
         extras.require("learn --rerun", "runtime", ("rerun",))
     if getattr(args, "publish", None) is not None:   # checked before any work: nothing written on bad flags
         check_publish(args)
+    signer = make_signer(args)
+    learner = make_learner(args)
+    try:
+        learner.solver_settings()   # every setting in its range (ξ > 0, ...) before any work
+    except SettingsError as e:
+        raise SettingsError(f"--{e.parameter.replace('_', '-')} {e.value}: {e.requirement}", e.parameter, e.value,
+                            e.requirement) from None
     t0 = time.perf_counter()
     kw = {}
     if args.target:
@@ -206,6 +253,7 @@ def cmd_learn(args) -> int:
         raise
     for note in demos.notes:
         say(args, f"data: {note}")
+    say(args, demos_line(demos))
     if args.layout is None:   # the default (lpvds.layout.default_layout): proposed from the demos
         args.layout = default_layout(demos.n, demos.n_demos, demos.chain is not None)
         if args.method == "compositional":
@@ -250,12 +298,7 @@ def cmd_learn(args) -> int:
         on_round(r)
         (sys.stderr if args.json else sys.stdout).flush()
 
-    n_comp = args.components if args.components == "auto" else int(args.components)
-    learner = LPVDS(args.layout, args.method, n_components=n_comp, xi=args.xi, max_points=args.max_points,
-                    max_rounds=args.rounds, seed=args.seed, on_round=on_round_all, refine_p=args.refine_p,
-                    xi_terminal=args.xi_terminal, terminal_radius=args.terminal_radius,
-                    speed=args.speed == "on", speed_max=args.speed_max, gating=args.gating, mixture=args.mixture,
-                    k_max=args.k_max, p_init=args.p_init)
+    learner.set_params(layout=args.layout, on_round=on_round_all)
     args.connect = zenoh_connect
     distributed = args.method == "compositional" and (args.connect or args.zenoh_config or getattr(args, "listen", None)
                                                       or args.workers > 0)
@@ -285,7 +328,7 @@ def cmd_learn(args) -> int:
     from lpvds.exact import prove      # after learn_s was measured: its own time (exact_s)
     exact = prove(model)
     model.exact = exact.to_dict()
-    model.save(args.out)
+    model.save(args.out, signer=signer)
     wall = time.perf_counter() - t0
     if round_logger:
         round_logger.final(cert)
@@ -315,7 +358,7 @@ def cmd_learn(args) -> int:
          f"time: data {tm.data_s:.3f} s, mixtures {tm.mixtures_s:.3f} s, subsystem solves {tm.solves_s:.3f} s, "
          f"composition {tm.composition_s:.3f} s (speed factor {tm.speed_s:.3f} s), check {tm.check_s:.3f} s  (learn {tm.total_s:.3f} s; "
          f"+ {tm.imports_s + getattr(args, 'startup_s', 0.0):.2f} s start-up: importing and warming cvxpy, scikit-learn)",
-         f"model written to {args.out}",
+         f"model written to {args.out}" + (f", signed by {signer.identity.name}" if signer else ""),
          *([] if cert.certified else [uncertified_line(args)]))
     if not cert.certified and getattr(args, "quiet", False):   # said even with --quiet
         print(uncertified_line(args), file=sys.stderr)
@@ -334,7 +377,9 @@ def cmd_learn(args) -> int:
                      "round_history": [{"round": r.round, "fit": r.fit, "certified_fit": r.certified_fit,
                                         "primal": r.primal, "dual": r.dual, "margin": r.margin, "wall_s": r.wall_s} for r in learner.rounds_],
                      "certificate": {k: v for k, v in cert.to_dict().items() if k != "failures"},
-                     "failures": list(cert.failures), "rollouts": checked, "out": str(args.out)}))
+                     "failures": list(cert.failures), "rollouts": checked, "out": str(args.out),
+                     "demos_kept": list(demos.kept), "demos_tails": dict(demos.tails),
+                     "demos_dropped": [{"demo": k, "reason": why} for k, why in demos.dropped.items()]}))
     if rec is not None:
         finish_rerun(args, rec, viewer)
     return EXIT_OK if cert.certified and exact.proved else EXIT_NOT_CERTIFIED
@@ -354,9 +399,6 @@ def fit_distributed(args, learner, demos) -> None:
     if args.connect or args.zenoh_config or listen:
         conf = zenoh_conf(getattr(args, "zenoh_mode", "peer"), listen, [args.connect] if args.connect else [],
                           args.zenoh_config, role="coordinator", args=args)
-    elif getattr(args, "tls", None) or getattr(args, "tls_name", None):
-        raise LPVDSError("--tls is for workers on other machines (--connect or --listen); "
-                         "local workers (--workers N) talk over loopback")
     args.startup_s = fit_over_zenoh(learner, demos, conf, local_workers=args.workers,
                                     worker_timeout=args.worker_timeout, say=events,
                                     on_progress=getattr(args, "on_progress", None))

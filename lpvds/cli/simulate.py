@@ -11,7 +11,7 @@ from lpvds import extras
 from lpvds.errors import LPVDSError
 from lpvds.cli.common import (EXIT_NOT_CERTIFIED, EXIT_OK, say, stoppable, to_json)
 from lpvds.cli.viewer import abandon_rerun, finish_rerun, rerun_target
-from lpvds.cli.check import certified_or_refuse
+from lpvds.cli.check import add_trust_flag, certified_or_refuse, signed_or_refuse
 
 
 def check_limits(robot, q: np.ndarray, what: str, dt: float | None = None) -> None:
@@ -100,6 +100,10 @@ def cmd_simulate(args) -> int:
     from lpvds.runtime import viz
     from lpvds.runtime.simulation import Push, simulate, speed_cap
 
+    _, refusal = signed_or_refuse(args, "simulate")
+    if refusal:
+        print(refusal, file=sys.stderr)
+        return EXIT_NOT_CERTIFIED
     model = Model.load(args.model)
     chain = closed_chain(args, model)
     robot = chain.robot if chain is not None else simulated_robot(args, model)
@@ -189,6 +193,7 @@ def register(sub) -> None:
     sp.add_argument("--meshes", default="light", choices=["light", "visual"],
                     help="the Panda's meshes in the recording: light (136 KB) or the full visual ones (11 MB); "
                          "any other robot: its visual meshes (Pinocchio's visual model of its URDF)")
+    add_trust_flag(sp)
     sp.add_argument("--allow-uncertified", action="store_true",
                     help="run a model whose certificate does not hold (learned with --method lstsq, or failing "
                          "`lpvds check`), with a warning; without it such a model is refused (exit 3)")

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
-from lpvds.atomic import atomic_path
+from lpvds.atomic import atomic_file
 from lpvds.errors import LPVDSError
 from lpvds.cli.common import (EXIT_OK, say)
 
@@ -26,7 +26,7 @@ def cmd_stack(args) -> int:
     except ValueError as e:
         raise LPVDSError(str(e)) from None
     out = Path(args.out)
-    with atomic_path(out) as tmp, open(tmp, "wb") as fh:
+    with atomic_file(out) as fh:
         np.savez(fh, q=np.stack(d.x), dq=np.stack(d.x_dot), t=np.stack(d.t), q_target=d.target,
                  names=np.array(d.names))
     say(args, f"{d.n_demos} sessions of {args.arms} arms (n = {len(d.target)}), delays up to {args.offset} s, "

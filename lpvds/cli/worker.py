@@ -13,7 +13,8 @@ def cmd_worker(args) -> int:
     """``lpvds worker``: serve subsystem solves to coordinators over Zenoh until stopped."""
     from lpvds.subsystem_worker.worker import serve
     conf = zenoh_conf(args.mode, args.listen or [], args.connect or [], args.config, role="worker", args=args)
-    serve(conf, worker_id=args.id, log=(lambda *a, **k: None) if args.quiet else print, threads=args.threads)
+    worker_id = args.id or (args.tls_name if args.tls else None)   # with TLS: the identity the ACL knows
+    serve(conf, worker_id=worker_id, log=(lambda *a, **k: None) if args.quiet else print, threads=args.threads)
     return EXIT_OK
 
 
@@ -25,7 +26,7 @@ def register(sub) -> None:
     wp.add_argument("--mode", default="peer", choices=["peer", "client"])
     wp.add_argument("--config", type=Path, help="a Zenoh JSON5 configuration (see deploy/); overrides the flags above")
     add_tls_flags(wp)
-    wp.add_argument("--id", help="worker id (default: host-pid)")
+    wp.add_argument("--id", help="worker id (default: the --tls-name, else host-pid)")
     wp.add_argument("--threads", type=int, default=1, help="BLAS threads (default 1: run one worker per core)")
     wp.add_argument("--quiet", action="store_true")
     wp.set_defaults(run=cmd_worker, json=False)
