@@ -200,20 +200,18 @@ def make_certs(folder: Path | str, names: list[str], *, hosts: dict[str, list[st
 
 
 def acl_config(roles: dict[str, str]) -> dict:
-    """The router's ``access_control`` section for names by role (see deploy/router-acl.json5).
+    """The router's ``access_control`` section for names by role (deploy/router-acl.json5 is this, for
+    worker-1..4 and coordinator; a test keeps them equal).
 
-    Workers may declare queryables and liveliness tokens on lpvds/worker/** and reply there, and
-    publish their heartbeats on lpvds/worker/*/progress; coordinators may query lpvds/worker/**,
-    watch and ask for worker tokens, subscribe to the heartbeats, and put lpvds/job/**; everything
-    else is denied. Zenoh matches cert_common_names exactly.
+    Each worker identity NAME may declare queryables and its liveliness token, reply, and put its
+    heartbeats only under lpvds/worker/NAME/** and lpvds/worker/NAME.*/** (a worker's id is its
+    certificate name, or NAME.i for several on one machine: no identity can answer in another's place); coordinators may query lpvds/worker/**, watch and ask for worker tokens,
+    subscribe to the heartbeats, and put lpvds/job/**; everything else is denied. Zenoh matches
+    cert_common_names exactly.
     """
     workers = sorted(n for n, r in roles.items() if r == "worker")
     coordinators = sorted(n for n, r in roles.items() if r == "coordinator")
     rules = [
-        {"id": "worker-in", "permission": "allow", "flows": ["ingress"],
-         "messages": ["declare_queryable", "liveliness_token", "reply"], "key_exprs": ["lpvds/worker/**"]},
-        {"id": "worker-out", "permission": "allow", "flows": ["egress"],
-         "messages": ["query"], "key_exprs": ["lpvds/worker/**"]},
         {"id": "coordinator-in", "permission": "allow", "flows": ["ingress"],
          "messages": ["query", "liveliness_query", "declare_liveliness_subscriber"], "key_exprs": ["lpvds/worker/**"]},
         {"id": "coordinator-job", "permission": "allow", "flows": ["ingress", "egress"],
@@ -222,8 +220,6 @@ def acl_config(roles: dict[str, str]) -> dict:
          "messages": ["reply", "liveliness_token", "declare_queryable", "liveliness_query"],
          "key_exprs": ["lpvds/worker/**"]},
         # heartbeats (subsystem_worker.worker): workers put them, coordinators subscribe and receive
-        {"id": "worker-beat", "permission": "allow", "flows": ["ingress"],
-         "messages": ["put"], "key_exprs": ["lpvds/worker/*/progress"]},
         {"id": "worker-beat-interest", "permission": "allow", "flows": ["egress"],
          "messages": ["declare_subscriber"], "key_exprs": ["lpvds/worker/*/progress"]},
         {"id": "coordinator-beat-in", "permission": "allow", "flows": ["ingress"],
@@ -232,10 +228,15 @@ def acl_config(roles: dict[str, str]) -> dict:
          "messages": ["put"], "key_exprs": ["lpvds/worker/*/progress"]},
     ]
     subjects, policies = [], []
-    if workers:
-        subjects.append({"id": "workers", "cert_common_names": workers})
-        policies.append({"id": "workers", "rules": ["worker-in", "worker-out", "worker-beat", "worker-beat-interest"],
-                         "subjects": ["workers"]})
+    for name in workers:   # one rule set per identity: its own key space only
+        own = [f"lpvds/worker/{name}/**", f"lpvds/worker/{name}.$*/**"]   # NAME, or NAME.i (one per core)
+        rules += [{"id": f"worker-in.{name}", "permission": "allow", "flows": ["ingress"],
+                   "messages": ["declare_queryable", "liveliness_token", "reply", "put"], "key_exprs": own},
+                  {"id": f"worker-out.{name}", "permission": "allow", "flows": ["egress"],
+                   "messages": ["query"], "key_exprs": own}]
+        subjects.append({"id": f"worker.{name}", "cert_common_names": [name]})
+        policies.append({"id": f"worker.{name}", "rules": [f"worker-in.{name}", f"worker-out.{name}",
+                                                          "worker-beat-interest"], "subjects": [f"worker.{name}"]})
     if coordinators:
         subjects.append({"id": "coordinators", "cert_common_names": coordinators})
         policies.append({"id": "coordinators", "rules": ["coordinator-in", "coordinator-job", "coordinator-out",
@@ -267,8 +268,9 @@ def acl_roles(path: Path | str) -> dict[str, str]:
         subjects = json.loads(text)["access_control"]["subjects"]
     except (ValueError, KeyError, TypeError):
         raise CertError(f"{path}: not an acl.json5 written by lpvds certs (move it away to start anew)") from None
-    role = {"workers": "worker", "coordinators": "coordinator"}
-    return {n: role[s["id"]] for s in subjects if s.get("id") in role for n in s.get("cert_common_names", [])}
+    role = {"workers": "worker", "coordinators": "coordinator"}   # "workers": written before identities had their own
+    kind = lambda sid: "worker" if str(sid).startswith("worker.") else role.get(sid)  # noqa: E731
+    return {n: kind(s.get("id")) for s in subjects if kind(s.get("id")) for n in s.get("cert_common_names", [])}
 
 
 @dataclass(frozen=True)

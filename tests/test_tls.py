@@ -86,7 +86,8 @@ def test_certs_are_v3_signed_by_the_ca_with_san_and_private_keys(certs):
     assert not list(certs.glob(".*.tmp*"))
     acl = zenoh.Config.from_file(str(certs / "acl.json5")).get_json("access_control")
     subjects = {s["id"]: s["cert_common_names"] for s in json.loads(acl)["subjects"]}
-    assert subjects == {"workers": ["worker-1", "worker-2"], "coordinators": ["coordinator", "coordinator-2"]}
+    assert subjects == {"worker.worker-1": ["worker-1"], "worker.worker-2": ["worker-2"],   # one subject per worker
+                        "coordinators": ["coordinator", "coordinator-2"]}
     # again with a name it made: refused, nothing replaced
     before = (certs / "worker-1.pem").read_bytes()
     r = cli("certs", certs, "--name", "worker-1")
@@ -130,10 +131,10 @@ def test_mutual_tls_end_to_end_and_other_identities_refused(procs, certs, data, 
     wait_line(router, "listening")
     procs.append(w1 := lpvds("worker", "--connect", ep, "--tls", certs, "--tls-name", "worker-1", "--id", "worker-1"))
     procs.append(w2 := lpvds("worker", "--mode", "client", "--connect", ep, "--tls", certs, "--tls-name", "worker-2",
-                             "--id", "worker-2"))
+                             "--id", "worker-2.1"))
     wait_line(w1, "ready"), wait_line(w2, "ready")
     bad = {label: subprocess.Popen([sys.executable, "-m", "lpvds.cli", "worker", "--connect", ep, "--tls", str(folder),
-                                    "--id", f"bad-{label}"] + (["--tls-name", name] if name else []),
+                                    ] + (["--tls-name", name] if name else ["--id", f"bad-{label}"]),
                                    stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
            for label, (folder, name) in bad_identities(certs, tmp_path).items()}
     procs.extend(bad.values())
@@ -152,14 +153,15 @@ def test_mutual_tls_end_to_end_and_other_identities_refused(procs, certs, data, 
     assert r.returncode == 0, r.stderr[-3000:]
     assert json.loads(r.stdout)["certified"] is True
     import re
-    assert set(re.findall(r"ready on worker (\S+?):", r.stderr)) == {"worker-1", "worker-2"}
+    assert set(re.findall(r"ready on worker (\S+?):", r.stderr)) == {"worker-1", "worker-2.1"}
     assert plain.poll() is None  # still waiting, never admitted
 
 
 def test_shipped_acl_refuses_a_non_worker_identity_queryable(procs, certs, data, tmp_path):
     """deploy/router-acl.json5 with its address and certificate folder put in: a session with a
-    coordinator's certificate declares a worker's queryable and token; no coordinator query reaches
-    it, a worker identity cannot query a worker, and the job completes on the real worker."""
+    coordinator's certificate declares a worker's queryable and token, and a session with worker-2's
+    declares worker-1's (an impostor with a valid worker certificate); no coordinator query reaches
+    either, a worker identity cannot query a worker, and the job completes on the real worker."""
     port = free_loopback_port()
     text = ((ROOT / "deploy" / "router-acl.json5").read_text().replace("ROUTER_HOST", "127.0.0.1")
             .replace(":7447", f":{port}").replace("/etc/lpvds/tls", str(certs)))
@@ -175,6 +177,11 @@ def test_shipped_acl_refuses_a_non_worker_identity_queryable(procs, certs, data,
     fakes = [fake.declare_queryable(k, lambda q: (asked.append(str(q.key_expr)), q.reply(q.key_expr, b"fake")))
              for k in ("lpvds/worker/x/rpc", "lpvds/worker/worker-1/rpc")]
     sneaky = open_session(zenoh_config(connect=[ep], role="worker", tls=TlsFiles(certs, "worker-2")))
+    # an impostor: a valid worker identity (worker-2) declaring worker-1's token and queryable
+    liar = open_session(zenoh_config(connect=[ep], role="worker", tls=TlsFiles(certs, "worker-2")))
+    impostor_token = liar.liveliness().declare_token("lpvds/worker/worker-1")
+    impostor = liar.declare_queryable("lpvds/worker/worker-1/rpc",
+                                        lambda q: (asked.append("impostor"), q.reply(q.key_expr, b"fake")))
     coord = open_session(zenoh_config(connect=[ep], role="coordinator", tls=TlsFiles(certs, "coordinator")))
     try:
         seen = threading.Event()   # the real worker's token has reached the coordinator
@@ -201,7 +208,9 @@ def test_shipped_acl_refuses_a_non_worker_identity_queryable(procs, certs, data,
         for q in fakes:
             q.undeclare()
         fake_token.undeclare()
-        for s in (fake, sneaky, coord):
+        impostor.undeclare()
+        impostor_token.undeclare()
+        for s in (fake, sneaky, liar, coord):
             s.close()
 
 
@@ -211,3 +220,24 @@ def test_a_certificate_of_another_role_is_refused_before_connecting(certs):
         r = cli(cmd, "--connect" if cmd == "worker" else "--listen", "tls/127.0.0.1:1", "--tls", certs,
                 "--tls-name", name)
         assert r.returncode == 2 and f"its certificate is a {role}'s, and this is a {cmd}" in r.stderr, r.stderr
+
+
+def test_the_shipped_acl_and_the_one_certs_writes_are_one_policy(certs):
+    """deploy/router-acl.json5's access_control is acl_config of its own names, and DIR/acl.json5 that
+    `lpvds certs` wrote is acl_config of the names it made: one policy, from one function."""
+    import zenoh
+    from lpvds.coordinator.tls import acl_config, acl_roles
+
+    def section(path):
+        strip = lambda v: ({k: strip(x) for k, x in v.items() if x is not None} if isinstance(v, dict)  # noqa: E731
+                           else [strip(x) for x in v] if isinstance(v, list) else v)
+        return strip(json.loads(zenoh.Config.from_file(str(path)).get_json("access_control")))
+
+    shipped = ROOT / "deploy" / "router-acl.json5"
+    names = {n for s in section(shipped)["subjects"] for n in s["cert_common_names"]}
+    assert names == {"worker-1", "worker-2", "worker-3", "worker-4", "coordinator"}
+    assert section(shipped) == acl_config({n: "coordinator" if n == "coordinator" else "worker" for n in names})
+    made = acl_roles(certs / "acl.json5")
+    assert made == {"coordinator": "coordinator", "coordinator-2": "coordinator", "worker-1": "worker",
+                    "worker-2": "worker"}
+    assert section(certs / "acl.json5") == acl_config(made)
