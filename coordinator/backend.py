@@ -91,14 +91,16 @@ class ZenohSubsystems:
     """Backend over an open zenoh Session. worker_timeout [s]: silence (no heartbeat, no answer)
     after which a worker's query goes elsewhere; max_busy [s]: the longest a query is waited for
     after its worker last delivered (default 30 × worker_timeout); wait_for_workers [s] before a
-    job without any live worker fails; on_event(str) hears about losses and re-sends;
+    job without any live worker fails; accepts(worker id) -> bool: the workers it may use (all by
+    default; a replica's share, :mod:`coordinator.replicas`); on_event(str) hears about losses and re-sends;
     on_progress(SolveProgress) hears, every progress_every [s] of a call that lasts longer, how
     many subsystems are done."""
 
     def __init__(self, session, *, worker_timeout: float = WORKER_TIMEOUT_S, max_busy: float | None = None,
                  wait_for_workers: float = 10.0, max_attempts: int = 6,
                  on_event: Callable[[str], None] | None = None,
-                 on_progress: Callable[[SolveProgress], None] | None = None, progress_every: float = 2.0):
+                 on_progress: Callable[[SolveProgress], None] | None = None, progress_every: float = 2.0,
+                 accepts: Callable[[str], bool] | None = None):
         if not worker_timeout > 0:
             raise LPVDSError(f"the worker time-out must be positive, got {worker_timeout!r} s")
         self.session = session
@@ -109,6 +111,7 @@ class ZenohSubsystems:
         self.progress_every = progress_every
         self.max_attempts = max_attempts
         self.on_event = on_event or (lambda msg: None)
+        self.accepts = accepts or (lambda worker: True)   # the workers this backend may use (a replica's share)
         self.job = secrets.token_hex(16)          # 128 random bits
         self.alive: set[str] = set()
         self.excluded: set[str] = set()           # workers whose replies failed verification
@@ -176,16 +179,17 @@ class ZenohSubsystems:
             self._status[wid] = msg
 
     def live_workers(self) -> list[str]:
-        """Workers present and not excluded for this job."""
+        """Workers present, not excluded for this job, and accepted (``accepts``)."""
         with self._lock:
-            return sorted(self.alive - self.excluded)
+            return sorted(w for w in self.alive - self.excluded if self.accepts(w))
 
     def wait_until(self, ready: Callable[[set[str]], bool], timeout: float) -> list[str]:
         """Block until ``ready(live workers)`` holds, woken by every liveliness change (no polling), or
         ``timeout`` [s] passes; returns the live workers then (sorted), ready or not."""
         deadline = time.monotonic() + timeout
         with self._presence:
-            while not ready(live := self.alive - self.excluded) and (left := deadline - time.monotonic()) > 0:
+            while (not ready(live := {w for w in self.alive - self.excluded if self.accepts(w)})
+                   and (left := deadline - time.monotonic()) > 0):
                 self._presence.wait(left)
             return sorted(live)
 

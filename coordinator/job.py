@@ -13,13 +13,17 @@ from lpvds.procs import on_stop
 
 
 def fit_over_zenoh(learner, demos, conf=None, *, local_workers: int = 0, worker_timeout: float = WORKER_TIMEOUT_S,
-                   say: Callable[[str], None] = lambda line: None, on_progress=None) -> float:
+                   say: Callable[[str], None] = lambda line: None, on_progress=None,
+                   replicas: int | None = 1, audit: float = 0.0) -> float:
     """``learner.fit_demos(demos)`` with its subsystems solved by workers over Zenoh.
 
     conf: the coordinator's zenoh.Config, reaching workers already running (they have
     ``worker_timeout`` seconds [s] to appear); None: start ``local_workers`` worker processes on a
     free loopback port (they get at least 60 s). say: one line per event; on_progress: the
-    backend's per-subsystem progress callback. Returns the seconds [s] spent importing the solvers
+    backend's per-subsystem progress callback. replicas: R ≥ 2 solves every subsystem on R workers of
+    distinct identities and takes only answers they agree on (:mod:`coordinator.replicas`); None:
+    2 when two identities come, else 1 (said); audit: the fraction of the subsystems this process
+    re-solves to check the workers' answers (:mod:`coordinator.audit`; 0: none). Returns the seconds [s] spent importing the solvers
     before forking local workers (0 without). Raises LPVDSError when no worker answers."""
     from lpvds.coordinator.backend import ZenohSubsystems
     from lpvds.coordinator.local_workers import LocalWorkers, free_loopback_port
@@ -51,8 +55,17 @@ def fit_over_zenoh(learner, demos, conf=None, *, local_workers: int = 0, worker_
         raise
     with session:
         try:
-            backend = ZenohSubsystems(session, worker_timeout=worker_timeout, wait_for_workers=wait,
-                                      on_event=say, on_progress=on_progress)
+            if replicas == 1:
+                backend = ZenohSubsystems(session, worker_timeout=worker_timeout, wait_for_workers=wait,
+                                          on_event=say, on_progress=on_progress)
+            else:
+                from lpvds.coordinator.replicas import ReplicatedSubsystems
+                backend = ReplicatedSubsystems(session, replicas or 2, worker_timeout=worker_timeout,
+                                               wait_for_workers=wait, on_event=say, on_progress=on_progress,
+                                               fallback_after=2.0 if replicas is None else None)
+            if audit > 0:
+                from lpvds.coordinator.audit import AuditedSubsystems
+                backend = AuditedSubsystems(backend, audit, on_event=say)
             if workers is not None:
                 _wait_for_local(backend, workers, wait)
             say(f"job {backend.job}, {len(backend.live_workers())} workers")

@@ -279,3 +279,31 @@ def check_model_fit(model, ts, solutions, ridge: float) -> float:
         raise LPVDSError(f"the assembled model fits the training data to {total:.6g}, its subsystems reported "
                          f"{reported:.6g}: the model is not the one the answers describe")
     return total
+
+
+#: Two verified answers to one request agree when their fits differ by at most AGREE_FIT_RTOL (relative)
+#: and every matrix (A, B, P, D, the mixture) by at most AGREE_MATRIX_RTOL of its norm. An honest solve
+#: is deterministic for one request (seeded mixture, the same SDP, Clarabel without warm start): on one
+#: machine two workers' answers are bitwise equal; the tolerance leaves room for another BLAS.
+AGREE_FIT_RTOL = 1e-6
+AGREE_MATRIX_RTOL = 1e-4
+
+
+def disagreement(a: SubsystemSolution, b: SubsystemSolution) -> str | None:
+    """None when the verified answers ``a`` and ``b`` to one request agree (within AGREE_*_RTOL), else
+    what differs first, e.g. "fit 0.085 vs 462" or "A differs by 3.1 (relative)"."""
+    if abs(a.fit - b.fit) > AGREE_FIT_RTOL * max(abs(a.fit), abs(b.fit), 1e-12):
+        return f"fit {a.fit:.6g} vs {b.fit:.6g}"
+    pairs = [("A", a.A, b.A), ("B", a.B, b.B), ("P", a.P, b.P), ("D", a.D, b.D)]
+    if a.mixture is not None and b.mixture is not None:
+        pairs += [("mixture weights", a.mixture.weights, b.mixture.weights),
+                  ("mixture means", a.mixture.means, b.mixture.means)]
+    for name, x, y in pairs:
+        x, y = np.asarray(x, float), np.asarray(y, float)
+        if x.shape != y.shape:
+            return f"{name} has shape {x.shape} vs {y.shape}"
+        scale = max(float(np.linalg.norm(x)), float(np.linalg.norm(y)), 1e-12)
+        gap = float(np.linalg.norm(x - y)) / scale
+        if gap > AGREE_MATRIX_RTOL:
+            return f"{name} differs by {gap:.3g} (relative)"
+    return None

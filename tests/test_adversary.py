@@ -85,7 +85,7 @@ class FakeWorker:
 
     def __init__(self, endpoint, wid, forge, token=True):
         self.session = zenoh.open(client_conf(endpoint))
-        self.forge, self.solvers, self.slices = forge, {}, []
+        self.forge, self.solvers, self.slices, self.data = forge, {}, [], {}
         self.inbox: queue.Queue = queue.Queue()
         self.queryable = self.session.declare_queryable(f"lpvds/worker/{wid}/rpc", self.inbox.put)
         self.token = self.session.liveliness().declare_token(f"lpvds/worker/{wid}") if token else None
@@ -105,11 +105,14 @@ class FakeWorker:
                     job, i, data, settings, _ = wire.setup_fields(m)
                     self.slices.append((job, i))
                     self.solvers[(job, i)] = sv = SubsystemSolver(data, settings)
+                    self.data[(job, i)] = (data, settings)
                     query.reply(query.key_expr, wire.encode_ready(job, i, sv.K, 0.01))
                 else:
                     job, attempt, r, _ = wire.request_fields(m)
                     sol = self.solvers[(job, r.subsystem)].solve(r.center, r.P, r.cap)
-                    query.reply(query.key_expr, wire.encode_solution(job, attempt, r.subsystem, r.round, self.forge(sol)))
+                    forged = (self.forge(sol) if self.forge.__code__.co_argcount == 1
+                              else self.forge(sol, *self.data[(job, r.subsystem)]))
+                    query.reply(query.key_expr, wire.encode_solution(job, attempt, r.subsystem, r.round, forged))
             except Exception as e:  # noqa: BLE001 - an adversary says whatever it likes
                 query.reply_err(str(e).encode())
             finally:
@@ -126,6 +129,15 @@ class FakeWorker:
 
 def minus_5i(sol):
     sol.A = sol.A - 5 * np.eye(sol.A.shape[1])
+    return sol
+
+
+def minus_5i_honest_fit(sol, data, settings):
+    """Stable matrices far from the optimum, their fit honestly recomputed: every check of
+    lpvds.verify passes (the answer is stable and honestly scored), only a second answer tells."""
+    from lpvds.verify import subsystem_fit
+    sol.A = sol.A - 5 * np.eye(sol.A.shape[1])
+    sol.fit = subsystem_fit(data, sol.mixture, sol.A, sol.B, settings.ridge)
     return sol
 
 
@@ -161,6 +173,62 @@ def test_a_fake_worker_is_named_excluded_and_its_work_redone(router, session, de
     named = [e for e in events if e.startswith("worker fake sent a reply that fails verification")]
     assert named and "not used again for this job" in named[0]
     assert ("fit" in named[0]) if forge is minus_5i else ("non-finite" in named[0])
+
+
+def test_a_lying_worker_with_honest_fits_passes_verification_alone(router, session, demos, honest):
+    """The premise of the quorum: unreplicated, the lie passes every check and worsens the model."""
+    fake = FakeWorker(router, "liar", minus_5i_honest_fit)
+    try:
+        est, backend, events = learn(session, demos, extra=("liar",))
+    finally:
+        fake.close()
+    assert fake.slices and "liar" not in backend.excluded
+    assert est.fit_rel_error_ > 1.5 * honest.fit_rel_error_
+
+
+@pytest.mark.parametrize("replicas", [2, 3])
+def test_replicas_keep_the_honest_fit_against_a_lying_worker(router, session, demos, honest, replicas):
+    """--replicas R: every subsystem on R workers of distinct identities; the liar's answers disagree
+    with the honest ones and are never kept (R = 2: the best verified fit; R = 3: the majority)."""
+    from lpvds.coordinator.replicas import ReplicatedSubsystems
+    fake = FakeWorker(router, "liar", minus_5i_honest_fit)
+    events = []
+    backend = ReplicatedSubsystems(session, replicas, wait_for_workers=60, on_event=events.append)
+    try:
+        deadline = time.monotonic() + 30
+        while not {"w0", "w1", "liar"} <= set(backend.backends[0].alive) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert {"w0", "w1", "liar"} <= set(backend.backends[0].alive)
+        est = LPVDS(**KW, backend=backend).fit_demos(demos)
+    finally:
+        backend.close()
+        fake.close()
+    assert fake.slices, "the liar was never given work (the test would prove nothing)"
+    assert est.certificate_.certified
+    assert est.fit_rel_error_ == pytest.approx(honest.fit_rel_error_, rel=1e-6)
+    assert backend.disagreements and all(d["kept"] != "liar" and "liar" in d["workers"] for d in backend.disagreements)
+    how = "the majority's (2 of 3)" if replicas == 3 else "the best verified fit"
+    assert any("disagree" in e and how in e for e in events), events
+
+
+def test_an_audit_excludes_a_worker_whose_answer_it_cannot_reproduce(router, session, demos, honest):
+    """--audit 1: the coordinator re-solves every subsystem; the liar (honest fits, wrong matrices) is
+    named and excluded, its work redone by the honest workers, the fit the honest one."""
+    from lpvds.coordinator.audit import AuditedSubsystems
+    fake = FakeWorker(router, "liar", minus_5i_honest_fit)
+    events = []
+    inner = ZenohSubsystems(session, wait_for_workers=60, on_event=events.append)
+    backend = AuditedSubsystems(inner, 1.0, on_event=events.append)
+    try:
+        assert {"w0", "w1", "liar"} <= set(inner.wait_until(lambda live: {"w0", "w1", "liar"} <= live, timeout=30))
+        est = LPVDS(**KW, backend=backend).fit_demos(demos)
+    finally:
+        backend.close()
+        fake.close()
+    assert fake.slices and backend.audited == [0, 1, 2] and backend.audits >= 3
+    assert est.fit_rel_error_ == pytest.approx(honest.fit_rel_error_, rel=1e-6)
+    assert backend.failed and {f["worker"] for f in backend.failed} == {"liar"} and "liar" in inner.excluded
+    assert any("audit: worker liar's answer" in e and "cannot be reproduced" in e for e in events), events
 
 
 def test_an_impostor_on_a_real_workers_key_cannot_displace_its_answers(router, session, demos, honest):
@@ -260,27 +328,33 @@ def test_only_fake_workers_means_no_model(router, demos):
 
 
 def test_cli_learn_with_a_fake_worker_on_the_router(router, session, demos, honest, tmp_path):
-    """`lpvds learn --zenoh-config` (a client of the router) with a fake worker present: exit 0
-    with the honest fit, the fake worker named on stderr."""
+    """`lpvds learn --zenoh-config --replicas 2` (a client of the router) with a fake worker and a liar
+    (honest fits) present: exit 0 with the honest fit, the fake worker named on stderr, every
+    disagreement in --json."""
     data = tmp_path / "demos.npz"
     np.savez(data, x=np.array(demos.x), x_dot=np.array(demos.x_dot), t=np.array(demos.t[0]), x_target=demos.target)
     conf = tmp_path / "client.json5"
     conf.write_text(zenoh_config_json(mode="client", connect=[router]))
     fake = FakeWorker(router, "fake", minus_5i)
+    liar = FakeWorker(router, "liar", minus_5i_honest_fit)
     try:
         r = subprocess.run([sys.executable, "-m", "lpvds.cli", "learn", str(data), "--zenoh-config", str(conf),
                             "--out", str(tmp_path / "m.npz"), "--layout", "per-joint", "--components", "2", "--rounds", "3",
-                            "--json"],
+                            "--replicas", "2", "--json"],
                            capture_output=True, text=True, timeout=120)
     finally:
         fake.close()
+        liar.close()
     print(r.stderr)
     assert r.returncode == 0, r.stderr
     out = json.loads(r.stdout)
     from lpvds import load_demos
     ref = LPVDS(**KW).fit_demos(load_demos(data))
     assert out["fit_rel_error"] == pytest.approx(ref.fit_rel_error_, rel=1e-6)
-    assert fake.slices and "coordinator: worker fake sent a reply that fails verification" in r.stderr
+    assert fake.slices and "worker fake sent a reply that fails verification" in r.stderr
+    assert out["replicas"] == 2 and "replicated: every subsystem solved by 2 workers" in r.stderr
+    if liar.slices:   # each disagreement named, the liar's answer never kept
+        assert out["disagreements"] and all(d["kept"] != "liar" for d in out["disagreements"])
 
 
 # -- memory on hostile messages ------------------------------------------------------------------------

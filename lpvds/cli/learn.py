@@ -163,6 +163,37 @@ def rollout_check(model, demos, kw: dict) -> tuple[dict, list[str], list[str]]:
     return figures, lines, warnings
 
 
+def replication(learner) -> tuple[int, list]:
+    """(R, the disagreements) of the job's backend (1, [] when it was not replicated)."""
+    backend = getattr(learner, "backend", None)
+    return getattr(backend, "replicas", 1), list(getattr(backend, "disagreements", []))
+
+
+def audit_record(learner) -> dict | None:
+    """{"subsystems": audited, "compared": n, "failed": [...]} of an audited job, else None."""
+    backend = getattr(learner, "backend", None)
+    if type(backend).__name__ != "AuditedSubsystems":
+        return None
+    return {"subsystems": list(backend.audited), "compared": backend.audits, "failed": list(backend.failed)}
+
+
+def replication_line(learner) -> list[str]:
+    """'replicated: ...' for a replicated job (nothing otherwise)."""
+    backend = getattr(learner, "backend", None)
+    R, dis = replication(learner)
+    audit = audit_record(learner)
+    lines = [] if audit is None else [
+        f"audited: subsystem{'s' if len(audit['subsystems']) > 1 else ''} {', '.join(map(str, audit['subsystems']))} "
+        f"re-solved here, {audit['compared']} answers compared, {len(audit['failed'])} not reproduced"
+        + "".join(f"; worker {f['worker']} on subsystem {f['subsystem']} ({f['why']}): excluded" for f in audit["failed"][:5])]
+    if R < 2:
+        return lines
+    return lines + [f"replicated: every subsystem solved by {R} workers of distinct identities; {backend.compared} answers "
+            f"compared, {len(dis)} disagreement{'' if len(dis) == 1 else 's'}"
+            + "".join(f"; subsystem {d['subsystem']} round {d['round']}: {' vs '.join(d['workers'])} ({d['why']}), "
+                      f"kept {d['kept']}'s" for d in dis[:5])]
+
+
 def demos_line(demos) -> str:
     """'demos: kept 9 of 11 (3 joined to the attractor by a tail); dropped demo 4: why; ...' (the JSON's
     demos_kept: the labels of the demos learned from; demos_dropped: each recording left out, with why)."""
@@ -177,6 +208,27 @@ def uncertified_line(args) -> str:
     lstsq = " (--method lstsq has no stability constraint)" if args.method == "lstsq" else ""
     return (f"{args.out} is NOT CERTIFIED{lstsq}: written because you asked for it, but nothing proves that "
             f"its motions converge; `lpvds simulate` refuses it (exit 3) unless given --allow-uncertified")
+
+
+def check_replicas(args) -> None:
+    """--replicas R: an integer ≥ 1, and R ≥ 2 only where workers solve (LPVDSError, exit 2, before any work)."""
+    remote = args.connect or args.zenoh_config or getattr(args, "listen", None)
+    if args.audit != 0 and not (0 < args.audit <= 1):
+        raise LPVDSError(f"--audit {args.audit}: a fraction in (0, 1] of the subsystems (0: none)")
+    if args.audit and (args.method != "compositional" or not (remote or args.workers > 0)):
+        raise LPVDSError(f"--audit {args.audit}: audits are of subsystem workers (--method compositional with "
+                         f"--workers N or --connect ENDPOINT)")
+    if args.replicas is None:
+        return
+    if args.replicas < 1:
+        raise LPVDSError(f"--replicas {args.replicas}: at least 1 (1: every subsystem on one worker)")
+    remote = args.connect or args.zenoh_config or getattr(args, "listen", None)
+    if args.replicas > 1 and (args.method != "compositional" or not (remote or args.workers > 0)):
+        raise LPVDSError(f"--replicas {args.replicas}: replication is of subsystem workers (--method compositional "
+                         f"with --workers N or --connect ENDPOINT)")
+    if args.replicas > 1 and not remote and args.workers < args.replicas:
+        raise LPVDSError(f"--replicas {args.replicas} with --workers {args.workers}: at least {args.replicas} "
+                         f"workers are needed")
 
 
 def make_signer(args):
@@ -223,6 +275,7 @@ def cmd_learn(args) -> int:
     if getattr(args, "publish", None) is not None:   # checked before any work: nothing written on bad flags
         check_publish(args)
     signer = make_signer(args)
+    check_replicas(args)
     learner = make_learner(args)
     try:
         learner.solver_settings()   # every setting in its range (ξ > 0, ...) before any work
@@ -355,6 +408,7 @@ def cmd_learn(args) -> int:
          + f"  MSE {learner.mse_:.4g}  ({args.method}, {learner.layout_.name}, {len(learner.rounds_)} rounds)",
          *([] if learner.speed_fit_ is None else [speed_line(model.provenance["speed"], model.speed is not None)]),
          *checked_lines,
+         *replication_line(learner),
          f"time: data {tm.data_s:.3f} s, mixtures {tm.mixtures_s:.3f} s, subsystem solves {tm.solves_s:.3f} s, "
          f"composition {tm.composition_s:.3f} s (speed factor {tm.speed_s:.3f} s), check {tm.check_s:.3f} s  (learn {tm.total_s:.3f} s; "
          f"+ {tm.imports_s + getattr(args, 'startup_s', 0.0):.2f} s start-up: importing and warming cvxpy, scikit-learn)",
@@ -378,6 +432,8 @@ def cmd_learn(args) -> int:
                                         "primal": r.primal, "dual": r.dual, "margin": r.margin, "wall_s": r.wall_s} for r in learner.rounds_],
                      "certificate": {k: v for k, v in cert.to_dict().items() if k != "failures"},
                      "failures": list(cert.failures), "rollouts": checked, "out": str(args.out),
+                     "replicas": replication(learner)[0], "disagreements": replication(learner)[1],
+                     "audit": audit_record(learner),
                      "demos_kept": list(demos.kept), "demos_tails": dict(demos.tails),
                      "demos_dropped": [{"demo": k, "reason": why} for k, why in demos.dropped.items()]}))
     if rec is not None:
@@ -399,9 +455,11 @@ def fit_distributed(args, learner, demos) -> None:
     if args.connect or args.zenoh_config or listen:
         conf = zenoh_conf(getattr(args, "zenoh_mode", "peer"), listen, [args.connect] if args.connect else [],
                           args.zenoh_config, role="coordinator", args=args)
+    replicas = args.replicas if args.replicas is not None else (None if conf is not None and args.tls else 1)
     args.startup_s = fit_over_zenoh(learner, demos, conf, local_workers=args.workers,
                                     worker_timeout=args.worker_timeout, say=events,
-                                    on_progress=getattr(args, "on_progress", None))
+                                    on_progress=getattr(args, "on_progress", None), replicas=replicas,
+                                    audit=args.audit)
 
 
 def check_publish(args) -> None:
@@ -504,6 +562,13 @@ def register(sub) -> None:
     lp.add_argument("--mode", dest="zenoh_mode", default="peer", choices=["peer", "client"],
                     help="Zenoh mode with --connect (default peer; both work through an lpvds router)")
     add_tls_flags(lp)
+    lp.add_argument("--replicas", type=int, metavar="R",
+                    help="solve every subsystem on R workers of distinct identities and take an answer only when "
+                         "they agree (else the majority's, or the best verified fit; each disagreement named). "
+                         "Default: 2 for workers on other machines with --tls when two identities come, else 1")
+    lp.add_argument("--audit", type=float, default=0.0, metavar="F",
+                    help="re-solve a random fraction F of the subsystems in this process and exclude a worker whose "
+                         "answer cannot be reproduced (default 0: none; 1: every subsystem)")
     lp.add_argument("--worker-timeout", type=float, default=WORKER_TIMEOUT_S, metavar="SECONDS",
                     help="how long a worker holding a subsystem may stay silent (no heartbeat, no answer; "
                          "busy workers send one every second) before its work goes to another worker, and "
