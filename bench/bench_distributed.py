@@ -1,4 +1,5 @@
-"""Distributed (workers already running, Zenoh on loopback) vs in-process wall time.
+"""Distributed (workers already running, Zenoh on loopback) vs in-process wall time, and the cost of
+replication (``--replicas 2``: every subsystem on two workers of distinct identities, answers compared).
 
     python bench/bench_distributed.py [--workers 2] [--repeat 3]
 
@@ -23,6 +24,8 @@ sys.path.insert(0, str(ROOT))
 import zenoh  # noqa: E402
 
 from lpvds.coordinator.backend import ZenohSubsystems  # noqa: E402
+from lpvds.coordinator.replicas import ReplicatedSubsystems  # noqa: E402
+from results import record  # noqa: E402
 from lpvds.coordinator.local_workers import free_loopback_port  # noqa: E402
 from lpvds import LPVDS, load_demos  # noqa: E402
 from lpvds.examples import OPENBOX  # noqa: E402
@@ -53,11 +56,12 @@ def main() -> int:
             while len(probe.live_workers()) < args.workers:
                 time.sleep(0.05)
             probe.close()
-            print(f"{'data':<12} {'layout':<10} {'in-process s':>12} {'distributed s':>13} {'overhead':>8} "
-                  f"{'fit (both)':>10} {'certified':>9}")
+            rows = [f"{'data':<12} {'layout':<10} {'in-process s':>12} {'distributed s':>13} {'overhead':>8} "
+                    f"{'replicas 2 s':>12} {'x dist.':>7} {'fit (all)':>10} {'certified':>9}"]
+            print(rows[0], flush=True)
             for name, demos, layout in datasets():
                 LPVDS(layout, max_rounds=1, check_samples=10).fit_demos(demos)  # warm-up
-                local, remote, fits, certs = [], [], set(), set()
+                local, remote, replicated, fits, certs = [], [], [], set(), set()
                 for _ in range(args.repeat):
                     t0 = time.perf_counter()
                     a = LPVDS(layout).fit_demos(demos)
@@ -67,12 +71,22 @@ def main() -> int:
                     b = LPVDS(layout, backend=backend).fit_demos(demos)
                     remote.append(time.perf_counter() - t0)
                     backend.close()
-                    fits |= {round(a.fit_rel_error_, 6), round(b.fit_rel_error_, 6)}
-                    certs |= {a.certificate_.certified, b.certificate_.certified}
-                tl, tr = statistics.median(local), statistics.median(remote)
+                    rep = ReplicatedSubsystems(session, 2, wait_for_workers=10)
+                    t0 = time.perf_counter()
+                    c = LPVDS(layout, backend=rep).fit_demos(demos)
+                    replicated.append(time.perf_counter() - t0)
+                    rep.close()
+                    assert not rep.disagreements, rep.disagreements   # honest workers agree
+                    fits |= {round(e.fit_rel_error_, 6) for e in (a, b, c)}
+                    certs |= {e.certificate_.certified for e in (a, b, c)}
+                tl, tr, t2 = statistics.median(local), statistics.median(remote), statistics.median(replicated)
                 lay = layout if isinstance(layout, str) else "per-arm"
-                print(f"{name:<12} {lay:<10} {tl:>12.3f} {tr:>13.3f} {100 * (tr / tl - 1):>7.1f}% "
-                      f"{'/'.join(f'{f:.4f}' for f in sorted(fits)):>10} {str(certs == {True}):>9}", flush=True)
+                rows.append(f"{name:<12} {lay:<10} {tl:>12.3f} {tr:>13.3f} {100 * (tr / tl - 1):>7.1f}% "
+                            f"{t2:>12.3f} {t2 / tr:>7.2f} {'/'.join(f'{f:.4f}' for f in sorted(fits)):>10} "
+                            f"{str(certs == {True}):>9}")
+                print(rows[-1], flush=True)
+            rows.append(f"(median of {args.repeat}; {args.workers} workers; replicas 2: each subsystem on two of them)")
+            record("distributed and replicated", rows)
         finally:
             for p in procs:
                 p.send_signal(signal.SIGTERM)
