@@ -70,6 +70,12 @@ class Signer:
                                  f"{self.identity.role or 'none'}; only a coordinator's signs models "
                                  f"(lpvds certs DIR --name coordinator)")
 
+    def sign_bytes(self, data: bytes) -> tuple[bytes, bytes]:
+        """(DER signature of SHA-256(data), this signer's PEM certificate): a published model message."""
+        from cryptography.hazmat.primitives import hashes
+        from cryptography.hazmat.primitives.asymmetric import ec
+        return self._key.sign(bytes(data), ec.ECDSA(hashes.SHA256())), self.cert_pem
+
     def sign(self, arrays: dict) -> dict:
         """{"signature": uint8 DER signature, "signer": uint8 PEM certificate} of ``arrays``."""
         from cryptography.hazmat.primitives import hashes
@@ -78,22 +84,18 @@ class Signer:
         return {"signature": np.frombuffer(sig, np.uint8), "signer": np.frombuffer(self.cert_pem, np.uint8)}
 
 
-def verify(arrays: dict, ca_path, *, source: str = "the model") -> Identity:
-    """The signer's Identity when ``arrays`` are signed by a coordinator whose certificate the CA at
-    ``ca_path`` (PEM) issued; SignatureError naming why not."""
+def _trusted_signer(cert_pem: bytes, ca_path, source: str):
+    """(the signer's certificate, its Identity) when the CA at ``ca_path`` issued it, it is valid now
+    and its role is coordinator; SignatureError otherwise."""
     from cryptography import x509
     from cryptography.exceptions import InvalidSignature
-    from cryptography.hazmat.primitives import hashes
-    from cryptography.hazmat.primitives.asymmetric import ec, utils
     ca_path = Path(ca_path)
     try:
         ca = x509.load_pem_x509_certificate(ca_path.read_bytes())
     except (OSError, ValueError) as e:
         raise SignatureError(f"--trust {ca_path}: not a PEM certificate ({e})") from None
-    if any(k not in arrays for k in SIGNATURE_FIELDS):
-        raise SignatureError(f"{source} is not signed (learn it with --tls DIR --tls-name COORDINATOR)")
     try:
-        cert = x509.load_pem_x509_certificate(np.asarray(arrays["signer"], np.uint8).tobytes())
+        cert = x509.load_pem_x509_certificate(bytes(cert_pem))
     except ValueError:
         raise SignatureError(f"{source}: its signer field is not a certificate") from None
     who = identity(cert)
@@ -107,12 +109,36 @@ def verify(arrays: dict, ca_path, *, source: str = "the model") -> Identity:
                              f"({cert.not_valid_before_utc:%Y-%m-%d} to {cert.not_valid_after_utc:%Y-%m-%d})")
     if who.role != "coordinator":
         raise SignatureError(f"{source} is signed by {who.name!r}, whose role is {who.role or 'none'}, not coordinator")
+    return cert, who
+
+
+def _check_signature(cert, who: Identity, signature: bytes, data: bytes, source: str, prehashed: bool) -> None:
+    from cryptography.exceptions import InvalidSignature
+    from cryptography.hazmat.primitives import hashes
+    from cryptography.hazmat.primitives.asymmetric import ec, utils
+    algorithm = ec.ECDSA(utils.Prehashed(hashes.SHA256()) if prehashed else hashes.SHA256())
     try:
-        cert.public_key().verify(np.asarray(arrays["signature"], np.uint8).tobytes(), digest(arrays),
-                                 ec.ECDSA(utils.Prehashed(hashes.SHA256())))
+        cert.public_key().verify(bytes(signature), data, algorithm)
     except (InvalidSignature, ValueError, TypeError):
         raise SignatureError(f"{source} was changed after {who.name!r} signed it (its signature does not match "
                              f"its contents)") from None
+
+
+def verify(arrays: dict, ca_path, *, source: str = "the model") -> Identity:
+    """The signer's Identity when ``arrays`` are signed by a coordinator whose certificate the CA at
+    ``ca_path`` (PEM) issued; SignatureError naming why not."""
+    if any(k not in arrays for k in SIGNATURE_FIELDS):
+        Path(ca_path).is_file() or _trusted_signer(b"", ca_path, source)   # a bad --trust file is said first
+        raise SignatureError(f"{source} is not signed (learn it with --tls DIR --tls-name COORDINATOR)")
+    cert, who = _trusted_signer(np.asarray(arrays["signer"], np.uint8).tobytes(), ca_path, source)
+    _check_signature(cert, who, np.asarray(arrays["signature"], np.uint8).tobytes(), digest(arrays), source, True)
+    return who
+
+
+def verify_bytes(data: bytes, signature: bytes, cert_pem: bytes, ca_path, *, source: str = "the message") -> Identity:
+    """The signer's Identity when ``signature`` is a trusted coordinator's (as :func:`verify`) of ``data``."""
+    cert, who = _trusted_signer(cert_pem, ca_path, source)
+    _check_signature(cert, who, signature, bytes(data), source, False)
     return who
 
 

@@ -47,7 +47,7 @@ _DTYPES = {"<f8": np.float64}
 _BUDGET = {"default": 1.25, "decomposition": 12.0, "model": 12.0}   # a model carries its layout too
 _BUDGET_FLOOR = 2**16
 
-#: fields of each message type: name -> kind ("array", "array?", "int", "float", "str", "bool", "map")
+#: fields of each message type: name -> kind ("array", "array?", "int", "float", "str", "bool", "map", "bin")
 SCHEMA = {
     "decomposition": {"job": "str", "layout": "map"},
     "setup": {"job": "str", "secret": "str", "subsystem": "int", "x": "array", "w": "array", "x_dot": "array",
@@ -66,6 +66,8 @@ SCHEMA = {
     "model": {"name": "str", "seq": "int", "source": "str", "claims_certified": "bool", "xi": "float",
               "target": "array", "scale": "array", "basis": "array?", "mu": "array", "layout": "map", "parts": "list",
               "speed": "map", "chain": "map", "box": "array", "starts": "array"},
+    # a message signed by a coordinator (lpvds.signing): the payload (a model message) and its signature
+    "signed": {"payload": "bin", "signature": "bin", "signer": "bin"},
     "target": {"name": "str", "q": "array"},
     "push": {"name": "str", "tau": "array", "duration": "float"},
     "status": {"name": "str", "state": "str", "model_seq": "int", "model_source": "str", "accepted": "int",
@@ -187,7 +189,8 @@ def decode(payload: bytes, expected: str | tuple[str, ...] | None = None, *, wri
     out = {"type": kind}
     checks = {"int": lambda v: type(v) is int, "bool": lambda v: isinstance(v, bool),
               "float": lambda v: isinstance(v, float), "str": lambda v: isinstance(v, str) and len(v) < 256,
-              "map": lambda v: isinstance(v, dict), "list": lambda v: isinstance(v, list)}
+              "map": lambda v: isinstance(v, dict), "list": lambda v: isinstance(v, list),
+              "bin": lambda v: isinstance(v, bytes)}
     for name, how in SCHEMA[kind].items():
         if name not in msg:
             raise WireError(f"{kind} message lacks field {name!r}")
@@ -448,6 +451,12 @@ def model_fields(m: dict):
 def decode_model(payload: bytes):
     """A model message → (name, seq, model, box, starts, source); see :func:`model_fields`."""
     return model_fields(decode(payload, "model"))
+
+
+def encode_signed(payload: bytes, signer) -> bytes:
+    """``payload`` (a message) wrapped with its signature by ``signer`` (:class:`lpvds.signing.Signer`)."""
+    signature, cert_pem = signer.sign_bytes(payload)
+    return encode("signed", payload=bytes(payload), signature=signature, signer=cert_pem)
 
 
 def encode_target(name: str, q) -> bytes:

@@ -484,9 +484,10 @@ class Link:
     handed to ``on_target(q)`` / ``on_push(tau, s)`` after the runtime's own checks (``limits``)."""
 
     def __init__(self, session, name: str, robot, say, *, n_samples: int = CHECK_SAMPLES,
-                 allow_uncertified: bool = False):
+                 allow_uncertified: bool = False, trust=None):
         self.session, self.name, self.robot, self.say, self.n_samples = session, name, robot, say, n_samples
         self.allow_uncertified = allow_uncertified
+        self.trust = trust   # CA.pem: only models signed by a coordinator it issued (lpvds.signing)
         self.models: queue.Queue = queue.Queue(maxsize=8)
         self.accept = None
         self.runtime: Runtime | None = None
@@ -525,10 +526,25 @@ class Link:
         """One model message: decoded, its certificate checked here, then accepted or refused (logged)."""
         key = MODEL_KEY.format(name=self.name)
         try:
-            name, seq, model, box, starts, source = wire.decode_model(payload)
+            m = wire.decode(payload, ("model", "signed"))
+            if m["type"] == "signed":
+                inner = m["payload"]
+                if self.trust is not None:
+                    from lpvds.signing import verify_bytes
+                    signer = verify_bytes(inner, m["signature"], m["signer"], self.trust, source=f"the model message on {key}")
+                m = wire.decode(inner, "model")
+            elif self.trust is not None:
+                from lpvds.signing import SignatureError
+                raise SignatureError(f"the model message on {key} is not signed (--trust {self.trust}: publish it "
+                                     f"with lpvds learn --tls DIR --tls-name COORDINATOR --publish {self.name})")
+            name, seq, model, box, starts, source = wire.model_fields(m)
         except WireError as e:
             self.refused += 1
             self.say(f"model REFUSED: a message on {key} that is not a valid model message: {e}")
+            return
+        except LPVDSError as e:   # lpvds.signing.SignatureError
+            self.refused += 1
+            self.say(f"model REFUSED: not trusted: {e}" + ("; the current model keeps driving" if self.runtime else ""))
             return
         if name != self.name:
             self.refused += 1
@@ -579,6 +595,8 @@ class Link:
         model.certificate = cert.to_dict()
         peak = None if chain is not None else speed_cap(model)
         cap = "" if peak is None else f"; commanded at most {peak:.3g} rad/s (1.5 × its demonstrations' peak speed)"
+        if self.trust is not None:
+            self.say(f"model #{seq}: signed by {signer.name}, a coordinator of {self.trust}")
         if cert.certified:
             self.say(f"model #{seq} from {source or '?'} accepted: certificate re-checked here: certified, "
                      f"margin {cert.margin:.3g}, {cert.n_samples} sampled states ({check_s:.2f} s)"
@@ -688,9 +706,11 @@ def printer(file=None):
     return say
 
 
-def publish_model(session, name: str, model, *, seq: int, source: str, wait_s: float = 5.0, say=None) -> bool:
+def publish_model(session, name: str, model, *, seq: int, source: str, wait_s: float = 5.0, say=None,
+                  signer=None) -> bool:
     """Publish ``model`` on lpvds/model/NAME (after waiting up to wait_s [s] for a subscriber to match,
-    so that a runtime that is up receives it); True when one matched."""
+    so that a runtime that is up receives it), signed when ``signer`` (:class:`lpvds.signing.Signer`) is
+    given (``lpvds runtime --trust CA`` takes only signed ones); True when one matched."""
     pub = session.declare_publisher(MODEL_KEY.format(name=name))
     try:
         deadline = time.monotonic() + wait_s
@@ -701,7 +721,8 @@ def publish_model(session, name: str, model, *, seq: int, source: str, wait_s: f
         starts = model.provenance.get("starts")
         if box is None or not starts:
             raise LPVDSError("the model records no sampling box or demo starts: it cannot be published")
-        pub.put(wire.encode_model(name, seq, model, box=box, starts=starts, source=source))
+        payload = wire.encode_model(name, seq, model, box=box, starts=starts, source=source)
+        pub.put(payload if signer is None else wire.encode_signed(payload, signer))
         time.sleep(0.2)   # let the message leave before the session closes
         return matched
     finally:
@@ -710,7 +731,7 @@ def publish_model(session, name: str, model, *, seq: int, source: str, wait_s: f
 
 def run(session, name: str, robot, stop: threading.Event, *, start=None, seconds: float | None = None,
         pace: bool = True, rec=None, meshes: str = "light", say=print, n_samples: int = CHECK_SAMPLES,
-        ds_rate: float = 200.0, blend_s: float = BLEND_S, allow_uncertified: bool = False) -> dict | None:
+        ds_rate: float = 200.0, blend_s: float = BLEND_S, allow_uncertified: bool = False, trust=None) -> dict | None:
     """The runtime process's work: wait for a first certified model on lpvds/model/NAME, start the
     robot at rest at ``start`` (an int: that demo start of the first model; an array: a joint
     configuration (n,) [rad]; None: demo start 0), and run the loop until ``stop`` or ``seconds`` [s]
@@ -725,7 +746,7 @@ def run(session, name: str, robot, stop: threading.Event, *, start=None, seconds
         if logger is not None:
             logger.event(line)
 
-    link = Link(session, name, robot, say, n_samples=n_samples, allow_uncertified=allow_uncertified)
+    link = Link(session, name, robot, say, n_samples=n_samples, allow_uncertified=allow_uncertified, trust=trust)
     link.accept = lambda inc, starts: first.put((inc, starts))
     rt = None
     try:

@@ -338,3 +338,44 @@ def test_runtime_stops_cleanly_on_sigterm_while_waiting(tmp_path, procs):
     rt.wait("rerun recording written to w.rrd")
     rt.wait("stopped before any model came")
     assert (tmp_path / "w.rrd").is_file() and not list(tmp_path.glob(".w.*.tmp.rrd"))
+
+
+def test_runtime_trust_takes_only_signed_models_and_keeps_the_last_good_one(tmp_path):
+    """runtime --trust CA: the Link (on a real loopback Zenoh session) accepts a model signed by a coordinator
+    of that CA, and refuses an unsigned one, a signed one whose payload was edited, and one signed by another
+    CA's coordinator, each with one line."""
+    pytest.importorskip("cryptography")
+    import zenoh
+    from lpvds.coordinator.local_workers import free_loopback_port
+    from lpvds.coordinator.tls import make_certs
+    from lpvds.coordinator.zenoh_config import zenoh_config_json
+    from lpvds.runtime.live import Link, runtime_robot
+    from lpvds.signing import Signer
+    make_certs(tmp_path / "ours", ["coordinator"])
+    make_certs(tmp_path / "theirs", ["coordinator"])
+    ours = Signer(tmp_path / "ours/coordinator.pem", tmp_path / "ours/coordinator-key.pem")
+    theirs = Signer(tmp_path / "theirs/coordinator.pem", tmp_path / "theirs/coordinator-key.pem")
+    m = Model.load(_second_model(tmp_path))
+    payload = wire.encode_model("box", 1, m, box=m.provenance["box"], starts=m.provenance["starts"], source="m.npz")
+    import msgpack
+    d = msgpack.unpackb(payload, raw=False)
+    d["xi"] = d["xi"] * 0.5          # a valid model message, not the one signed
+    signed = msgpack.unpackb(wire.encode_signed(payload, ours), raw=False)
+    signed["payload"] = msgpack.packb(d, use_bin_type=True)
+    lines, accepted = [], []
+    conf = zenoh.Config.from_json5(zenoh_config_json(listen=[f"tcp/127.0.0.1:{free_loopback_port()}"]))
+    with zenoh.open(conf) as session:
+        link = Link(session, "box", runtime_robot(None, None), lines.append, n_samples=500,
+                    trust=tmp_path / "ours/ca.pem")
+        link.accept = lambda inc, starts: accepted.append(inc.seq)
+        try:
+            for msg in (payload, msgpack.packb(signed, use_bin_type=True), wire.encode_signed(payload, theirs),
+                        wire.encode_signed(payload, ours)):
+                link._check(msg)
+        finally:
+            link.stop.set()
+    refusals = [ln for ln in lines if "REFUSED" in ln]
+    assert accepted == [1] and link.refused == 3 and len(refusals) == 3, lines
+    assert "is not signed" in refusals[0] and "was changed after 'coordinator' signed it" in refusals[1]
+    assert "did not issue" in refusals[2]
+    assert any("signed by coordinator, a coordinator of" in ln for ln in lines)

@@ -418,7 +418,7 @@ def cmd_learn(args) -> int:
         print(uncertified_line(args), file=sys.stderr)
     for w in warnings:   # said even with --quiet, and on stderr
         print(w, file=sys.stderr)
-    published = publish(args, model, cert) if getattr(args, "publish", None) is not None else None
+    published = publish(args, model, cert, signer) if getattr(args, "publish", None) is not None else None
     if args.json:
         print(to_json({"certified": cert.certified, "fit_rel_error": learner.fit_rel_error_, "mse": learner.mse_,
                      **({} if published is None else {"published": published}),
@@ -471,7 +471,7 @@ def check_publish(args) -> None:
                          "--listen EP or --zenoh-config FILE")
 
 
-def publish(args, model, cert) -> dict:
+def publish(args, model, cert, signer=None) -> dict:
     """Publish a certified model on lpvds/model/NAME (runtime.live.publish_model); an uncertified one
     is not published. Returns what happened, for --json."""
     if not cert.certified:
@@ -484,10 +484,12 @@ def publish(args, model, cert) -> dict:
                        args.zenoh_config, role="coordinator", args=args)
     seq = int(time.time() * 1000)
     with open_session(conf, timeout=args.worker_timeout) as session:
-        matched = publish_model(session, args.publish, model, seq=seq, source=str(args.out))
+        matched = publish_model(session, args.publish, model, seq=seq, source=str(args.out), signer=signer)
     key = MODEL_KEY.format(name=args.publish)
-    say(args, f"model #{seq} published on {key}" + ("" if matched else " (no runtime subscribed within 5 s)"))
-    return {"name": args.publish, "key": key, "seq": seq, "sent": True, "subscriber": matched}
+    say(args, f"model #{seq} published on {key}" + (f", signed by {signer.identity.name}" if signer else "")
+        + ("" if matched else " (no runtime subscribed within 5 s)"))
+    return {"name": args.publish, "key": key, "seq": seq, "sent": True, "subscriber": matched,
+            "signed_by": signer.identity.name if signer else None}
 
 
 def register(sub) -> None:

@@ -46,6 +46,10 @@ def cmd_runtime(args) -> int:
         raise LPVDSError(f"--seconds {args.seconds}: must be > 0")
     if args.samples < 1:
         raise LPVDSError(f"--samples {args.samples}: at least 1")
+    if args.trust is not None:
+        extras.require("runtime --trust", "certs", ("cryptography",))
+        if not args.trust.is_file():
+            raise LPVDSError(f"--trust {args.trust}: no such file (the CA certificate, DIR/ca.pem from lpvds certs)")
     start = parse_start(args.start)
     stop = threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):
@@ -71,7 +75,8 @@ def cmd_runtime(args) -> int:
             with session:
                 summary = live.run(session, args.name, robot, stop, start=start, seconds=args.seconds,
                                    pace=not args.as_fast_as_possible, rec=rec, meshes=args.meshes, say=say,
-                                   n_samples=args.samples, allow_uncertified=args.allow_uncertified)
+                                   n_samples=args.samples, allow_uncertified=args.allow_uncertified,
+                                   trust=args.trust)
     finally:
         if rec is not None:
             from lpvds.runtime import viz
@@ -122,6 +127,9 @@ def register(sub) -> None:
                     help="do not pace the 1 kHz loop to wall-clock time (no deadlines)")
     up.add_argument("--samples", type=int, default=CHECK_SAMPLES,
                     help="states sampled by the certificate check of each received model")
+    up.add_argument("--trust", type=Path, metavar="CA.pem",
+                    help="take only models signed by a coordinator this CA issued (lpvds learn --tls DIR --tls-name "
+                         "COORDINATOR --publish NAME signs them); any other is refused and the current one keeps driving")
     up.add_argument("--allow-uncertified", action="store_true",
                     help="accept a received model whose certificate fails the check, with a warning "
                          "(without it such a model is refused and logged)")
