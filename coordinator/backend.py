@@ -92,7 +92,9 @@ class ZenohSubsystems:
     after which a worker's query goes elsewhere; max_busy [s]: the longest a query is waited for
     after its worker last delivered (default 30 × worker_timeout); wait_for_workers [s] before a
     job without any live worker fails; accepts(worker id) -> bool: the workers it may use (all by
-    default; a replica's share, :mod:`coordinator.replicas`); on_event(str) hears about losses and re-sends;
+    default; a replica's share, :mod:`coordinator.replicas`); settle: before assigning, wait until
+    no new worker has come for 0.5 s (at most 3 s) when there are fewer workers than subsystems (False:
+    they are all here already); on_event(str) hears about losses and re-sends;
     on_progress(SolveProgress) hears, every progress_every [s] of a call that lasts longer, how
     many subsystems are done."""
 
@@ -100,7 +102,7 @@ class ZenohSubsystems:
                  wait_for_workers: float = 10.0, max_attempts: int = 6,
                  on_event: Callable[[str], None] | None = None,
                  on_progress: Callable[[SolveProgress], None] | None = None, progress_every: float = 2.0,
-                 accepts: Callable[[str], bool] | None = None):
+                 accepts: Callable[[str], bool] | None = None, settle: bool = True):
         if not worker_timeout > 0:
             raise LPVDSError(f"the worker time-out must be positive, got {worker_timeout!r} s")
         self.session = session
@@ -112,6 +114,7 @@ class ZenohSubsystems:
         self.max_attempts = max_attempts
         self.on_event = on_event or (lambda msg: None)
         self.accepts = accepts or (lambda worker: True)   # the workers this backend may use (a replica's share)
+        self.settle = settle   # wait for workers that come together before assigning (False: they are all here)
         self.job = secrets.token_hex(16)          # 128 random bits
         self.alive: set[str] = set()
         self.excluded: set[str] = set()           # workers whose replies failed verification
@@ -207,6 +210,17 @@ class ZenohSubsystems:
                              f"start some with `lpvds worker --connect ENDPOINT`, or learn with --workers N")
         return workers
 
+    def _settled(self, workers: list[str], n: int, quiet_s: float = 0.5, most_s: float = 3.0) -> list[str]:
+        """The live workers once their set has not changed for quiet_s [s] (at most most_s after the first
+        came), when there are more subsystems (n) than workers: workers that start together all get work,
+        not all of it the first to announce itself."""
+        t0 = last_change = time.monotonic()
+        while len(workers) < n and time.monotonic() - t0 < most_s and time.monotonic() - last_change < quiet_s:
+            now = self.wait_until(lambda live: len(live) > len(workers), min(quiet_s, most_s - (time.monotonic() - t0)))
+            if len(now) > len(workers):
+                workers, last_change = now, time.monotonic()
+        return workers
+
     # -- the backend protocol ------------------------------------------------------------------
     def start(self, slices: Sequence[SubsystemData], settings: SolverSettings, layout=None) -> None:
         """Publish the decomposition on lpvds/job/<job>/decomposition, then send every slice."""
@@ -215,6 +229,8 @@ class ZenohSubsystems:
         if layout is not None:
             self.session.put(f"lpvds/job/{self.job}/decomposition", wire.encode_decomposition(self.job, layout))
         workers = self._wait_for_workers()
+        if self.settle:
+            workers = self._settled(workers, len(slices))
         self.assignment = {i: workers[i % len(workers)] for i in range(len(slices))}
         self.attempts = {i: 0 for i in range(len(slices))}
         self.setup_s = [msg["setup_s"] for msg in self._run([(i, None) for i in range(len(slices))])]

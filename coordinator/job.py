@@ -57,12 +57,13 @@ def fit_over_zenoh(learner, demos, conf=None, *, local_workers: int = 0, worker_
         try:
             if replicas == 1:
                 backend = ZenohSubsystems(session, worker_timeout=worker_timeout, wait_for_workers=wait,
-                                          on_event=say, on_progress=on_progress)
+                                          on_event=say, on_progress=on_progress, settle=workers is None)
             else:
                 from lpvds.coordinator.replicas import ReplicatedSubsystems
                 backend = ReplicatedSubsystems(session, replicas or 2, worker_timeout=worker_timeout,
                                                wait_for_workers=wait, on_event=say, on_progress=on_progress,
-                                               fallback_after=2.0 if replicas is None else None)
+                                               fallback_after=2.0 if replicas is None else None,
+                                               settle=workers is None)
             if audit > 0:
                 from lpvds.coordinator.audit import AuditedSubsystems
                 backend = AuditedSubsystems(backend, audit, on_event=say)

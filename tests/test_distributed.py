@@ -241,3 +241,28 @@ def test_two_jobs_at_once_on_the_same_workers(coordinator_session, workers, smal
         alone = LPVDS("per-joint", n_components=2).fit_demos(demos)
         assert est.certificate_.certified and est.model_.n == demos.n
         assert est.fit_rel_error_ == pytest.approx(alone.fit_rel_error_, rel=1e-6)
+
+
+def test_a_job_started_before_its_workers_gives_work_to_all_that_come_together(coordinator_session, small_demos):
+    """The coordinator waits for its first worker, then until no new one has come for 0.5 s: two workers
+    started 0.3 s apart both get subsystems (not all of them the first to announce itself)."""
+    session, endpoint = coordinator_session
+    backend = ZenohSubsystems(session, wait_for_workers=60)
+    procs = []
+
+    def late_workers():
+        procs.append(start_worker(endpoint, "a0"))
+        time.sleep(0.3)
+        procs.append(start_worker(endpoint, "a1"))
+
+    threading.Thread(target=late_workers, daemon=True).start()
+    try:
+        est = LPVDS("per-joint", n_components=2, max_rounds=1, check_samples=500, backend=backend).fit_demos(small_demos)
+    finally:
+        backend.close()
+        for p in procs:
+            p.send_signal(signal.SIGTERM)
+        for p in procs:
+            p.wait(10)
+    assert est.certificate_.certified
+    assert set(backend.assignment.values()) == {"a0", "a1"}, backend.assignment
