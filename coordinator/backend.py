@@ -42,7 +42,7 @@ from dataclasses import dataclass, field
 from typing import Callable, Sequence
 
 from lpvds import wire
-from lpvds.errors import LPVDSError, WireError
+from lpvds.errors import LPVDSError, SolverError, WireError
 from lpvds.learner import SolveProgress
 from lpvds.negotiation import SolveRequest
 from lpvds.subsystem import SolverSettings, SubsystemData, SubsystemSolution
@@ -310,7 +310,10 @@ class ZenohSubsystems:
                 if "has no setup" in reason:  # the worker restarted: give it the slice again
                     raise WorkerLost(reason)
             if p.errors:
-                raise LPVDSError(f"subsystem {p.subsystem} on worker {p.worker}: {p.errors[0]}")
+                why = f"subsystem {p.subsystem} on worker {p.worker}: {p.errors[0]}"
+                if "solver status" in p.errors[0] or "Clarabel" in p.errors[0]:   # the SDP stalled there
+                    raise SolverError(why, "remote")
+                raise LPVDSError(why)
             raise WorkerLost(f"worker {p.worker} closed the query without answering")
         if reply.err is not None:
             try:

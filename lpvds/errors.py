@@ -35,11 +35,14 @@ class WireError(LPVDSError, ValueError):
 
 
 class SolverError(LPVDSError, RuntimeError):
-    """A convex solve that did not return an optimal answer.
+    """A convex solve that did not return an optimal answer (after the retries of lpvds.sdp and the
+    learner's fallback to one subsystem); ``exit_code`` 5, the code ``lpvds learn`` exits with.
 
     Carries what is needed to investigate: the solver ``status`` string and the
     ``problem`` (a cvxpy Problem, or None when the failure came over the wire).
     """
+
+    exit_code = 5
 
     def __init__(self, message: str, status: str = "", problem=None):
         super().__init__(message)

@@ -26,7 +26,7 @@ from lpvds.composition import solve_mu
 from lpvds.coupled import solve_coupled
 from lpvds.data import Demos, validate
 from lpvds.constraints import Interval, check_settings
-from lpvds.errors import DataError, SettingsError
+from lpvds.errors import DataError, SettingsError, SolverError
 from lpvds.autolayout import propose_chain_layout, propose_layout
 from lpvds.layout import Layout, Subsystem, default_layout, monolithic, parse_layout
 from lpvds.metrics import mse, relative_error
@@ -359,34 +359,11 @@ class LPVDS(RegressorMixin, BaseEstimator):
                                   mixture=self.mixture, k_max=self.k_max, p_init=self.p_init)
         return settings, NegotiationSettings(max_rounds=self.max_rounds, rho=settings.rho, refine_p=self.refine_p)
 
-    def _fit(self, demos: Demos, t_start: float) -> "LPVDS":
-        settings, negotiation = self.solver_settings()
-        t_imports = import_solvers()
-        t_start += t_imports
-        n = demos.n
-        self.auto_layout_ = self.principal_ = None
-        spec = (default_layout(n, demos.n_demos, demos.chain is not None)
-                if isinstance(self.layout, str) and self.layout.strip() == "default"
-                else self.layout)
-        if isinstance(spec, str) and spec.strip() == "auto":
-            self.auto_layout_ = (propose_chain_layout(demos) if demos.chain is not None and demos.joints
-                                 else propose_layout(demos))
-            layout = self.auto_layout_.layout
-        elif isinstance(spec, str) and is_principal(spec):   # subsystems of modes: the state turns onto U
-            self.principal_ = principal_layout(demos, modes=requested_modes(spec))
-            layout = self.principal_.layout
-        else:
-            layout = spec if isinstance(spec, Layout) else parse_layout(spec, n)
-        ts = training_set(demos, max_points=self.max_points,
-                          basis=None if self.principal_ is None else self.principal_.basis)
-        if layout.n != n:
-            raise DataError(f"layout is for {layout.n} coordinates, the data has {n}")
-        if self.method in ("monolithic", "lstsq"):
-            layout = monolithic(n)
-        layout, self.still_subsystems_ = join_still(layout, ts)   # coordinates no demo moves: nothing to fit alone
-        slices = subsystem_slices(layout, ts)
-        t_data = time.perf_counter()
-
+    def _solve(self, layout: Layout, slices, ts: TrainingSet, settings: SolverSettings,
+               negotiation: NegotiationSettings) -> tuple[list, list, float, list]:
+        """The subsystems' solutions for ``layout`` (its slices of ``ts``) by this learner's method and
+        backend: (solutions, the rounds' reports, when the mixtures were done [perf_counter s], each
+        subsystem's set-up time [s])."""
         # coupled (one SDP over every subsystem) and lstsq (no constraint) are whole-problem methods: they
         # need every subsystem's Gram factor in this process, so they never go through a remote backend
         whole_problem = self.method in ("coupled", "lstsq")
@@ -426,6 +403,47 @@ class LPVDS(RegressorMixin, BaseEstimator):
         finally:
             if own_backend:
                 backend.close()
+        return sols, rounds, t_mix, list(getattr(backend, "setup_s", []))
+
+    def _fit(self, demos: Demos, t_start: float) -> "LPVDS":
+        settings, negotiation = self.solver_settings()
+        t_imports = import_solvers()
+        t_start += t_imports
+        n = demos.n
+        self.auto_layout_ = self.principal_ = None
+        spec = (default_layout(n, demos.n_demos, demos.chain is not None)
+                if isinstance(self.layout, str) and self.layout.strip() == "default"
+                else self.layout)
+        if isinstance(spec, str) and spec.strip() == "auto":
+            self.auto_layout_ = (propose_chain_layout(demos) if demos.chain is not None and demos.joints
+                                 else propose_layout(demos))
+            layout = self.auto_layout_.layout
+        elif isinstance(spec, str) and is_principal(spec):   # subsystems of modes: the state turns onto U
+            self.principal_ = principal_layout(demos, modes=requested_modes(spec))
+            layout = self.principal_.layout
+        else:
+            layout = spec if isinstance(spec, Layout) else parse_layout(spec, n)
+        ts = training_set(demos, max_points=self.max_points,
+                          basis=None if self.principal_ is None else self.principal_.basis)
+        if layout.n != n:
+            raise DataError(f"layout is for {layout.n} coordinates, the data has {n}")
+        if self.method in ("monolithic", "lstsq"):
+            layout = monolithic(n)
+        layout, self.still_subsystems_ = join_still(layout, ts)   # coordinates no demo moves: nothing to fit alone
+        slices = subsystem_slices(layout, ts)
+        t_data = time.perf_counter()
+
+        self.fallback_ = None
+        try:
+            sols, rounds, t_mix, setup_s = self._solve(layout, slices, ts, settings, negotiation)
+        except SolverError as e:   # a stalled subsystem: the whole problem as one subsystem instead
+            if self.method != "compositional" or len(layout.subsystems) == 1:
+                raise
+            self.fallback_ = (f"{e} (after the retries); learned as one subsystem instead (the monolithic "
+                              f"layout), which certifies the same way")
+            layout = monolithic(n)
+            slices = subsystem_slices(layout, ts)
+            sols, rounds, t_mix, setup_s = self._solve(layout, slices, ts, settings, negotiation)
         t_solve = time.perf_counter()
         Ds = [s.D for s in sols]
         mu = solve_mu(layout, Ds)[0] if self.method != "lstsq" else np.ones(len(sols))
@@ -481,8 +499,9 @@ class LPVDS(RegressorMixin, BaseEstimator):
         self.timings_ = Timings(t_imports, t_data - t_start, t_mix - t_data, t_solve - t_mix, t_speed - t_solve,
                                 t_check - t_speed, t_speed - t_speed0)
         self.solutions_ = sols
+        norm = float(sum(np.sum(d.x_dot ** 2 * d.weight) for d in slices) / len(ts.x))
         self.subsystem_fit_ = [s.fit / norm for s in sols]  # each subsystem's share of the relative error
-        self.setup_s_ = list(getattr(backend, "setup_s", []))  # each subsystem's mixture + Gram factor [s]
+        self.setup_s_ = setup_s  # each subsystem's mixture + Gram factor [s]
         model.provenance.update(fit_rel_error=self.fit_rel_error_, mse=self.mse_, fit_rel_error_lpv=self.fit_rel_error_lpv_)
         return self
 

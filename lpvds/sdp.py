@@ -15,13 +15,18 @@ CLARABEL_OPTIONS = {"tol_gap_abs": 1e-7, "tol_gap_rel": 1e-7, "tol_feas": 1e-8, 
 #: For inner steps whose answer is only a proposal (never part of a certificate): a looser gap.
 PROPOSAL_OPTIONS = {**CLARABEL_OPTIONS, "tol_gap_abs": 1e-5, "tol_gap_rel": 1e-5}
 
+#: The last try of a solve that stalls: a gap of 1e-4 (the fit within 1e-4 of its optimum), three times the
+#: iterations, the same feasibility tolerance (the certificate's LMIs are re-checked in numpy regardless).
+STALLED_OPTIONS = {**CLARABEL_OPTIONS, "tol_gap_abs": 1e-4, "tol_gap_rel": 1e-4, "max_iter": 900}
+
 
 def solve(problem, what: str, options: dict = CLARABEL_OPTIONS) -> None:
     """Solve a cvxpy problem with Clarabel; raise SolverError unless the status is "optimal".
 
     When Clarabel stalls short of a tight optimality gap ("optimal_inaccurate"), the problem is
     solved once more with the proposal gap (1e-5) and the same feasibility tolerance: the gap only
-    bounds how far the fit is from its optimum, and every LMI of the answer is re-checked in numpy."""
+    bounds how far the fit is from its optimum, and every LMI of the answer is re-checked in numpy.
+    A solve that still stalls (or runs out of iterations) gets one last try with STALLED_OPTIONS."""
     import cvxpy as cp
 
     def attempt(opts):
@@ -40,5 +45,7 @@ def solve(problem, what: str, options: dict = CLARABEL_OPTIONS) -> None:
     attempt(options)
     if problem.status == cp.OPTIMAL_INACCURATE and options["tol_gap_rel"] < PROPOSAL_OPTIONS["tol_gap_rel"]:
         attempt({**options, "tol_gap_abs": PROPOSAL_OPTIONS["tol_gap_abs"], "tol_gap_rel": PROPOSAL_OPTIONS["tol_gap_rel"]})
+    if problem.status in (cp.OPTIMAL_INACCURATE, "user_limit") or problem.status is None:
+        attempt({**options, **{k: STALLED_OPTIONS[k] for k in ("tol_gap_abs", "tol_gap_rel", "max_iter")}})
     if problem.status != cp.OPTIMAL:
         raise SolverError(f"{what}: solver status {problem.status!r} is not a certificate", problem.status, problem)

@@ -230,11 +230,11 @@ def test_nan_inf_and_constant_coordinates(fitted, samples):
             LPVDS(**FAST).fit(X, np.where(np.arange(len(X))[:, None] == 5, bad, X_dot))
         with pytest.raises(DataError):
             fitted.predict(Xb)
-    # a constant coordinate: the same message as load_demos gives (no bare numpy ValueError)
-    Xc = X.copy()
-    Xc[:, 2] = 0.25
-    with pytest.raises(DataError, match=r"coordinate 'x2' \(index 2\) is constant \(0.25\)"):
-        LPVDS(**FAST).fit(Xc, X_dot)
+    # a constant coordinate is no error: kept at its value (no bare numpy ValueError, no division by zero)
+    Xc, Xc_dot = X.copy(), X_dot.copy()
+    Xc[:, 2], Xc_dot[:, 2] = 0.25, 0.0
+    held = LPVDS(**FAST).fit(Xc, Xc_dot)
+    assert held.certificate_.certified and np.all(np.isfinite(held.predict(Xc)))
     with pytest.raises(DataError, match="1 sample"):
         LPVDS(**FAST).fit(X[:1], X_dot[:1])
     with pytest.raises(DataError, match="requires y to be passed"):

@@ -202,3 +202,35 @@ def test_whole_problem_methods_never_go_through_a_remote_backend(small_demos, me
     est = LPVDS("per-joint", method, n_components=2, check_samples=500, speed=False, backend=_RemoteOnly())
     est.fit_demos(small_demos)
     assert len(est.solutions_) == len(est.layout_.subsystems) and est.model_.provenance["box"]
+
+
+def test_a_subsystem_whose_sdp_stalls_falls_back_to_one_subsystem(small_demos):
+    """A subsystem SDP that stalls after lpvds.sdp's retries (here: a backend whose multi-subsystem solves
+    report a stall, as Clarabel's 'optimal_inaccurate' does) does not fail the fit: the learner falls back
+    to one subsystem, says so in ``fallback_``, and certifies; the whole-problem fit is monolithic's."""
+    from lpvds.errors import SolverError
+    from lpvds.learner import LocalSubsystems
+
+    class Stalling(LocalSubsystems):
+        def __call__(self, requests):
+            if len(self.solvers) > 1:
+                raise SolverError("subsystem fit: solver status 'optimal_inaccurate' is not a certificate",
+                                  "optimal_inaccurate")
+            return super().__call__(requests)
+
+    backend = Stalling()
+    try:
+        est = LPVDS("per-joint", n_components=2, check_samples=500, backend=backend).fit_demos(small_demos)
+    finally:
+        backend.close()
+    mono = LPVDS("per-joint", "monolithic", n_components=2, check_samples=500).fit_demos(small_demos)
+    assert est.certificate_.certified and len(est.layout_.subsystems) == 1
+    assert "optimal_inaccurate" in est.fallback_ and "learned as one subsystem instead" in est.fallback_
+    assert est.fit_rel_error_ == pytest.approx(mono.fit_rel_error_, rel=1e-9)
+    assert LPVDS("per-joint", n_components=2, check_samples=500).fit_demos(small_demos).fallback_ is None
+
+
+def test_a_solver_failure_has_its_own_exit_code():
+    from lpvds.cli.common import EXIT_SOLVER
+    from lpvds.errors import SolverError
+    assert SolverError("x").exit_code == EXIT_SOLVER == 5 and issubclass(SolverError, RuntimeError)

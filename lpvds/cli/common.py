@@ -15,6 +15,7 @@ from lpvds.procs import stop_on_signals
 
 EXIT_OK, EXIT_ERROR, EXIT_NOT_CERTIFIED = 0, 2, 3
 EXIT_TIMEOUT = 4   # learn: workers went silent past --worker-timeout and none was left (coordinator.backend.WorkerTimeout)
+EXIT_SOLVER = 5    # learn: an SDP stalled after every retry and the fallback to one subsystem (lpvds.errors.SolverError)
 
 
 def stoppable(cmd):

@@ -368,6 +368,8 @@ def cmd_learn(args) -> int:
         finally:
             learner.backend.close()
     model, cert, tm = learner.model_, learner.certificate_, learner.timings_
+    if learner.fallback_:
+        say(args, f"layout fallback: {learner.fallback_}")
     if learner.auto_layout_ is not None:
         say(args, learner.auto_layout_.describe(tuple(demos.names)))
     if learner.principal_ is not None:
@@ -433,7 +435,7 @@ def cmd_learn(args) -> int:
                      "certificate": {k: v for k, v in cert.to_dict().items() if k != "failures"},
                      "failures": list(cert.failures), "rollouts": checked, "out": str(args.out),
                      "replicas": replication(learner)[0], "disagreements": replication(learner)[1],
-                     "audit": audit_record(learner),
+                     "audit": audit_record(learner), "fallback": learner.fallback_,
                      "demos_kept": list(demos.kept), "demos_tails": dict(demos.tails),
                      "demos_dropped": [{"demo": k, "reason": why} for k, why in demos.dropped.items()]}))
     if rec is not None:
