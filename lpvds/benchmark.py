@@ -25,9 +25,11 @@ from lpvds.learner import LPVDS
 from lpvds.stacking import stack_arms
 
 #: a row's keys: fit_rel_error is the model's (σ f), fit_rel_error_f that of f alone; time_ratio the worst
-#: rollout's time to converge over its demo's (None without a speed factor)
-COLUMNS = ("data", "n", "layout", "method", "K", "fit_rel_error", "fit_rel_error_f", "time_ratio", "rmse", "dtw",
-           "certified", "margin", "wall_s", "makespan_s", "workers")
+#: rollout's time to converge over its demo's as the speed factor measured it (None without one); time_to_target
+#: the worst rollout's time to within 1e-3 of the attractor over its demo's duration; peak_ratio the fastest
+#: rollout's peak speed over the demonstrated peak
+COLUMNS = ("data", "n", "layout", "method", "K", "fit_rel_error", "fit_rel_error_f", "time_ratio", "time_to_target",
+           "peak_ratio", "rmse", "dtw", "certified", "margin", "wall_s", "makespan_s", "workers")
 
 
 OFFSET_S = 2.0
@@ -74,6 +76,8 @@ def run_row(demos: Demos, name: str, layout, method: str, *, workers: int = 1) -
             "K": max(p.mixture.n_components for p in est.model_.parts), "fit_rel_error": est.fit_rel_error_,
             "fit_rel_error_f": est.fit_rel_error_lpv_,
             "time_ratio": None if est.speed_fit_ is None else float(est.speed_fit_.summary()["ratio_after"]),
+            "time_to_target": scores.to_dict()["time_to_target_ratio_max"],
+            "peak_ratio": scores.to_dict()["peak_speed_ratio_max"],
             "rmse": scores.rmse, "dtw": scores.dtw, "converged": bool(scores.converged == 1.0),
             "converged_fraction": scores.converged,
             "certified": bool(est.certificate_.certified), "margin": est.certificate_.margin, "wall_s": wall,
@@ -98,15 +102,17 @@ def fitted_exponents(rows: list[dict]) -> dict:
 def table(rows: list[dict]) -> str:
     """The rows as a fixed-width text table, one line each (times in [s])."""
     head = (f"{'data':<18} {'n':>3} {'layout':<12} {'method':<13} {'K':>2} {'fit':>7} {'fit f':>7} {'time×':>5} "
-            f"{'RMSE':>7} {'DTW':>7} "
+            f"{'to 1e-3×':>8} {'peak×':>5} {'RMSE':>7} {'DTW':>7} "
             f"{'cert':>4} {'margin':>8} {'wall s':>8} {'makespan s':>10} {'workers':>7}")
     lines = [head, "-" * len(head)]
     for r in rows:
         lay = r["layout"] if len(r["layout"]) <= 12 else r["layout"][:9] + "..."
         time = "-" if r.get("time_ratio") is None else f"{r['time_ratio']:.2f}"
         fit_f = "-" if r.get("fit_rel_error_f") is None else f"{r['fit_rel_error_f']:.4f}"
+        target = "-" if r.get("time_to_target") is None else f"{r['time_to_target']:.2f}"
+        peak = "-" if r.get("peak_ratio") is None else f"{r['peak_ratio']:.2f}"
         lines.append(f"{r['data'][:18]:<18} {r['n']:>3} {lay:<12} {r['method']:<13} {r['K']:>2} "
-                     f"{r['fit_rel_error']:>7.4f} {fit_f:>7} {time:>5} {r['rmse']:>7.3f} {r['dtw']:>7.3f} "
+                     f"{r['fit_rel_error']:>7.4f} {fit_f:>7} {time:>5} {target:>8} {peak:>5} {r['rmse']:>7.3f} {r['dtw']:>7.3f} "
                      f"{'yes' if r['certified'] else 'NO':>4} {r['margin']:>8.1e} {r['wall_s']:>8.2f} "
                      f"{r['makespan_s']:>10.2f} {r['workers']:>7}")
     return "\n".join(lines)

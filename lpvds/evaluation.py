@@ -15,19 +15,31 @@ from lpvds.rollout import Rollout, rollout
 class RolloutScores:
     """converged: fraction of rollouts within ``tol`` of the target at their end; rmse [data unit]:
     time-aligned over each demo's duration; dtw [data unit]: mean distance along the alignment;
-    time_to_converge [s] per rollout (inf when never)."""
+    time_to_converge [s] per rollout (inf when never): when it comes within ``tol`` of the attractor
+    for good; time_to_target_ratio per rollout: that time over its demo's duration (a demo that stops
+    short: over its duration all the same); peak_speed_ratio per rollout: its peak speed ‖q̇‖ over the
+    demonstrated peak (the fastest sample of any demo) [dimensionless]."""
 
     converged: float
     rmse: float
     dtw: float
     time_to_converge: tuple
     rollouts: tuple
+    time_to_target_ratio: tuple = ()
+    peak_speed_ratio: tuple = ()
 
     def to_dict(self) -> dict:
-        """JSON form: converged is a boolean (every rollout converged), converged_fraction the fraction."""
+        """JSON form: converged is a boolean (every rollout converged), converged_fraction the fraction;
+        time_to_target_ratio_max and peak_speed_ratio_max the worst rollout's."""
+        finite = lambda v: [float(t) if np.isfinite(t) else None for t in v]  # noqa: E731
+        worst = lambda v: (None if not v else float(max(v)) if np.all(np.isfinite(v)) else None)  # noqa: E731
         return {"converged": bool(self.converged == 1.0), "converged_fraction": self.converged,
                 "rmse": self.rmse, "dtw": self.dtw,
-                "time_to_converge": [float(t) if np.isfinite(t) else None for t in self.time_to_converge]}
+                "time_to_converge": finite(self.time_to_converge),
+                "time_to_target_ratio": finite(self.time_to_target_ratio),
+                "time_to_target_ratio_max": worst(self.time_to_target_ratio),
+                "peak_speed_ratio": finite(self.peak_speed_ratio),
+                "peak_speed_ratio_max": worst(self.peak_speed_ratio)}
 
 
 def demo_rollouts(model, demos, *, tol: float = 1e-3, t_max: float | None = None) -> list[Rollout]:
@@ -50,7 +62,22 @@ def score_rollouts(model, demos, *, tol: float = 1e-3, t_max: float | None = Non
         dtws.append(dtw_distance(_until_converged(run, model.target, tol), x))
         ttc.append(time_to_converge(run.t, run.q, model.target, tol))
         conv.append(np.linalg.norm(run.q[-1] - model.target) <= tol)
-    return RolloutScores(float(np.mean(conv)), float(np.mean(err)), float(np.mean(dtws)), tuple(ttc), tuple(runs))
+    ratio, peak = time_and_speed(runs, demos, model.target, tol)
+    return RolloutScores(float(np.mean(conv)), float(np.mean(err)), float(np.mean(dtws)), tuple(ttc), tuple(runs),
+                         tuple(ratio), tuple(peak))
+
+
+def time_and_speed(runs, demos, target, tol: float = 1e-3) -> tuple[tuple, tuple]:
+    """Per rollout (one per demo, as ``demo_rollouts``): its time to within ``tol`` of ``target`` for good
+    over its demo's duration (inf: never), and its peak speed ‖q̇‖ over the demonstrated peak (the fastest
+    sample of any demo); both dimensionless."""
+    demo_peak = max(float(np.linalg.norm(xd, axis=1).max()) for xd in demos.x_dot)
+    ratio, peak = [], []
+    for run, t in zip(runs, demos.t):
+        ratio.append(time_to_converge(run.t, run.q, target, tol) / max(float(t[-1] - t[0]), 1e-9))
+        speed = np.linalg.norm(np.diff(run.q, axis=0), axis=1) / np.maximum(np.diff(run.t), 1e-12)
+        peak.append(float(speed.max(initial=0.0)) / max(demo_peak, 1e-12))
+    return tuple(ratio), tuple(peak)
 
 
 def _until_converged(run: Rollout, target, tol) -> np.ndarray:

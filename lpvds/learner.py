@@ -239,7 +239,7 @@ class LPVDS(RegressorMixin, BaseEstimator):
     demo starts take about as long as the demos (True, the default; False: σ ≡ 1; never for "lstsq");
     speed_max: its bound (None, the default: S_MAX = 10, raised to S_MAX_RAISED = 100 where 10 cannot bring
     the rollouts within 1.1× the demos' time; a number: that bound, never raised; either way, where the
-    bound cannot, the rollouts may then run up to PEAK_RELAXED = 1.5× the demonstrated peak speed). gating: what each subsystem's mixture activations γ_k read, "inputs"
+    bound cannot, the rollouts may then run up to PEAK_RELAXED = 1.2× the demonstrated peak speed). gating: what each subsystem's mixture activations γ_k read, "inputs"
     (its own coordinates and those it reads, z_i = (x_i, w_i)) or "own" (x_i alone); the
     certificate holds either way (:func:`lpvds.subsystem.gate_input`). mixture ("position" or
     "direction": γ fitted on the positions alone or also on the direction of motion), k_max (the

@@ -71,8 +71,9 @@ from lpvds.mixture import Mixture, fit_mixture
 S_MAX = 10.0
 #: The bound it is raised to where S_MAX cannot bring the rollouts within the target (SpeedSettings.relaxed).
 S_MAX_RAISED = 100.0
-#: Then, where that cannot either, the rollouts may run this × the demonstrated peak speed.
-PEAK_RELAXED = 1.5
+#: Then, where that cannot either, the rollouts may run this × the demonstrated peak speed, and never faster: a
+#: robot asked for a motion faster than it was shown is asked for more than its demonstrator checked.
+PEAK_RELAXED = 1.2
 
 
 def spline_basis(t: np.ndarray, lo: float, hi: float, m: int) -> np.ndarray:

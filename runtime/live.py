@@ -42,7 +42,7 @@ import numpy as np
 from lpvds import wire
 from lpvds.certificate import CHECK_SAMPLES
 from lpvds.errors import LPVDSError, WireError
-from lpvds.runtime.simulation import speed_cap, trackable   # the DS no faster than the loop tracks
+from lpvds.runtime.simulation import PEAK_CAP, speed_cap, trackable   # the DS no faster than the loop tracks
 
 MODEL_KEY = "lpvds/model/{name}"
 RUNTIME_KEY = "lpvds/runtime/{name}/{what}"
@@ -594,7 +594,7 @@ class Link:
         self.accepted += 1
         model.certificate = cert.to_dict()
         peak = None if chain is not None else speed_cap(model)
-        cap = "" if peak is None else f"; commanded at most {peak:.3g} rad/s (1.5 × its demonstrations' peak speed)"
+        cap = "" if peak is None else f"; commanded at most {peak:.3g} rad/s ({PEAK_CAP:g} × its demonstrations' peak speed)"
         if self.trust is not None:
             self.say(f"model #{seq}: signed by {signer.name}, a coordinator of {self.trust}")
         if cert.certified:

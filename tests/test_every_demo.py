@@ -1,6 +1,6 @@
 """Every demonstration counts: demos of a redundant arm whose elbow ends elsewhere (and demos that stop short)
 are kept and joined to the attractor by tails; joints that never move are kept at their value. Recordings
-from ``lpvds record-demos panda elbow`` and ``panda planar``."""
+from ``lpvds record-demos panda elbow`` and ``panda planar``, made and learned as the README types them."""
 
 from __future__ import annotations
 
@@ -18,16 +18,36 @@ from lpvds.learner import LPVDS  # noqa: E402
 from lpvds.runtime.recordings import write_recording  # noqa: E402
 
 
-@pytest.fixture(scope="module")
-def elbow(tmp_path_factory):
-    out = tmp_path_factory.mktemp("rec") / "panda-elbow"
-    return out, write_recording("panda", "elbow", out, n_demos=6, seed=1)
+#: the README's commands for these recordings, run as typed
+README = ["lpvds record-demos panda elbow --out panda-elbow", "lpvds learn panda-elbow --out panda-elbow.npz --json",
+          "lpvds record-demos panda planar --out panda-planar", "lpvds learn panda-planar --out panda-planar.npz --json"]
 
 
 @pytest.fixture(scope="module")
-def planar(tmp_path_factory):
-    out = tmp_path_factory.mktemp("rec") / "panda-planar"
-    return out, write_recording("panda", "planar", out, n_demos=6, seed=1)
+def typed(tmp_path_factory):
+    """Each README command's CompletedProcess, run in one folder in order."""
+    cwd = tmp_path_factory.mktemp("typed")
+    out = {}
+    for line in README:
+        out[line] = subprocess.run([sys.executable, "-m", "lpvds.cli", *line.split()[1:]], cwd=cwd,
+                                   capture_output=True, text=True, timeout=600)
+        assert out[line].returncode == 0, (line, out[line].stderr[-2000:])
+    return cwd, out
+
+
+def recording(typed, name):
+    cwd, _ = typed
+    return cwd / name, json.loads((cwd / name / "recording.json").read_text())
+
+
+@pytest.fixture(scope="module")
+def elbow(typed):
+    return recording(typed, "panda-elbow")
+
+
+@pytest.fixture(scope="module")
+def planar(typed):
+    return recording(typed, "panda-planar")
 
 
 def moving(meta):
@@ -83,15 +103,16 @@ def test_joints_that_never_move_are_kept_and_held(planar):
     assert np.abs(est.predict(q)[:, still]).max() < 1e-9          # ẋ = 0 on them
 
 
-def test_learn_json_says_which_demos_were_kept(planar, tmp_path):
-    folder, meta = planar
-    r = subprocess.run([sys.executable, "-m", "lpvds.cli", "learn", str(folder), "--out", str(tmp_path / "m.npz"),
-                        "--json", "--workers", "0"], capture_output=True, text=True, timeout=300)
-    assert r.returncode == 0, r.stderr
-    out = json.loads(r.stdout)
-    assert out["certified"] is True and out["demos_kept"] == moving(meta)
-    assert [d["demo"] for d in out["demos_dropped"]] == sorted((d["demo"] for d in out["demos_dropped"]), key=int)
-    assert len(out["demos_dropped"]) == 2 and all("too few" in d["reason"] for d in out["demos_dropped"])
-    assert set(out["demos_tails"]) <= set(out["demos_kept"])
-    total = len(meta["demos"])
-    assert f"demos: kept {total - 2} of {total}" in r.stderr and "dropped demo" in r.stderr
+def test_learn_json_says_which_demos_were_kept(typed, elbow, planar):
+    _, runs = typed
+    for (folder, meta), line in ((elbow, README[1]), (planar, README[3])):
+        r = runs[line]
+        out = json.loads(r.stdout)
+        assert out["certified"] is True and out["demos_kept"] == moving(meta)
+        assert [d["demo"] for d in out["demos_dropped"]] == sorted((d["demo"] for d in out["demos_dropped"]), key=int)
+        assert len(out["demos_dropped"]) == 2 and all("too few" in d["reason"] for d in out["demos_dropped"])
+        assert set(out["demos_tails"]) <= set(out["demos_kept"])
+        total = len(meta["demos"])
+        assert f"demos: kept {total - 2} of {total}" in r.stderr and "dropped demo" in r.stderr
+        figures = out["rollouts"]   # the issue's bars: every rollout at the attractor within 1.5x, no faster than 1.2x
+        assert max(figures["time_to_target_ratio"]) <= 1.5 and max(figures["peak_speed_ratio"]) <= 1.2

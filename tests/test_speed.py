@@ -585,7 +585,8 @@ def test_the_bound_is_raised_where_ten_cannot_bring_a_creeping_rollout_in_time()
 def test_the_peak_bound_is_relaxed_where_no_bound_on_sigma_can_bring_a_long_path_in_time():
     """f spirals in (3 rad/s of turn against 0.2 /s of decay): its path from the demo's start is ~15×
     the demo's straight one, so at the demonstrated peak speed no σ brings it in within the target,
-    σ ≤ 10 (1.5×) or σ ≤ 100 (1.3×); allowed 1.5× the peak, it comes within 1.1×, σ ≥ 1 throughout."""
+    σ ≤ 10 (1.5×) or σ ≤ 100 (1.3×); allowed PEAK_RELAXED = 1.2× the peak (never more), it comes in
+    faster (1.22×), σ ≥ 1 throughout."""
     from lpvds.speed import SpeedSettings, fit_speed
     A = np.array([[-0.2, -3.0], [3.0, -0.2]])
 
@@ -600,8 +601,8 @@ def test_the_peak_bound_is_relaxed_where_no_bound_on_sigma_can_bring_a_long_path
     ratios = [fit.ratio(kept) for fit, kept in (fit_speed(*args, SpeedSettings(relaxed=rel), [-xs[0]], rate=rate)
                                                 for rel in ((), ((S_MAX_RAISED, 1.0),)))]
     fit, kept = fit_speed(*args, SpeedSettings(), [-xs[0]], rate=rate)
-    assert ratios[0] > ratios[1] > 1.2 and fit.ratio(kept) <= SpeedSettings().target_ratio + 0.01
-    assert kept.pace.max() <= 1.0 and kept.pace.min() > 0
+    assert ratios[0] > ratios[1] > fit.ratio(kept) > SpeedSettings().target_ratio   # 1.2× the peak is not enough
+    assert fit.bounds[1] == PEAK_RELAXED == 1.2 and kept.pace.max() <= 1.0 and kept.pace.min() > 0
 
 
 def test_a_near_miss_is_replaced_only_by_a_fit_as_faithful():
@@ -701,5 +702,5 @@ def test_the_learn_output_says_when_the_bounds_were_relaxed():
           "bound": S_MAX, "peak_ratio": 1.0}
     assert "relaxed" not in speed_line(sp, True)
     line = speed_line({**sp, "s_max": 60.0, "bound": S_MAX_RAISED, "peak_ratio": PEAK_RELAXED}, True)
-    assert "relaxed bounds, σ ≤ 100, rollouts up to 1.5 × the demonstrated peak speed" in line
+    assert "relaxed bounds, σ ≤ 100, rollouts up to 1.2 × the demonstrated peak speed" in line
     assert "σ ≤ 100 (σ ≤ 10 missed" in speed_line({**sp, "s_max": 60.0, "bound": S_MAX_RAISED}, True)

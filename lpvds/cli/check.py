@@ -138,6 +138,8 @@ def cmd_check(args) -> int:
         lines.append(f"rollouts from {demos.n_demos} demo starts: converged {scores.converged:.0%} (≤ 1e-3), "
                      f"RMSE {scores.rmse:.4g}, DTW {scores.dtw:.4g}, time to converge "
                      f"{(f'{min(ttc):.1f}-{max(ttc):.1f} s' if ttc else 'never')}")
+        lines.append(f"  time to within 1e-3 of the attractor: at most {max(scores.time_to_target_ratio):.2f} × the "
+                     f"demo's duration; peak speed at most {max(scores.peak_speed_ratio):.2f} × the demonstrated peak")
     out["vdot_data_max"] = finite_or_none(out["vdot_data_max"])
     out["vdot_sample_max"] = finite_or_none(out["vdot_sample_max"])
     say(args, *lines)

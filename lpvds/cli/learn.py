@@ -119,8 +119,9 @@ def rollout_check(model, demos, kw: dict) -> tuple[dict, list[str], list[str]]:
     (``rollout_limits``; a closed chain's on every joint, the follower's from the grasp's inverse kinematics):
     (JSON figures, summary lines, warnings). A start whose rollout leaves the limits, or passes where the
     grasp's inverse kinematics fails, is one ``lpvds simulate`` and the runtime refuse."""
-    from lpvds.evaluation import Excursion, demo_range, demo_rollouts, excursions
+    from lpvds.evaluation import Excursion, demo_range, demo_rollouts, excursions, time_and_speed
     runs = demo_rollouts(model, demos)
+    to_target, peaks = time_and_speed(runs, demos, model.target)
     past_demos = excursions(runs, *demo_range(demos))
     limits = rollout_limits(demos, kw)
     names = demos.names
@@ -138,7 +139,9 @@ def rollout_check(model, demos, kw: dict) -> tuple[dict, list[str], list[str]]:
     lines = [f"rollouts from the {len(runs)} demo starts: "
              + ("within the demonstrated range of every coordinate" if e.by <= 0 else
                 f"at most {e.by:.3g} past the demonstrated range ({names[e.coordinate]}, demo {worst}'s start, "
-                f"t = {e.t:.2f} s)")]
+                f"t = {e.t:.2f} s)"),
+             f"  within 1e-3 of the attractor after at most {max(to_target):.2f} × their demo's duration; peak speed "
+             f"at most {max(peaks):.2f} × the demonstrated peak"]
     warnings = []
     if past_limits is not None:
         out = [d for d, x in enumerate(past_limits) if x.by > 0]
@@ -154,6 +157,8 @@ def rollout_check(model, demos, kw: dict) -> tuple[dict, list[str], list[str]]:
             closest = min(x.by for x in past_limits)
             lines.append(f"  every one stays within {limits[2]} joint limits (by {-closest:.3g} rad at the closest)")
     figures = {"starts": len(runs), "beyond_demos": [x.by for x in past_demos],
+               "time_to_target_ratio": [float(r) if np.isfinite(r) else None for r in to_target],
+               "peak_speed_ratio": list(map(float, peaks)),
                "beyond_limits": None if past_limits is None else [x.by if np.isfinite(x.by) else None
                                                                   for x in past_limits],
                "grasp_fails": sorted(failed),

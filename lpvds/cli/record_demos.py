@@ -33,7 +33,8 @@ def register(sub) -> None:
     gp = sub.add_parser("record-demos", help="realistic raw kinesthetic recordings of a task (libfranka-style CSVs "
                                              "with rests, jitter, noise, limit stretches) for lpvds learn FOLDER")
     gp.add_argument("robot", help="ur5, panda or xarm7 (arms of example-robot-data)")
-    gp.add_argument("task", help="the robot's task: ur5 wipe, panda stack, xarm7 pour")
+    gp.add_argument("task", help="the robot's task: ur5 wipe, panda stack, xarm7 pour; panda elbow (the redundant elbow ends elsewhere, "
+                         "some demos stop short), panda planar (two joints move)")
     gp.add_argument("--out", type=Path, required=True, help="folder to create (must not exist or be empty)")
     gp.add_argument("--demos", type=int, default=9, help="demonstrations (plus two aborted recordings)")
     gp.add_argument("--seed", type=int, default=0)
