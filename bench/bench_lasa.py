@@ -64,9 +64,10 @@ DEFAULT_DIRS = (ROOT.parent / "shared" / "data" / "lasa", ROOT / "data" / "lasa"
 #: library's terms: direction-aware components, K up to 15 by BIC, P chosen from the data (or the
 #: Lyapunov one when that fits better); see lpvds.subsystem.SolverSettings
 DIRECTION = dict(mixture="direction", k_max=15, p_init="best")
-METHODS = {"default": dict(), "per-joint": dict(layout="per-joint"), "auto": dict(layout="auto"),
-           "monolithic": dict(layout="monolithic", method="monolithic"),
-           "coupled": dict(layout="per-joint", method="coupled"),
+POSITION = dict(mixture="position")   # the classic LPV-DS mixture, not the default's selection
+METHODS = {"default": dict(), "per-joint": dict(layout="per-joint", **POSITION), "auto": dict(layout="auto", **POSITION),
+           "monolithic": dict(layout="monolithic", method="monolithic", **POSITION),
+           "coupled": dict(layout="per-joint", method="coupled", **POSITION),
            "mono-dir": dict(layout="monolithic", method="monolithic", **DIRECTION),
            "pj-dir": dict(layout="per-joint", gating="inputs", **DIRECTION)}
 DEFAULT_METHODS = ("default", "monolithic", "mono-dir")

@@ -40,6 +40,7 @@ class AuditedSubsystems:
         return getattr(self.backend, name)
 
     def start(self, slices: Sequence[SubsystemData], settings: SolverSettings, layout=None) -> None:
+        """The backend's start, then the audited subsystems drawn and their solvers built here."""
         self.backend.start(slices, settings, layout)
         n = len(slices)
         rng = np.random.default_rng(zlib.crc32(self.backend.job.encode()))
@@ -73,9 +74,11 @@ class AuditedSubsystems:
         return kept[i] if kept is not None and i in kept else self.backend.assignment.get(i, "?")
 
     def exclude(self, worker: str) -> None:
+        """Exclude ``worker`` for the job in every backend (its subsystems go to other workers)."""
         for b in getattr(self.backend, "backends", [self.backend]):
             with b._lock:
                 b.excluded.add(worker)
 
     def close(self) -> None:
+        """Close the backend."""
         self.backend.close()

@@ -69,7 +69,9 @@ def fit_over_zenoh(learner, demos, conf=None, *, local_workers: int = 0, worker_
                 backend = AuditedSubsystems(backend, audit, on_event=say)
             if workers is not None:
                 _wait_for_local(backend, workers, wait)
-            say(f"job {backend.job}, {len(backend.live_workers())} workers")
+            live = len(backend.live_workers())
+            say(f"job {backend.job}: " + (f"{live} worker{'' if live == 1 else 's'} present" if live else
+                                          "waiting for workers (they are given work as they come)"))
             learner.backend = backend
             try:
                 learner.fit_demos(demos)

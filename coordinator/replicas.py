@@ -74,6 +74,7 @@ class ReplicatedSubsystems:
     # -- what the learner and the CLI read ----------------------------------------------------------
     @property
     def job(self) -> str:
+        """The first replica's job id (the one the decomposition is published under)."""
         return self.backends[0].job
 
     @property
@@ -84,13 +85,16 @@ class ReplicatedSubsystems:
 
     @property
     def losses(self) -> int:
+        """Re-sends over every replica."""
         return sum(b.losses for b in self.backends)
 
     @property
     def excluded(self) -> set[str]:
+        """The workers excluded in any replica."""
         return set().union(*(b.excluded for b in self.backends))
 
     def live_workers(self) -> list[str]:
+        """The live workers of every replica's share."""
         return sorted(set().union(*(b.live_workers() for b in self.backends)))
 
     def identities(self) -> list[str]:
@@ -132,6 +136,7 @@ class ReplicatedSubsystems:
         return [self._agreed(req, [a[k] for a in answers]) for k, req in enumerate(requests)]
 
     def close(self) -> None:
+        """Close every replica's backend."""
         for b in self.backends:
             b.close()
 

@@ -77,7 +77,8 @@ class AutoLayout:
         """One line per subsystem: the coordinates it owns and reads, numbered from 1, with names."""
         def coords(cs):
             return coordinate_runs(cs, names)
-        lines = [f"auto layout: {len(self.layout.subsystems)} subsystems (merged while z ≥ threshold; last merge "
+        N = len(self.layout.subsystems)
+        lines = [f"auto layout: {N} subsystem{'' if N == 1 else 's'} (merged while z ≥ threshold; last merge "
                  f"z = {self.merges[-1][0]:.1f})" if self.merges else "auto layout: no coordinates vary together"]
         lines += [f"  {i}: owns {coords(s.owns)}; reads {coords(s.reads)}" for i, s in enumerate(self.layout.subsystems)]
         return "\n".join(lines)

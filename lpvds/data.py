@@ -16,8 +16,6 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
-import scipy.io
-import scipy.signal
 
 from lpvds.chain import ChainSpec
 from lpvds.errors import DataError
@@ -396,6 +394,7 @@ def load_lasa_mat(path, *, end_tolerance: float = 0.05) -> Demos:
     """
     path = _exists(path)
     try:
+        import scipy.io   # here: importing scipy.io and scipy.signal costs ~1 s that loading an .npz never needs
         mat = scipy.io.loadmat(path, simplify_cells=True)
         structs = mat["demos"]
         structs = [structs] if isinstance(structs, dict) else list(structs)
@@ -510,6 +509,7 @@ def load_franka_csv(path, *, end_tolerance: float = 0.05, target=None, repair: b
             window = len(grid) - (1 - len(grid) % 2)  # odd and at most T
         q = np.column_stack([np.interp(grid, t, qj) for qj in q.T])
         xs.append(q)
+        import scipy.signal
         xds.append(scipy.signal.savgol_filter(q, window, SAVGOL_ORDER, deriv=1, delta=step, axis=0))
         ts.append(grid)
         labels.append(str(d))

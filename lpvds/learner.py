@@ -262,7 +262,7 @@ class LPVDS(RegressorMixin, BaseEstimator):
                  refine_p: bool = NegotiationSettings.refine_p, xi_terminal: float | None = SolverSettings.xi_terminal,
                  terminal_radius: float = SolverSettings.terminal_radius,
                  speed: bool = True, speed_max: float | None = None, gating: str = SolverSettings.gating,
-                 mixture: str = SolverSettings.mixture, k_max: int = SolverSettings.k_max,
+                 mixture: str = "auto", k_max: int = SolverSettings.k_max,
                  p_init: str = SolverSettings.p_init):
         self.layout = layout
         self.method = method
@@ -347,17 +347,39 @@ class LPVDS(RegressorMixin, BaseEstimator):
         except _SklearnNotFittedError:
             raise NotFittedError("this LPVDS is not fitted yet: call fit or fit_demos first") from None
 
-    def solver_settings(self) -> tuple[SolverSettings, NegotiationSettings]:
-        """The solver's and the negotiation's settings made from this learner's; raises SettingsError
-        (a ValueError) naming the first setting outside its range (``fit`` calls it before any work)."""
+    def solver_settings(self, chosen: dict | None = None) -> tuple[SolverSettings, NegotiationSettings]:
+        """The solver's and the negotiation's settings made from this learner's (``chosen``: what the
+        selection set, :meth:`_select`); raises SettingsError (a ValueError) naming the first setting
+        outside its range (``fit`` calls it before any work). mixture "auto" checks as "position"."""
         if self.method not in METHODS:
             raise SettingsError(f"method must be one of {', '.join(METHODS)}, got {self.method!r}", "method", self.method)
+        if self.mixture not in ("auto", "position", "direction"):
+            raise SettingsError(f"mixture must be auto, position or direction, got {self.mixture!r}", "mixture",
+                                self.mixture, "mixture must be auto, position or direction")
         check_settings(self, LEARNER_CONSTRAINTS)
+        chosen = {"mixture": "position" if self.mixture == "auto" else self.mixture, "k_max": self.k_max,
+                  "p_init": self.p_init, **{k: v for k, v in (chosen or {}).items() if k != "layout"}}
         settings = SolverSettings(xi=self.xi, n_components=self.n_components, seed=self.seed,
                                   xi_terminal=self.xi_terminal,
-                                  terminal_radius=self.terminal_radius, gating=self.gating,
-                                  mixture=self.mixture, k_max=self.k_max, p_init=self.p_init)
+                                  terminal_radius=self.terminal_radius, gating=self.gating, **chosen)
         return settings, NegotiationSettings(max_rounds=self.max_rounds, rho=settings.rho, refine_p=self.refine_p)
+
+    def _select(self, demos: Demos):
+        """The held-out selection of mixture, P and layout (:mod:`lpvds.selection`) when ``mixture`` is
+        "auto" and the data are small enough; None otherwise (the position mixture)."""
+        from lpvds.selection import SELECT_MAX_N, select
+        if self.mixture != "auto" or demos.n > SELECT_MAX_N or demos.n_demos < 3 or self.method not in (
+                "compositional", "monolithic"):
+            return None
+        layout_default = (self.method == "compositional" and isinstance(self.layout, str)
+                          and self.layout.strip() in ("auto", "default"))
+        base = {**self.get_params(deep=False), "backend": None, "on_round": None, "speed": False,
+                "check_samples": min(self.check_samples, 2000)}
+
+        def make(params):
+            return LPVDS(**{**base, "mixture": params["mixture"], "k_max": params.get("k_max", self.k_max),
+                            "p_init": params["p_init"], "layout": params.get("layout", self.layout)})
+        return select(make, demos, layout_default)
 
     def _solve(self, layout: Layout, slices, ts: TrainingSet, settings: SolverSettings,
                negotiation: NegotiationSettings) -> tuple[list, list, float, list]:
@@ -406,14 +428,17 @@ class LPVDS(RegressorMixin, BaseEstimator):
         return sols, rounds, t_mix, list(getattr(backend, "setup_s", []))
 
     def _fit(self, demos: Demos, t_start: float) -> "LPVDS":
-        settings, negotiation = self.solver_settings()
+        self.solver_settings()   # every setting in its range before any work
         t_imports = import_solvers()
         t_start += t_imports
+        self.selection_ = self._select(demos)
+        chosen = {} if self.selection_ is None else self.selection_.chosen
+        settings, negotiation = self.solver_settings(chosen)
         n = demos.n
         self.auto_layout_ = self.principal_ = None
-        spec = (default_layout(n, demos.n_demos, demos.chain is not None)
-                if isinstance(self.layout, str) and self.layout.strip() == "default"
-                else self.layout)
+        spec = chosen.get("layout") or (default_layout(n, demos.n_demos, demos.chain is not None)
+                                        if isinstance(self.layout, str) and self.layout.strip() == "default"
+                                        else self.layout)
         if isinstance(spec, str) and spec.strip() == "auto":
             self.auto_layout_ = (propose_chain_layout(demos) if demos.chain is not None and demos.joints
                                  else propose_layout(demos))
@@ -455,7 +480,8 @@ class LPVDS(RegressorMixin, BaseEstimator):
                                                                     "rounds": len(rounds), "samples": len(ts.x), "notes": list(demos.notes),
                                   "xi_terminal": self.xi_terminal, "terminal_radius": self.terminal_radius,
                                   "gating": settings.gating, "mixture": settings.mixture,
-                                  "k_max": settings.k_max, "p_init": settings.p_init})
+                                  "k_max": settings.k_max, "p_init": settings.p_init,
+                                  "selection": None if self.selection_ is None else self.selection_.describe()})
         # the assembled model's fit on the full training set must be the sum the subsystems reported
         self.model_fit_ = check_model_fit(model, ts, sols, settings.ridge)
         x_all = np.concatenate(demos.x)

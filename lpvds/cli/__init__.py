@@ -122,6 +122,9 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _main(argv: list[str] | None) -> int:
+    if (sys.argv[1:] if argv is None else list(argv)) == ["--version"]:   # answered before any command is imported
+        print(f"lpvds {version()}")
+        return EXIT_OK
     args = build_parser().parse_args(argv)
     try:
         return args.run(args)

@@ -8,7 +8,6 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
 
 from lpvds.errors import LPVDSError
 from lpvds.procs import stop_on_signals
@@ -31,9 +30,7 @@ def stoppable(cmd):
 def to_json(obj) -> str:
     """obj as strict JSON (numpy scalars and arrays as numbers and lists; NaN or inf is an error)."""
     def default(o):
-        if isinstance(o, np.generic):
-            return o.item()
-        if isinstance(o, np.ndarray):
+        if hasattr(o, "tolist"):   # numpy scalars and arrays (numpy itself is not imported for --help)
             return o.tolist()
         raise TypeError(type(o).__name__)
     return json.dumps(obj, default=default, allow_nan=False)
@@ -41,7 +38,8 @@ def to_json(obj) -> str:
 
 def finite_or_none(x):
     """x as a float, or None when it is None or not finite (JSON has no inf or NaN)."""
-    return None if x is None or not np.isfinite(x) else float(x)
+    import math
+    return None if x is None or not math.isfinite(float(x)) else float(x)
 
 
 def say(args, *lines):

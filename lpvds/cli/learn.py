@@ -375,6 +375,8 @@ def cmd_learn(args) -> int:
     model, cert, tm = learner.model_, learner.certificate_, learner.timings_
     if learner.fallback_:
         say(args, f"layout fallback: {learner.fallback_}")
+    if learner.selection_ is not None:
+        say(args, f"mixture: {learner.selection_.describe()}")
     if learner.auto_layout_ is not None:
         say(args, learner.auto_layout_.describe(tuple(demos.names)))
     if learner.principal_ is not None:
@@ -412,7 +414,7 @@ def cmd_learn(args) -> int:
          exact_line(exact, model.speed is not None),
          f"fit relative error {learner.fit_rel_error_:.4f}"
          + ("" if model.speed is None else f" (of σf; f alone {learner.fit_rel_error_lpv_:.4f})")
-         + f"  MSE {learner.mse_:.4g}  ({args.method}, {learner.layout_.name}, {len(learner.rounds_)} rounds)",
+         + f"  MSE {learner.mse_:.4g}  ({args.method}, {learner.layout_.name}, {len(learner.rounds_)} round{'' if len(learner.rounds_) == 1 else 's'})",
          *([] if learner.speed_fit_ is None else [speed_line(model.provenance["speed"], model.speed is not None)]),
          *checked_lines,
          *replication_line(learner),
@@ -441,6 +443,10 @@ def cmd_learn(args) -> int:
                      "failures": list(cert.failures), "rollouts": checked, "out": str(args.out),
                      "replicas": replication(learner)[0], "disagreements": replication(learner)[1],
                      "audit": audit_record(learner), "fallback": learner.fallback_,
+                     "selection": None if learner.selection_ is None else {
+                         "chosen": learner.selection_.label, "held_out": list(learner.selection_.held_out),
+                         "held_out_dtw": {k: (v if np.isfinite(v) else None) for k, v in learner.selection_.scores},
+                         "seconds": learner.selection_.seconds},
                      "demos_kept": list(demos.kept), "demos_tails": dict(demos.tails),
                      "demos_dropped": [{"demo": k, "reason": why} for k, why in demos.dropped.items()]}))
     if rec is not None:
@@ -525,9 +531,11 @@ def register(sub) -> None:
                     help="mixture components K per subsystem, or auto (BIC over 2..--k-max)")
     lp.add_argument("--k-max", type=int, default=SolverSettings.k_max, metavar="K",
                     help="the largest K that --components auto tries")
-    lp.add_argument("--mixture", default=SolverSettings.mixture, choices=["position", "direction"],
+    lp.add_argument("--mixture", default="auto", choices=["auto", "position", "direction"],
                     help="what the mixtures are fitted on: the positions, or also the direction of motion "
-                         "(components follow the path's direction; see the LASA benchmark)")
+                         "(components follow the path's direction, K up to 15, P the better of Lyapunov and "
+                         "data-fitted); default auto: on planar data (2 coordinates) the one (and the layout) "
+                         "whose rollouts follow held-out demos best, else position")
     lp.add_argument("--p-init", default=SolverSettings.p_init, choices=["lyapunov", "data", "best"],
                     help="each subsystem's fixed P (n_i > 1): the Lyapunov solution of the least-squares fit, the "
                          "P along which the demos climb V least, or the better of the two; the certificate holds "
