@@ -172,6 +172,28 @@ def summary(rows: list[dict], methods: list[str]) -> list[str]:
     return lines
 
 
+#: the peer's per-shape figures (sunan-sun/lpvds, measured on this machine), when the shared data has them
+PEER_CSV = Path(__file__).resolve().parents[2] / "shared" / "data" / "lasa-peer.csv"
+
+
+def against_peer(rows: list[dict], methods) -> list[str]:
+    """Per method: on how many of the shapes the peer learns its rollout DTW is at most the peer's, and the
+    mean DTW against the peer's mean ([] without the peer's file)."""
+    import csv
+    if not PEER_CSV.is_file():
+        return []
+    peer = {r["shape"]: float(r["peer_dtw_mm"]) for r in csv.DictReader(PEER_CSV.open()) if r["peer_learned"] == "yes"}
+    out = []
+    for m in methods:
+        mine = {r["shape"]: r["dtw"] for r in rows if r["method"] == m and r["shape"] in peer}
+        if mine:
+            ours, theirs = sum(mine.values()), sum(peer[s] for s in mine)
+            out.append(f"{m}: DTW at most the peer's (sunan-sun/lpvds) on {sum(mine[s] <= peer[s] for s in mine)} of "
+                       f"{len(mine)} shapes it learns; mean {ours / len(mine):.2f} mm against its {theirs / len(mine):.2f} "
+                       f"mm ({ours / theirs:.2f}x)")
+    return out
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description="LASA handwriting benchmark: compositional default vs monolithic")
     ap.add_argument("--lasa", type=Path, help=f"folder of the LASA .mat files (default: ${ENV}, else "
@@ -257,6 +279,13 @@ def main(argv=None) -> int:
     print("-" * len(HEADER))
     for line in summary(rows, methods):
         print(line)
+    against = against_peer(rows, methods)
+    for line in against:
+        print(line)
+    if len({r["shape"] for r in rows}) >= 25:   # a full run (not a few shapes): bench/RESULTS.md keeps it
+        sys.path.insert(0, str(Path(__file__).resolve().parent))
+        from results import record
+        record("LASA handwriting, 30 shapes", [HEADER, *map(fmt, rows), *summary(rows, methods), *against])
     if args.json:
         from lpvds.atomic import write_atomic
         write_atomic(args.json, json.dumps({"folder": str(folder), "missing": missing, "failed": failed, "rows": rows},
