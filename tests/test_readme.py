@@ -47,10 +47,34 @@ def _commands_tests_run() -> list[str]:
             *grasp.NOTE, *grasp.live_commands("tcp/127.0.0.1:7447"), *grasp.CONVERT, *multilimb.SEED1, multilimb.BENCH_SEEDS, *multilimb.PRINCIPAL]
 
 
+def guide_text() -> str:
+    """The README and every page of docs/, one text."""
+    return "\n".join(p.read_text() for p in [README, *sorted((README.parent / "docs").glob("*.md"))])
+
+
 def test_readme_shows_the_commands_the_tests_run_verbatim():
-    text = README.read_text()
+    text = guide_text()
     missing = [c for c in _commands_tests_run() if c not in text]
-    assert not missing, f"README lacks (or reworded) these tested commands: {missing}"
+    assert not missing, f"README and docs/ lack (or reworded) these tested commands: {missing}"
+
+
+def test_the_readme_is_a_guide_of_at_most_300_lines_whose_links_resolve():
+    import re as _re
+    text = README.read_text()
+    assert len(text.splitlines()) <= 300
+    for page in [README, *sorted((README.parent / "docs").glob("*.md"))]:
+        for target in _re.findall(r"\]\(([^)#]+?)(?:#[^)]*)?\)", page.read_text()):
+            if "://" not in target:
+                assert (page.parent / target).exists(), f"{page.name} links to {target}, which does not exist"
+
+
+def test_no_dates_loads_or_issue_numbers_in_the_guides():
+    """Measured tables with their dates and machines belong in bench/RESULTS.md (the benches write it)."""
+    import re as _re
+    bad = _re.compile(r"\b20\d\d-\d\d-\d\d\b|\b\d\d:\d\d UTC\b|\bload (average )?\d|\bissue #?\d+")
+    for page in [README, *sorted((README.parent / "docs").glob("*.md"))]:
+        hits = [ln for ln in page.read_text().splitlines() if bad.search(ln)]
+        assert not hits, f"{page.name}: {hits[:3]}"
 
 
 # "What you get": run as typed from a folder where lpvds/examples/openbox.npz resolves as in a clone

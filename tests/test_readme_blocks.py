@@ -26,7 +26,9 @@ EXAMPLES = "lpvds examples ."   # the command proposed for the README (tests/tes
 
 
 def blocks(lang: str) -> list[str]:
-    return re.findall(rf"```{lang}\n(.*?)```", README.read_text(), re.S)
+    """The README's code blocks of ``lang``, then those of every page of docs/."""
+    pages = [README, *sorted((ROOT / "docs").glob("*.md"))]
+    return [b for page in pages for b in re.findall(rf"```{lang}\n(.*?)```", page.read_text(), re.S)]
 
 
 def sh(cmd: str, cwd: Path, timeout: float = 300) -> subprocess.CompletedProcess:
