@@ -41,7 +41,7 @@ import time
 from dataclasses import dataclass, field
 from typing import Callable, Sequence
 
-from lpvds import wire
+from lpvds import defaults, wire
 from lpvds.errors import LPVDSError, SolverError, WireError
 from lpvds.learner import SolveProgress
 from lpvds.negotiation import SolveRequest
@@ -84,7 +84,7 @@ class _Pending:
 
 
 #: how long a worker holding a subsystem may stay silent (no heartbeat, no answer) [s] (`learn --worker-timeout`)
-WORKER_TIMEOUT_S = 10.0
+WORKER_TIMEOUT_S = defaults.WORKER_TIMEOUT_S
 
 
 class ZenohSubsystems:

@@ -18,6 +18,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
+from lpvds import defaults
 from lpvds.composition import composition_matrix
 from lpvds.preprocessing import basis_problem
 from lpvds.subsystem import SOLVER_CONSTRAINTS, dissipativity_lmi
@@ -61,7 +62,7 @@ def vdot_ratio(model, q: np.ndarray) -> np.ndarray:
 
 
 #: states sampled by default for the V̇ check (`lpvds check --samples`, the learner's own check)
-CHECK_SAMPLES = 100_000
+CHECK_SAMPLES = defaults.CHECK_SAMPLES
 
 
 def check(model, data_q: np.ndarray | None = None, *, n_samples: int = CHECK_SAMPLES, seed: int = 0,

@@ -25,6 +25,7 @@ from typing import Callable, Sequence
 
 import numpy as np
 
+from lpvds import defaults
 from lpvds.composition import BudgetProjection, composition_matrix, small_gain_budgets
 from lpvds.layout import Layout
 from lpvds.constraints import Interval, check_settings
@@ -102,7 +103,7 @@ class NegotiationSettings:
     chordal: the budget projection's LMI in clique form (None: when the coordinate graph has more
     than one maximal clique; :func:`lpvds.composition.use_chordal`)."""
 
-    max_rounds: int = 6
+    max_rounds: int = defaults.MAX_ROUNDS
     rho: float = SolverSettings.rho
     tol: float = 0.01
     certify_every: int = 6

@@ -6,6 +6,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from lpvds import defaults
+
 
 @dataclass(frozen=True)
 class Scaling:
@@ -87,7 +89,7 @@ class TrainingSet:
 MODE_SPREAD_FLOOR = 0.05
 
 #: training samples kept by default (every s-th sample of each demo)
-MAX_POINTS = 4000
+MAX_POINTS = defaults.MAX_POINTS
 
 
 def safe_scale(scale: np.ndarray, target: np.ndarray | None = None) -> np.ndarray:

@@ -65,15 +65,16 @@ from functools import cached_property
 
 import numpy as np
 
+from lpvds import defaults
 from lpvds.mixture import Mixture, fit_mixture
 
 #: Default bound s_max on the speed factor.
-S_MAX = 10.0
+S_MAX = defaults.S_MAX
 #: The bound it is raised to where S_MAX cannot bring the rollouts within the target (SpeedSettings.relaxed).
-S_MAX_RAISED = 100.0
+S_MAX_RAISED = defaults.S_MAX_RAISED
 #: Then, where that cannot either, the rollouts may run this × the demonstrated peak speed, and never faster: a
 #: robot asked for a motion faster than it was shown is asked for more than its demonstrator checked.
-PEAK_RELAXED = 1.2
+PEAK_RELAXED = defaults.PEAK_RELAXED
 
 
 def spline_basis(t: np.ndarray, lo: float, hi: float, m: int) -> np.ndarray:

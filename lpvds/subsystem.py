@@ -30,6 +30,7 @@ import scipy.linalg as sla
 import scipy.sparse as sp
 
 from lpvds.constraints import Interval, check_settings
+from lpvds import defaults
 from lpvds.errors import SettingsError, SolverError
 from lpvds.sdp import CLARABEL_OPTIONS, PROPOSAL_OPTIONS, solve as solve_sdp
 from lpvds.mixture import Mixture, fit_mixture, fit_mixture_canonical, gate_input
@@ -52,20 +53,20 @@ class SolverSettings:
     demonstrations climb V least), or "best" (of the two, the one whose proposal fits better).
     The certificate is the same whatever they are: they choose γ and P, the LMIs do the rest."""
 
-    xi: float = 0.05
+    xi: float = defaults.XI
     eps: float = 1e-3
     kappa: float = 100.0
     ridge: float = 1e-7
-    n_components: int | str = "auto"
+    n_components: int | str = defaults.N_COMPONENTS
     seed: int = 0
     d_max: float = 10.0
     rho: float = 0.3   # the negotiation's ADMM penalty ρ (NegotiationSettings.rho is this default)
     xi_terminal: float | None = None
-    terminal_radius: float = 0.7
-    gating: str = "own"
+    terminal_radius: float = defaults.TERMINAL_RADIUS
+    gating: str = defaults.GATING
     mixture: str = "position"
-    k_max: int = 6
-    p_init: str = "lyapunov"
+    k_max: int = defaults.K_MAX
+    p_init: str = defaults.P_INIT
 
     def __post_init__(self):
         check_settings(self, SOLVER_CONSTRAINTS)

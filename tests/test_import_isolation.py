@@ -41,3 +41,15 @@ def test_core_imports_no_process_stacks():
     assert {"lpvds.learner", "lpvds.model", "lpvds.certificate"} <= set(res["modules"])
     leaked = sorted(set(FORBIDDEN) & set(res["loaded"]))
     assert not leaked, f"importing lpvds loaded {leaked}"
+
+
+def test_help_and_version_import_no_numpy_no_solvers():
+    """`lpvds --help` (every command's parser) and `lpvds --version` answer without importing numpy, scipy,
+    scikit-learn, cvxpy, zenoh or rerun: the flags' defaults come from lpvds.defaults."""
+    import subprocess
+    import sys
+    code = ("import sys\nfrom lpvds.cli import build_parser, main\nbuild_parser()\nmain(['--version'])\n"
+            "heavy = sorted({m.split('.')[0] for m in sys.modules} & {'numpy', 'scipy', 'sklearn', 'cvxpy', 'zenoh', 'rerun'})\n"
+            "assert not heavy, heavy\n")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stderr[-2000:]

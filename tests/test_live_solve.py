@@ -151,6 +151,7 @@ def test_rounds_are_in_the_served_stream_while_the_learn_runs(tmp_path, where):
         rows = _wait_for(lambda: (r := stream_rows(live)[0])["/solve/margin/lmi_s6"] >= 1 and r, 30.0,
                          "the final certificate's margins in the served stream")
         assert rows["/solve/fit/proposals"] == rounds and rows["/solve/fit/certified"] >= 1
+        time.sleep(3.5)   # longer than the "still working" ticker's 3 s: the done learn says nothing more
     finally:
         for p in (learn, sub):
             if p is not None and p.poll() is None:
@@ -164,6 +165,8 @@ def test_rounds_are_in_the_served_stream_while_the_learn_runs(tmp_path, where):
                     os.killpg(p.pid, signal.SIGKILL)
                     p.wait(5)
     assert learn.returncode == 128 + signal.SIGTERM or learn.returncode == -signal.SIGTERM, (learn.returncode, seen[-5:])
+    rest = learn.stdout.read() if learn.stdout is not None else ""
+    assert "still working" not in rest, rest[-2000:]   # serving after the work is done: quiet
 
 
 def _column_values(path: Path, entity: str, column: str) -> list:

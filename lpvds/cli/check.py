@@ -5,11 +5,11 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-import numpy as np
 
 from lpvds import extras
-from lpvds.certificate import CHECK_SAMPLES
+from lpvds.defaults import CHECK_SAMPLES
 from lpvds.errors import LPVDSError
+from lpvds.cli.common import numpy as np
 from lpvds.cli.common import (EXIT_NOT_CERTIFIED, EXIT_OK, exact_line, finite_or_none, say, to_json)
 
 

@@ -10,6 +10,21 @@ from pathlib import Path
 
 
 from lpvds.errors import LPVDSError
+
+
+class _Lazy:
+    """A module imported on first use of one of its names: ``from lpvds.cli.common import numpy as np``
+    lets a command module name numpy at its top while ``lpvds --help`` imports none of it."""
+
+    def __init__(self, name: str):
+        self._name = name
+
+    def __getattr__(self, attr):
+        import importlib
+        return getattr(importlib.import_module(self._name), attr)
+
+
+numpy = _Lazy("numpy")
 from lpvds.procs import stop_on_signals
 
 EXIT_OK, EXIT_ERROR, EXIT_NOT_CERTIFIED = 0, 2, 3
@@ -77,6 +92,10 @@ class Ticker:
             if time.monotonic() - self.last >= self.every:
                 say(self.args, f"  still working: {self.stage} ({time.monotonic() - self.t0:.0f} s since the start)")
                 (sys.stderr if self.args.json else sys.stdout).flush()
+
+    def stop(self) -> None:
+        """No more "still working" lines (the work is done: what follows only serves its result)."""
+        self._stop.set()
 
     def __enter__(self):
         self._thread.start()

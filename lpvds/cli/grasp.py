@@ -4,9 +4,9 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import numpy as np
 
 from lpvds import extras
+from lpvds.cli.common import numpy as np
 from lpvds.cli.common import EXIT_OK, say, stoppable, to_json
 from lpvds.errors import DataError, LPVDSError
 

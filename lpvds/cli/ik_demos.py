@@ -5,10 +5,10 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-import numpy as np
 
 from lpvds import extras
 from lpvds.atomic import atomic_file
+from lpvds.cli.common import numpy as np
 from lpvds.cli.common import (EXIT_OK, say, to_json)
 
 

@@ -8,18 +8,13 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
 
 from lpvds import extras
 from lpvds.atomic import write_atomic
 from lpvds.errors import LPVDSError, SettingsError
-from lpvds.coordinator.backend import WORKER_TIMEOUT_S
-from lpvds.layout import coordinate_runs, default_layout
-from lpvds.negotiation import NegotiationSettings
-from lpvds.preprocessing import MAX_POINTS
-from lpvds.principal import is_principal
-from lpvds.speed import PEAK_RELAXED, S_MAX, S_MAX_RAISED
-from lpvds.subsystem import SolverSettings
+from lpvds import defaults
+from lpvds.defaults import PEAK_RELAXED, S_MAX, S_MAX_RAISED
+from lpvds.cli.common import numpy as np
 from lpvds.cli.common import (EXIT_NOT_CERTIFIED, EXIT_OK, add_tls_flags, exact_line, say, stoppable, ticking, to_json,
                               zenoh_conf)
 from lpvds.cli.viewer import finish_rerun, rerun_target
@@ -296,6 +291,8 @@ def cmd_learn(args) -> int:
             kw["target"] = [float(v) for v in args.target.split(",")]
         except ValueError:
             raise LPVDSError(f"--target takes comma-separated joint values [rad], not {args.target!r}") from None
+    from lpvds.layout import coordinate_runs, default_layout
+    from lpvds.principal import is_principal
     if args.save_layout is not None and args.layout is not None and is_principal(args.layout):
         raise LPVDSError("--save-layout: the principal layout's subsystems own modes (principal directions), "
                          "not coordinates, and a layout file cannot hold their directions; "
@@ -527,24 +524,24 @@ def register(sub) -> None:
     lp.add_argument("--method", default="compositional", choices=["compositional", "monolithic", "coupled", "lstsq"])
     lp.add_argument("--out", type=Path, required=True, help="model file to write (.npz)")
     lp.add_argument("--json", action="store_true", help="print one JSON object on stdout (tables go to stderr)")
-    lp.add_argument("--components", default=SolverSettings.n_components,
+    lp.add_argument("--components", default=defaults.N_COMPONENTS,
                     help="mixture components K per subsystem, or auto (BIC over 2..--k-max)")
-    lp.add_argument("--k-max", type=int, default=SolverSettings.k_max, metavar="K",
+    lp.add_argument("--k-max", type=int, default=defaults.K_MAX, metavar="K",
                     help="the largest K that --components auto tries")
     lp.add_argument("--mixture", default="auto", choices=["auto", "position", "direction"],
                     help="what the mixtures are fitted on: the positions, or also the direction of motion "
                          "(components follow the path's direction, K up to 15, P the better of Lyapunov and "
                          "data-fitted); default auto: on planar data (2 coordinates) the one (and the layout) "
                          "whose rollouts follow held-out demos best, else position")
-    lp.add_argument("--p-init", default=SolverSettings.p_init, choices=["lyapunov", "data", "best"],
+    lp.add_argument("--p-init", default=defaults.P_INIT, choices=["lyapunov", "data", "best"],
                     help="each subsystem's fixed P (n_i > 1): the Lyapunov solution of the least-squares fit, the "
                          "P along which the demos climb V least, or the better of the two; the certificate holds "
                          "whichever")
-    lp.add_argument("--xi", type=float, default=SolverSettings.xi, help="decay rate ξ in V̇ ≤ −ξV [1/s]")
+    lp.add_argument("--xi", type=float, default=defaults.XI, help="decay rate ξ in V̇ ≤ −ξV [1/s]")
     lp.add_argument("--xi-terminal", type=float, metavar="RATE",
                     help="a faster decay rate [1/s] near the target (mixture components centred within "
                          "--terminal-radius), so that motions end as briskly as demonstrated; e.g. 2")
-    lp.add_argument("--terminal-radius", type=float, default=SolverSettings.terminal_radius, metavar="R",
+    lp.add_argument("--terminal-radius", type=float, default=defaults.TERMINAL_RADIUS, metavar="R",
                     help="radius of the terminal region in scaled units (each coordinate over its RMS distance from the target)")
     lp.add_argument("--speed", default="on", choices=["on", "off"],
                     help="speed factor σ(V) ≥ 1 of q̇ = σ f, fitted so that rollouts take as long as the demos "
@@ -553,11 +550,11 @@ def register(sub) -> None:
                     help=f"bound on the speed factor σ (default: {S_MAX:g}, raised to {S_MAX_RAISED:g} where "
                          f"{S_MAX:g} cannot bring the rollouts within 1.1× the demos' time; where the bound cannot "
                          f"either, the rollouts may run {PEAK_RELAXED:g}× the demonstrated peak speed)")
-    lp.add_argument("--gating", default=SolverSettings.gating, choices=["inputs", "own"],
+    lp.add_argument("--gating", default=defaults.GATING, choices=["inputs", "own"],
                     help="what each subsystem's mixture activations read: inputs (its own joints and those it "
                          "reads) or own (its own joints alone); the certificate holds either way")
-    lp.add_argument("--rounds", type=int, default=NegotiationSettings.max_rounds, help="most negotiation rounds")
-    lp.add_argument("--max-points", type=int, default=MAX_POINTS, help="most training samples (evenly thinned)")
+    lp.add_argument("--rounds", type=int, default=defaults.MAX_ROUNDS, help="most negotiation rounds")
+    lp.add_argument("--max-points", type=int, default=defaults.MAX_POINTS, help="most training samples (evenly thinned)")
     lp.add_argument("--seed", type=int, default=0)
     lp.add_argument("--target", help="attractor of raw .csv recordings, comma-separated [rad] "
                                      "(default: the mean final configuration of the demos that come to rest)")
@@ -586,7 +583,7 @@ def register(sub) -> None:
     lp.add_argument("--audit", type=float, default=0.0, metavar="F",
                     help="re-solve a random fraction F of the subsystems in this process and exclude a worker whose "
                          "answer cannot be reproduced (default 0: none; 1: every subsystem)")
-    lp.add_argument("--worker-timeout", type=float, default=WORKER_TIMEOUT_S, metavar="SECONDS",
+    lp.add_argument("--worker-timeout", type=float, default=defaults.WORKER_TIMEOUT_S, metavar="SECONDS",
                     help="how long a worker holding a subsystem may stay silent (no heartbeat, no answer; "
                          "busy workers send one every second) before its work goes to another worker, and "
                          "with none left the learn fails with exit 4; also how long to wait for a first "

@@ -5,12 +5,12 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-import numpy as np
 
 from lpvds import extras
-from lpvds.certificate import CHECK_SAMPLES
+from lpvds.defaults import CHECK_SAMPLES
 from lpvds.errors import LPVDSError
 from lpvds.procs import on_stop
+from lpvds.cli.common import numpy as np
 from lpvds.cli.common import (EXIT_OK, add_tls_flags, to_json,
                               zenoh_conf, zenoh_errors)
 from lpvds.cli.viewer import rerun_target

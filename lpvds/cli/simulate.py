@@ -5,10 +5,10 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-import numpy as np
 
 from lpvds import extras
 from lpvds.errors import LPVDSError
+from lpvds.cli.common import numpy as np
 from lpvds.cli.common import (EXIT_NOT_CERTIFIED, EXIT_OK, say, stoppable, to_json)
 from lpvds.cli.viewer import abandon_rerun, finish_rerun, rerun_target
 from lpvds.cli.check import add_trust_flag, certified_or_refuse, signed_or_refuse
@@ -139,12 +139,16 @@ def cmd_simulate(args) -> int:
         tau = np.zeros(robot.nq)
         tau[[k for k in (1, 3) if k < robot.nq]] = args.push_torque   # joints 2 and 4 (those there are)
         push = Push(args.push, tau, args.push_duration)
-    result = simulate(robot, f, q0, target, mode=args.mode, seconds=args.seconds, push=push,
-                      feedforward=args.feedforward, grad=None if chain is not None else model.dV,
-                      peak=None if chain is not None else speed_cap(model))
     rec, viewer = rerun_target(args, Path(args.model).with_suffix(".sim.rrd"), kind=viz.recording_blueprint(robot))
+    if viewer is not None:   # the URL first: the viewer serves before the run is simulated
+        print(f"rerun web viewer: {viewer.web_url}   (the run appears as soon as it is simulated)",
+              file=sys.stderr if args.json else sys.stdout, flush=True)
+        args.viewer_announced = True
     limb_figures = {}
     try:
+        result = simulate(robot, f, q0, target, mode=args.mode, seconds=args.seconds, push=push,
+                          feedforward=args.feedforward, grad=None if chain is not None else model.dV,
+                          peak=None if chain is not None else speed_cap(model))
         if robot.name == "panda":
             viz.log_joint_series(rec, demos, result)
             viz.log_task_space(rec, robot, demos, result, meshes=args.meshes)

@@ -4,10 +4,10 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import numpy as np
 
 from lpvds.atomic import atomic_file
 from lpvds.errors import LPVDSError
+from lpvds.cli.common import numpy as np
 from lpvds.cli.common import (EXIT_OK, say)
 
 

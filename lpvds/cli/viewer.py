@@ -63,8 +63,11 @@ def finish_rerun(args, rec, viewer) -> Path | None:
     if path is not None:
         say(args, f"rerun recording written to {path}  (open it with: rerun --bind 127.0.0.1 {path})")
     if viewer is not None:
-        still = "still serving " if getattr(args, "on_coordinator_event", None) else ""  # learn printed it first
-        print(f"rerun web viewer: {still}{viewer.web_url}   (Ctrl-C stops it)",
+        if getattr(args, "ticker", None) is not None:   # the work is done: no more "still working" lines
+            args.ticker.stop()
+        # learn (and simulate) printed the URL first
+        still = "still serving " if getattr(args, "on_coordinator_event", None) or getattr(args, "viewer_announced", False) else ""
+        print(f"rerun web viewer: {still}{viewer.web_url}   (the work is done; serving until Ctrl-C)",
               file=sys.stderr if args.json else sys.stdout, flush=True)
         try:
             while viewer.proc.poll() is None:
