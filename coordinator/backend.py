@@ -94,7 +94,8 @@ class ZenohSubsystems:
     job without any live worker fails; accepts(worker id) -> bool: the workers it may use (all by
     default; a replica's share, :mod:`coordinator.replicas`); settle: before assigning, wait until
     no new worker has come for 0.5 s (at most 3 s) when there are fewer workers than subsystems (False:
-    they are all here already); on_event(str) hears about losses and re-sends;
+    they are all here already); owner: the coordinator's identity (its TLS name; "local" without), under
+    which its jobs' keys are; on_event(str) hears about losses and re-sends;
     on_progress(SolveProgress) hears, every progress_every [s] of a call that lasts longer, how
     many subsystems are done."""
 
@@ -102,7 +103,7 @@ class ZenohSubsystems:
                  wait_for_workers: float = 10.0, max_attempts: int = 6,
                  on_event: Callable[[str], None] | None = None,
                  on_progress: Callable[[SolveProgress], None] | None = None, progress_every: float = 2.0,
-                 accepts: Callable[[str], bool] | None = None, settle: bool = True):
+                 accepts: Callable[[str], bool] | None = None, settle: bool = True, owner: str = "local"):
         if not worker_timeout > 0:
             raise LPVDSError(f"the worker time-out must be positive, got {worker_timeout!r} s")
         self.session = session
@@ -115,6 +116,7 @@ class ZenohSubsystems:
         self.on_event = on_event or (lambda msg: None)
         self.accepts = accepts or (lambda worker: True)   # the workers this backend may use (a replica's share)
         self.settle = settle   # wait for workers that come together before assigning (False: they are all here)
+        self.owner = owner     # the coordinator's identity: its jobs' keys are lpvds/job/OWNER/** (the ACL's)
         self.job = secrets.token_hex(16)          # 128 random bits
         self.alive: set[str] = set()
         self.excluded: set[str] = set()           # workers whose replies failed verification
@@ -223,11 +225,11 @@ class ZenohSubsystems:
 
     # -- the backend protocol ------------------------------------------------------------------
     def start(self, slices: Sequence[SubsystemData], settings: SolverSettings, layout=None) -> None:
-        """Publish the decomposition on lpvds/job/<job>/decomposition, then send every slice."""
+        """Publish the decomposition on lpvds/job/<owner>/<job>/decomposition, then send every slice."""
         self.slices, self.settings = list(slices), settings
         self.secrets = {i: secrets.token_hex(16) for i in range(len(self.slices))}  # per subsystem, 128 bits
         if layout is not None:
-            self.session.put(f"lpvds/job/{self.job}/decomposition", wire.encode_decomposition(self.job, layout))
+            self.session.put(f"lpvds/job/{self.owner}/{self.job}/decomposition", wire.encode_decomposition(self.job, layout))
         workers = self._wait_for_workers()
         if self.settle:
             workers = self._settled(workers, len(slices))

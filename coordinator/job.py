@@ -14,7 +14,7 @@ from lpvds.procs import on_stop
 
 def fit_over_zenoh(learner, demos, conf=None, *, local_workers: int = 0, worker_timeout: float = WORKER_TIMEOUT_S,
                    say: Callable[[str], None] = lambda line: None, on_progress=None,
-                   replicas: int | None = 1, audit: float = 0.0) -> float:
+                   replicas: int | None = 1, audit: float = 0.0, owner: str = "local") -> float:
     """``learner.fit_demos(demos)`` with its subsystems solved by workers over Zenoh.
 
     conf: the coordinator's zenoh.Config, reaching workers already running (they have
@@ -23,7 +23,8 @@ def fit_over_zenoh(learner, demos, conf=None, *, local_workers: int = 0, worker_
     backend's per-subsystem progress callback. replicas: R ≥ 2 solves every subsystem on R workers of
     distinct identities and takes only answers they agree on (:mod:`coordinator.replicas`); None:
     2 when two identities come, else 1 (said); audit: the fraction of the subsystems this process
-    re-solves to check the workers' answers (:mod:`coordinator.audit`; 0: none). Returns the seconds [s] spent importing the solvers
+    re-solves to check the workers' answers (:mod:`coordinator.audit`; 0: none); owner: this
+    coordinator's identity (its TLS name), under which its jobs' keys are. Returns the seconds [s] spent importing the solvers
     before forking local workers (0 without). Raises LPVDSError when no worker answers."""
     from lpvds.coordinator.backend import ZenohSubsystems
     from lpvds.coordinator.local_workers import LocalWorkers, free_loopback_port
@@ -57,13 +58,14 @@ def fit_over_zenoh(learner, demos, conf=None, *, local_workers: int = 0, worker_
         try:
             if replicas == 1:
                 backend = ZenohSubsystems(session, worker_timeout=worker_timeout, wait_for_workers=wait,
-                                          on_event=say, on_progress=on_progress, settle=workers is None)
+                                          on_event=say, on_progress=on_progress, settle=workers is None,
+                                          owner=owner)
             else:
                 from lpvds.coordinator.replicas import ReplicatedSubsystems
                 backend = ReplicatedSubsystems(session, replicas or 2, worker_timeout=worker_timeout,
                                                wait_for_workers=wait, on_event=say, on_progress=on_progress,
                                                fallback_after=2.0 if replicas is None else None,
-                                               settle=workers is None)
+                                               settle=workers is None, owner=owner)
             if audit > 0:
                 from lpvds.coordinator.audit import AuditedSubsystems
                 backend = AuditedSubsystems(backend, audit, on_event=say)

@@ -205,17 +205,16 @@ def acl_config(roles: dict[str, str]) -> dict:
 
     Each worker identity NAME may declare queryables and its liveliness token, reply, and put its
     heartbeats only under lpvds/worker/NAME/** and lpvds/worker/NAME.*/** (a worker's id is its
-    certificate name, or NAME.i for several on one machine: no identity can answer in another's place); coordinators may query lpvds/worker/**, watch and ask for worker tokens,
-    subscribe to the heartbeats, and put lpvds/job/**; everything else is denied. Zenoh matches
-    cert_common_names exactly.
+    certificate name, or NAME.i for several on one machine: no identity can answer in another's place);
+    coordinators may query lpvds/worker/**, watch and ask for worker tokens, subscribe to the heartbeats,
+    and each coordinator identity NAME put and subscribe to its own jobs' keys, lpvds/job/NAME/** (it
+    sees no other coordinator's jobs); everything else is denied. Zenoh matches cert_common_names exactly.
     """
     workers = sorted(n for n, r in roles.items() if r == "worker")
     coordinators = sorted(n for n, r in roles.items() if r == "coordinator")
     rules = [
         {"id": "coordinator-in", "permission": "allow", "flows": ["ingress"],
          "messages": ["query", "liveliness_query", "declare_liveliness_subscriber"], "key_exprs": ["lpvds/worker/**"]},
-        {"id": "coordinator-job", "permission": "allow", "flows": ["ingress", "egress"],
-         "messages": ["put", "declare_subscriber"], "key_exprs": ["lpvds/job/**"]},
         {"id": "coordinator-out", "permission": "allow", "flows": ["egress"],
          "messages": ["reply", "liveliness_token", "declare_queryable", "liveliness_query"],
          "key_exprs": ["lpvds/worker/**"]},
@@ -237,11 +236,14 @@ def acl_config(roles: dict[str, str]) -> dict:
         subjects.append({"id": f"worker.{name}", "cert_common_names": [name]})
         policies.append({"id": f"worker.{name}", "rules": [f"worker-in.{name}", f"worker-out.{name}",
                                                           "worker-beat-interest"], "subjects": [f"worker.{name}"]})
-    if coordinators:
-        subjects.append({"id": "coordinators", "cert_common_names": coordinators})
-        policies.append({"id": "coordinators", "rules": ["coordinator-in", "coordinator-job", "coordinator-out",
-                                                         "coordinator-beat-in", "coordinator-beat-out"],
-                         "subjects": ["coordinators"]})
+    for name in coordinators:   # each its own jobs' keys (coordinator.backend: lpvds/job/NAME/JOB/...)
+        rules.append({"id": f"coordinator-job.{name}", "permission": "allow", "flows": ["ingress", "egress"],
+                      "messages": ["put", "declare_subscriber"], "key_exprs": [f"lpvds/job/{name}/**"]})
+        subjects.append({"id": f"coordinator.{name}", "cert_common_names": [name]})
+        policies.append({"id": f"coordinator.{name}", "rules": ["coordinator-in", f"coordinator-job.{name}",
+                                                               "coordinator-out", "coordinator-beat-in",
+                                                               "coordinator-beat-out"],
+                         "subjects": [f"coordinator.{name}"]})
     return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects, "policies": policies}
 
 
@@ -269,7 +271,8 @@ def acl_roles(path: Path | str) -> dict[str, str]:
     except (ValueError, KeyError, TypeError):
         raise CertError(f"{path}: not an acl.json5 written by lpvds certs (move it away to start anew)") from None
     role = {"workers": "worker", "coordinators": "coordinator"}   # "workers": written before identities had their own
-    kind = lambda sid: "worker" if str(sid).startswith("worker.") else role.get(sid)  # noqa: E731
+    kind = lambda sid: ("worker" if str(sid).startswith("worker.") else  # noqa: E731
+                        "coordinator" if str(sid).startswith("coordinator.") else role.get(sid))
     return {n: kind(s.get("id")) for s in subjects if kind(s.get("id")) for n in s.get("cert_common_names", [])}
 
 

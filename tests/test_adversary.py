@@ -258,7 +258,7 @@ def test_a_resent_setup_with_other_data_does_not_replace_the_slice(router, sessi
         sent.append(job)
 
     with zenoh.open(client_conf(router)) as attacker:
-        sub = attacker.declare_subscriber("lpvds/job/*/decomposition", attack)
+        sub = attacker.declare_subscriber("lpvds/job/**/decomposition", attack)
 
         def loop():
             while not stop.is_set():

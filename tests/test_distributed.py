@@ -75,7 +75,7 @@ def test_three_workers_solve_openbox(coordinator_session, workers, openbox, in_p
             got_job.set()
 
     with zenoh.open(zenoh.Config.from_json5(zenoh_config_json(connect=[endpoint]))) as listener:
-        sub = listener.declare_subscriber("lpvds/job/*/decomposition", on_sample)
+        sub = listener.declare_subscriber("lpvds/job/**/decomposition", on_sample)
         backend = ZenohSubsystems(session, wait_for_workers=60)
         wait_for(backend, 3)
         # the listener's subscription has reached the coordinator once a put from its session arrives

@@ -87,7 +87,7 @@ def test_certs_are_v3_signed_by_the_ca_with_san_and_private_keys(certs):
     acl = zenoh.Config.from_file(str(certs / "acl.json5")).get_json("access_control")
     subjects = {s["id"]: s["cert_common_names"] for s in json.loads(acl)["subjects"]}
     assert subjects == {"worker.worker-1": ["worker-1"], "worker.worker-2": ["worker-2"],   # one subject per worker
-                        "coordinators": ["coordinator", "coordinator-2"]}
+                        "coordinator.coordinator": ["coordinator"], "coordinator.coordinator-2": ["coordinator-2"]}
     # again with a name it made: refused, nothing replaced
     before = (certs / "worker-1.pem").read_bytes()
     r = cli("certs", certs, "--name", "worker-1")
@@ -183,6 +183,13 @@ def test_shipped_acl_refuses_a_non_worker_identity_queryable(procs, certs, data,
     impostor = liar.declare_queryable("lpvds/worker/worker-1/rpc",
                                         lambda q: (asked.append("impostor"), q.reply(q.key_expr, b"fake")))
     coord = open_session(zenoh_config(connect=[ep], role="coordinator", tls=TlsFiles(certs, "coordinator")))
+    # clients outside the coordinators' region (the router forwards to them): coordinator's and coordinator-2's
+    mine = open_session(zenoh_config(connect=[ep], mode="client", tls=TlsFiles(certs, "coordinator")))
+    other = open_session(zenoh_config(connect=[ep], mode="client", tls=TlsFiles(certs, "coordinator-2")))
+    own_jobs, others_jobs = [], []   # a coordinator sees its own identity's jobs only
+    job_subs = [mine.declare_subscriber("lpvds/job/coordinator/**", lambda s: own_jobs.append(str(s.key_expr)))] + [
+        other.declare_subscriber(k, lambda s: others_jobs.append(str(s.key_expr)))   # refused by the router's ACL
+        for k in ("lpvds/job/**", "lpvds/job/coordinator/**")]
     try:
         seen = threading.Event()   # the real worker's token has reached the coordinator
         watch = coord.liveliness().declare_subscriber("lpvds/worker/worker-1", lambda _: seen.set(), history=True)
@@ -204,13 +211,20 @@ def test_shipped_acl_refuses_a_non_worker_identity_queryable(procs, certs, data,
         assert r.returncode == 0, r.stderr[-3000:]
         assert json.loads(r.stdout)["certified"] is True and "worker x" not in r.stderr
         assert asked == []  # no query ever reached the fake queryables
+        deadline = time.monotonic() + 10
+        while not own_jobs and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert own_jobs and all(k.startswith("lpvds/job/coordinator/") for k in own_jobs), own_jobs
+        assert others_jobs == []   # coordinator-2 never sees coordinator's job
     finally:
         for q in fakes:
             q.undeclare()
         fake_token.undeclare()
         impostor.undeclare()
         impostor_token.undeclare()
-        for s in (fake, sneaky, liar, coord):
+        for sub_ in job_subs:
+            sub_.undeclare()
+        for s in (fake, sneaky, liar, coord, mine, other):
             s.close()
 
 

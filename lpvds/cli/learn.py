@@ -469,7 +469,7 @@ def fit_distributed(args, learner, demos) -> None:
     args.startup_s = fit_over_zenoh(learner, demos, conf, local_workers=args.workers,
                                     worker_timeout=args.worker_timeout, say=events,
                                     on_progress=getattr(args, "on_progress", None), replicas=replicas,
-                                    audit=args.audit)
+                                    audit=args.audit, owner=(args.tls_name if args.tls and args.tls_name else "local"))
 
 
 def check_publish(args) -> None:
