@@ -237,16 +237,16 @@ def validate(demos: Demos, *, end_tolerance: float = 0.05, extent: float | None 
     """
     src = demos.source
 
-    def fail(d, field, msg):
+    def fail(d, name, msg):
         where = f"demo {d}: " if d is not None else ""
-        raise DataError(f"{src}: {where}field '{field}': {msg}")
+        raise DataError(f"{src}: {where}field '{name}': {msg}")
 
     if len(demos.x) == 0:
         fail(None, "x", "zero demos")
-    for field in ("x_dot", "t"):
-        if len(getattr(demos, field)) != len(demos.x):
-            d = min(len(getattr(demos, field)), len(demos.x))
-            fail(d, field, f"{len(getattr(demos, field))} arrays for {len(demos.x)} demos of x")
+    for name in ("x_dot", "t"):
+        if len(getattr(demos, name)) != len(demos.x):
+            d = min(len(getattr(demos, name)), len(demos.x))
+            fail(d, name, f"{len(getattr(demos, name))} arrays for {len(demos.x)} demos of x")
     x0 = np.asarray(demos.x[0])
     if x0.ndim != 2:
         fail(0, "x", f"expected shape (T, n), got {x0.shape}")
@@ -266,9 +266,9 @@ def validate(demos: Demos, *, end_tolerance: float = 0.05, extent: float | None 
             fail(d, "x_dot", f"shape {xd.shape}, expected {x.shape} like x")
         if t.shape != (len(x),):
             fail(d, "t", f"shape {t.shape}, expected ({len(x)},) like x")
-        for field, a in (("t", t), ("x", x), ("x_dot", xd)):
+        for name, a in (("t", t), ("x", x), ("x_dot", xd)):
             if (msg := _nonfinite(a)) is not None:
-                fail(d, field, msg)
+                fail(d, name, msg)
         if (steps := np.diff(t) <= 0).any():
             i = int(np.argmax(steps))
             fail(d, "t", f"not strictly increasing ({int(steps.sum())} steps <= 0, first at "

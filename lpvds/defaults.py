@@ -14,6 +14,9 @@ P_INIT = "lyapunov"
 TERMINAL_RADIUS = 0.7
 #: what the mixture activations read: "own" or "inputs" (SolverSettings.gating)
 GATING = "own"
+#: the negotiation's ADMM penalty ρ, which each subsystem's proximal term uses too (SolverSettings.rho,
+#: NegotiationSettings.rho)
+RHO = 0.3
 #: the most supply-rate negotiation rounds (lpvds.negotiation.NegotiationSettings.max_rounds)
 MAX_ROUNDS = 6
 #: the most training samples, evenly thinned (lpvds.preprocessing)

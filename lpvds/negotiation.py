@@ -30,7 +30,7 @@ from lpvds.composition import BudgetProjection, composition_matrix, small_gain_b
 from lpvds.layout import Layout
 from lpvds.constraints import Interval, check_settings
 from lpvds.errors import SettingsError
-from lpvds.subsystem import SolverSettings, SubsystemSolution
+from lpvds.subsystem import SubsystemSolution
 
 
 @dataclass(frozen=True)
@@ -92,7 +92,7 @@ class NegotiationResult:
 
 @dataclass(frozen=True)
 class NegotiationSettings:
-    """max_rounds: proposal rounds; rho: ADMM penalty (the subsystems' SolverSettings.rho, whose default is this one's);
+    """max_rounds: proposal rounds; rho: ADMM penalty (the subsystems' SolverSettings.rho; both default to lpvds.defaults.RHO);
     tol: stop when a certification improves the fit by less than this (relative);
     certify_every: rounds between certifications (default: only the last round; an intermediate
     one costs a round of solves and lets ``tol`` stop early); budget_scale: first small-gain budgets, relative
@@ -104,7 +104,7 @@ class NegotiationSettings:
     than one maximal clique; :func:`lpvds.composition.use_chordal`)."""
 
     max_rounds: int = defaults.MAX_ROUNDS
-    rho: float = SolverSettings.rho
+    rho: float = defaults.RHO
     tol: float = 0.01
     certify_every: int = 6
     budget_scale: float = 0.1

@@ -60,7 +60,7 @@ class SolverSettings:
     n_components: int | str = defaults.N_COMPONENTS
     seed: int = 0
     d_max: float = 10.0
-    rho: float = 0.3   # the negotiation's ADMM penalty ρ (NegotiationSettings.rho is this default)
+    rho: float = defaults.RHO   # the negotiation's ADMM penalty ρ (NegotiationSettings.rho has the same default)
     xi_terminal: float | None = None
     terminal_radius: float = defaults.TERMINAL_RADIUS
     gating: str = defaults.GATING

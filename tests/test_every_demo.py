@@ -15,7 +15,6 @@ pytest.importorskip("pinocchio")
 
 from lpvds.data import load_demos  # noqa: E402
 from lpvds.learner import LPVDS  # noqa: E402
-from lpvds.runtime.recordings import write_recording  # noqa: E402
 
 
 #: the README's commands for these recordings, run as typed

@@ -7,7 +7,6 @@ import pytest
 
 from lpvds import LPVDS
 from lpvds.data import load_franka_csv
-from lpvds.errors import DataError
 from lpvds.limits import PANDA_Q_MAX
 
 TARGET = np.array([0.0, -0.3, 0.0, -2.2, 0.0, 1.9, 0.8])
