@@ -93,7 +93,7 @@ class ZenohSubsystems:
     after its worker last delivered (default 30 × worker_timeout); wait_for_workers [s] before a
     job without any live worker fails; accepts(worker id) -> bool: the workers it may use (all by
     default; a replica's share, :mod:`coordinator.replicas`); settle: before assigning, wait until
-    no new worker has come for 0.5 s (at most 3 s) when there are fewer workers than subsystems (False:
+    no new worker has come for 1 s (at most 5 s) when there are fewer workers than subsystems (False:
     they are all here already); owner: the coordinator's identity (its TLS name; "local" without), under
     which its jobs' keys are; on_event(str) hears about losses and re-sends;
     on_progress(SolveProgress) hears, every progress_every [s] of a call that lasts longer, how
@@ -212,7 +212,7 @@ class ZenohSubsystems:
                              f"start some with `lpvds worker --connect ENDPOINT`, or learn with --workers N")
         return workers
 
-    def _settled(self, workers: list[str], n: int, quiet_s: float = 0.5, most_s: float = 3.0) -> list[str]:
+    def _settled(self, workers: list[str], n: int, quiet_s: float = 1.0, most_s: float = 5.0) -> list[str]:
         """The live workers once their set has not changed for quiet_s [s] (at most most_s after the first
         came), when there are more subsystems (n) than workers: workers that start together all get work,
         not all of it the first to announce itself."""

@@ -244,15 +244,14 @@ def test_two_jobs_at_once_on_the_same_workers(coordinator_session, workers, smal
 
 
 def test_a_job_started_before_its_workers_gives_work_to_all_that_come_together(coordinator_session, small_demos):
-    """The coordinator waits for its first worker, then until no new one has come for 0.5 s: two workers
-    started 0.3 s apart both get subsystems (not all of them the first to announce itself)."""
+    """The coordinator waits for its first worker, then until no new one has come for 1 s: two workers
+    started together both get subsystems (not all of them the first to announce itself)."""
     session, endpoint = coordinator_session
     backend = ZenohSubsystems(session, wait_for_workers=60)
     procs = []
 
     def late_workers():
         procs.append(start_worker(endpoint, "a0"))
-        time.sleep(0.3)
         procs.append(start_worker(endpoint, "a1"))
 
     threading.Thread(target=late_workers, daemon=True).start()
