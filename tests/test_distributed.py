@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import signal
 import subprocess
 import sys
@@ -265,3 +266,33 @@ def test_a_job_started_before_its_workers_gives_work_to_all_that_come_together(c
             p.wait(10)
     assert est.certificate_.certified
     assert set(backend.assignment.values()) == {"a0", "a1"}, backend.assignment
+
+
+def test_a_sole_worker_frozen_mid_job_is_a_time_out_exit_4(tmp_path):
+    """SIGSTOP on the only worker while it holds the job's subsystems: its link lapses, no other worker comes,
+    and `lpvds learn` exits 4 (the worker time-out), not 2 (bad input), writing no model."""
+    ep = f"tcp/127.0.0.1:{free_loopback_port()}"
+    worker = subprocess.Popen([sys.executable, "-m", "lpvds.cli", "worker", "--listen", ep, "--id", "only"],
+                              stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    learn = None
+    try:
+        assert "ready" in worker.stdout.readline()
+        learn = subprocess.Popen([sys.executable, "-m", "lpvds.cli", "learn", str(OPENBOX), "--connect", ep,
+                                  "--layout", "per-joint", "--worker-timeout", "2", "--out", str(tmp_path / "m.npz")],
+                                 stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        seen = []
+        for line in learn.stdout:
+            seen.append(line)
+            if "ready on worker only" in line:
+                os.kill(worker.pid, signal.SIGSTOP)
+                break
+        rest = learn.communicate(timeout=120)[0]
+        out = "".join(seen) + rest
+        assert learn.returncode == 4, out[-3000:]
+        assert "no other worker" in out and not (tmp_path / "m.npz").exists()
+    finally:
+        os.kill(worker.pid, signal.SIGCONT)
+        worker.terminate()
+        worker.wait(10)
+        if learn is not None and learn.poll() is None:
+            learn.kill()
