@@ -124,7 +124,8 @@ class NegotiationSettings:
 
 #: The range of every numeric NegotiationSettings field.
 NEGOTIATION_CONSTRAINTS = {
-    "max_rounds": Interval(1, None, "left", "the most negotiation rounds", integer=True),
+    "max_rounds": Interval(0, None, "left", "the most negotiation rounds (0: the first proposal, certified)",
+                           integer=True),
     "rho": Interval(0, None, "neither", "the ADMM penalty ρ"),
     "certify_every": Interval(1, None, "left", "rounds between certifications", integer=True),
     "budget_scale": Interval(0, None, "neither", "the first budgets, relative to the data's rate"),

@@ -21,7 +21,7 @@ def test_solver_settings_refuse_a_value_out_of_range(name, value):
     assert isinstance(e.value, ValueError) and e.value.parameter == name and name in str(e.value)
 
 
-@pytest.mark.parametrize("name, value", [("max_rounds", 0), ("rho", -1.0), ("relaxation", 2.0), ("eps", 0.0)])
+@pytest.mark.parametrize("name, value", [("max_rounds", -1), ("rho", -1.0), ("relaxation", 2.0), ("eps", 0.0)])
 def test_negotiation_settings_refuse_a_value_out_of_range(name, value):
     with pytest.raises(SettingsError, match=name):
         NegotiationSettings(**{name: value})

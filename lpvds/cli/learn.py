@@ -248,6 +248,10 @@ def make_signer(args):
     return Signer(files.cert, files.key)
 
 
+#: the learner's parameters whose flag is not the parameter's name
+FLAGS = {"max_rounds": "--rounds", "n_components": "--components"}
+
+
 def make_learner(args):
     """The LPVDS that ``learn``'s flags describe (its layout may still be None: the default, chosen from the demos)."""
     from lpvds.learner import LPVDS
@@ -280,8 +284,8 @@ def cmd_learn(args) -> int:
     try:
         learner.solver_settings()   # every setting in its range (ξ > 0, ...) before any work
     except SettingsError as e:
-        raise SettingsError(f"--{e.parameter.replace('_', '-')} {e.value}: {e.requirement}", e.parameter, e.value,
-                            e.requirement) from None
+        flag = FLAGS.get(e.parameter, "--" + e.parameter.replace("_", "-"))
+        raise SettingsError(f"{flag} {e.value}: {e.requirement}", e.parameter, e.value, e.requirement) from None
     t0 = time.perf_counter()
     kw = {}
     if args.target:
