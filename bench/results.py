@@ -16,7 +16,8 @@ import re
 import sys
 from pathlib import Path
 
-RESULTS = Path(__file__).resolve().parent / "RESULTS.md"
+#: the file the benches write: bench/RESULTS.md, or $LPVDS_RESULTS when set (the tests' runs write elsewhere)
+RESULTS = Path(os.environ.get("LPVDS_RESULTS") or Path(__file__).resolve().parent / "RESULTS.md")
 HEAD = "# Measured results\n\nWritten by the benches under `bench/` (each section by the command it names).\n"
 
 

@@ -56,7 +56,7 @@ def _bench_module():
 
 def sh(cmd: str, cwd: Path, timeout: float = 120) -> subprocess.CompletedProcess:
     env = dict(os.environ, PATH=f"{Path(sys.executable).parent}{os.pathsep}{os.environ.get('PATH', '')}",
-               TELEMETRY_ENABLED="false")
+               TELEMETRY_ENABLED="false", LPVDS_RESULTS=str(cwd / "RESULTS.md"))   # never the repository's file
     env.pop("LPVDS_LASA_DIR", None)
     return subprocess.run(["bash", "-c", cmd], cwd=cwd, env=env, capture_output=True, text=True, timeout=timeout)
 
@@ -297,6 +297,7 @@ def test_all_30_real_shapes(tmp_path, monkeypatch):
     mean = {m: np.mean([row["fit_f"] for row in rows if row["method"] == m]) for m in METHODS}
     assert mean["mono-dir"] < 0.6 * mean["monolithic"], mean
     assert len(list((tmp_path / "lasa-bench").glob("*.png"))) == 30
+    assert "## LASA handwriting, 30 shapes" in (tmp_path / "RESULTS.md").read_text()   # its table, not in the repository
 
 
 # -- the levers the benchmark uses (lpvds.mixture, lpvds.subsystem) -------------------------------
