@@ -14,8 +14,8 @@ from lpvds.procs import on_stop
 
 def fit_over_zenoh(learner, demos, conf=None, *, local_workers: int = 0, worker_timeout: float = WORKER_TIMEOUT_S,
                    say: Callable[[str], None] = lambda line: None, on_progress=None,
-                   replicas: int | None = 1, audit: float = 0.0, owner: str = "local") -> float:
-    """``learner.fit_demos(demos)`` with its subsystems solved by workers over Zenoh.
+                   replicas: int | None = 1, audit: float = 0.0, owner: str = "local", fit=None) -> float:
+    """``learner.fit_demos(demos)`` (or ``fit()``, e.g. an update) with its subsystems solved by workers over Zenoh.
 
     conf: the coordinator's zenoh.Config, reaching workers already running (they have
     ``worker_timeout`` seconds [s] to appear); None: start ``local_workers`` worker processes on a
@@ -76,7 +76,7 @@ def fit_over_zenoh(learner, demos, conf=None, *, local_workers: int = 0, worker_
                                           "waiting for workers (they are given work as they come)"))
             learner.backend = backend
             try:
-                learner.fit_demos(demos)
+                (fit or (lambda: learner.fit_demos(demos)))()
             finally:
                 backend.close()
         except BaseException:

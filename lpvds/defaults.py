@@ -30,3 +30,6 @@ WORKER_TIMEOUT_S = 10.0
 S_MAX = 10.0
 S_MAX_RAISED = 100.0
 PEAK_RELAXED = 1.2
+#: an update keeps a subsystem's solution when the demos added and dropped leave at most this fraction of its
+#: velocity energy unexplained by it (:mod:`lpvds.update`)
+UPDATE_TOL = 1e-3

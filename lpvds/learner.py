@@ -33,10 +33,13 @@ from lpvds.metrics import mse, relative_error
 from lpvds.model import Model, SubsystemModel
 from lpvds.negotiation import NegotiationSettings, RoundReport, SolveRequest, negotiate
 from lpvds.principal import is_principal, principal_layout, requested_modes
-from lpvds.preprocessing import MAX_POINTS, TrainingSet, training_set
+from lpvds.lineage import DemoRecord
+from lpvds.preprocessing import MAX_POINTS, TrainingSet, training_set, training_stride
 from lpvds.speed import PEAK_RELAXED, SpeedSettings, fit_speed
 from lpvds.subsystem import SolverSettings, SubsystemData, SubsystemSolution, SubsystemSolver
-from lpvds.verify import check_model_fit, data_digest
+from lpvds.subsystem import lmi_max_eig
+from lpvds.update import UPDATE_TOL, plan_update
+from lpvds.verify import check_model_fit, data_digest, decay_rates, subsystem_fit
 
 METHODS = ("compositional", "monolithic", "coupled", "lstsq")
 #: The ranges of the learner's own numeric settings (the solver's are SolverSettings', the negotiation's
@@ -316,6 +319,106 @@ class LPVDS(RegressorMixin, BaseEstimator):
         self.n_features_in_ = demos.n
         return self._fit(demos, time.perf_counter())
 
+    def update(self, parent: Model, added: Demos | None = None, *, drop: Sequence[str] = (),
+               tol: float = UPDATE_TOL) -> "LPVDS":
+        """Learn ``parent`` again from its own demos (:attr:`Model.demos`) with ``added``'s joined (those it
+        already has are not added twice) and those labelled ``drop`` removed, in its scaling and layout:
+        only the subsystems the change touches beyond ``tol`` (:mod:`lpvds.update`) are solved again
+        (through this learner's backend, warm-started from the parent: its supply rate as their budget,
+        its P where subsystems read one another); the others keep their (A, B, P, D). The μ-LMI, the speed
+        factor and the check are redone. Construct the learner with ``LPVDS(**LPVDS.settings_of(parent))``
+        to learn as the parent did. After it: what ``fit`` sets, and ``update_`` (the
+        :class:`lpvds.update.UpdatePlan`), ``resolved_subsystems_``. DataError (a ValueError) when the
+        data do not match the parent (coordinates, joints, robot, attractor) or it records no demos."""
+        t_start = time.perf_counter()
+        if self.method not in ("compositional", "monolithic"):
+            raise SettingsError(f"an update solves subsystems one by one: method {self.method!r} solves them all "
+                                f"at once; learn again instead", "method", self.method)
+        self.solver_settings()
+        t_imports = import_solvers()
+        t_start += t_imports
+        plan = plan_update(parent, added, drop, tol=tol)
+        settings, negotiation = self.solver_settings()
+        self.selection_ = self.auto_layout_ = self.principal_ = None
+        self.still_subsystems_ = ()
+        demos = plan.record.to_demos(parent.target, parent.names, robot=(parent.provenance or {}).get("robot", ""))
+        # the record is already thinned (each demo's last sample kept on top): thinned again only beyond that
+        stride = training_stride(demos.n_samples - demos.n_demos, self.max_points)
+        ts = training_set(demos, scaling=parent.scaling, stride=stride)
+        layout = parent.layout
+        slices = subsystem_slices(layout, ts)
+        t_data = time.perf_counter()
+        self.fallback_ = None
+        resolved = plan.resolved
+        sols: list = [None] * len(slices)
+        for i, (part, d) in enumerate(zip(parent.parts, slices)):   # kept: their fit on the new training set
+            if i not in resolved:
+                sols[i] = SubsystemSolution(part.A, part.B, part.P, part.D,
+                                            subsystem_fit(d, part.mixture, part.A, part.B, settings.ridge),
+                                            lmi_max_eig(part.A, part.B, part.P, part.D, decay_rates(part.mixture, settings)),
+                                            0.0, part.mixture)
+        setup_s = [0.0] * len(slices)
+        t_mix = time.perf_counter()
+        coupled = self.method == "compositional" and len(slices) > 1 and any(sub.reads for sub in layout.subsystems)
+        rounds: list = []
+        if coupled and len(resolved) == len(slices):   # every subsystem touched: negotiated as a fit does
+            sols, rounds, t_mix, setup_s = self._solve(layout, slices, ts, settings, negotiation)
+        elif resolved:
+            try:
+                answers, t_mix, sub_setup = self._resolve(parent, layout, [slices[i] for i in resolved], resolved,
+                                                          settings, negotiation)
+                for i, sol, st in zip(resolved, answers, sub_setup or [0.0] * len(resolved)):
+                    sols[i], setup_s[i] = sol, st
+            except SolverError as e:   # the parent's budgets do not fit the new data: negotiate all of them
+                self.fallback_ = (f"{e}: under the model's supply rates; every subsystem negotiated again instead")
+                sols, rounds, t_mix, setup_s = self._solve(layout, slices, ts, settings, negotiation)
+                resolved = list(range(len(slices)))
+        t_solve = time.perf_counter()
+        self.update_, self.resolved_subsystems_ = plan, resolved
+        from lpvds.signing import digest
+        lineage = {"parent_sha256": digest(parent.to_arrays()).hex(), "parent_source": (parent.provenance or {}).get("source"),
+                   "generation": int(((parent.provenance or {}).get("lineage") or {}).get("generation", 0)) + 1,
+                   "added": list(plan.added), "dropped": list(plan.dropped), "resolved_subsystems": resolved,
+                   "changes": [c.change for c in plan.changes], "tol": tol}
+        prov = {"source": plan.record.source, "lineage": lineage,
+                "notes": [f"updated from a model of {lineage['parent_source']}"]}
+        for k in ("chain", "load"):
+            if k in (parent.provenance or {}):
+                prov[k] = parent.provenance[k]
+        return self._finish(demos, ts, layout, slices, sols, rounds, settings, setup_s,
+                            (t_start, t_imports, t_data, t_mix, t_solve),
+                            plan.record.thinned(stride), prov)
+
+    def partial_fit_demos(self, demos: Demos, *, drop: Sequence[str] = ()) -> "LPVDS":
+        """:meth:`update` of this learner's own model by ``demos`` (scikit-learn's partial_fit, for demos)."""
+        self._check_fitted()
+        return self.update(self.model_, demos, drop=drop)
+
+    def _resolve(self, parent: Model, layout: Layout, slices, indices, settings: SolverSettings,
+                 negotiation: NegotiationSettings):
+        """Solve the subsystems ``indices`` of ``layout`` again (their ``slices``) under the parent's composing
+        supply rates: (answers, when their mixtures were done [perf_counter s], their set-up times [s])."""
+        own_backend = self.backend is None
+        backend = LocalSubsystems() if own_backend else self.backend
+        whole = self.method == "monolithic" or len(layout.subsystems) == 1
+        coupled = any(s.reads for s in layout.subsystems)
+        requests = []
+        for j, i in enumerate(indices):
+            sub, part = layout.subsystems[i], parent.parts[i]
+            if whole or not coupled:   # as a fit solves them: −eps I composes whatever the others are
+                cap = -negotiation.eps * np.eye(sub.n + sub.p)
+                requests.append(SolveRequest(j, 0, cap, cap, None, self.refine_p))
+            else:                      # D_i ⪯ the parent's D_i: the parent's μ still composes them
+                requests.append(SolveRequest(j, 0, part.D, part.D, part.P, self.refine_p))
+        try:
+            backend.start(slices, settings, None)
+            t_mix = time.perf_counter()
+            answers = list(backend(requests))
+        finally:
+            if own_backend:
+                backend.close()
+        return answers, t_mix, list(getattr(backend, "setup_s", []))
+
     def _validate(self, X, X_dot=None, *, reset: bool):
         """X (and X_dot) as float arrays, through scikit-learn's checks (dense, 2-D, finite, width =
         n_features_in_ unless reset); its ValueErrors become DataErrors that name the widths."""
@@ -470,6 +573,38 @@ class LPVDS(RegressorMixin, BaseEstimator):
             slices = subsystem_slices(layout, ts)
             sols, rounds, t_mix, setup_s = self._solve(layout, slices, ts, settings, negotiation)
         t_solve = time.perf_counter()
+        return self._finish(demos, ts, layout, slices, sols, rounds, settings, setup_s,
+                            (t_start, t_imports, t_data, t_mix, t_solve),
+                            DemoRecord.of(demos, training_stride(demos.n_samples, self.max_points)),
+                            {"source": demos.source, "notes": list(demos.notes),
+                             "selection": None if self.selection_ is None else self.selection_.describe()})
+
+    def recorded_settings(self, settings: SolverSettings) -> dict:
+        """The settings a model records (``provenance["settings"]``) so that an update learns as this fit
+        did: the learner's own, with the mixture, K bound and P the selection chose."""
+        keep = ("method", "n_components", "xi", "max_points", "max_rounds", "seed", "check_samples", "refine_p",
+                "xi_terminal", "terminal_radius", "speed", "speed_max", "gating")
+        return {**{k: getattr(self, k) for k in keep}, "mixture": settings.mixture, "k_max": settings.k_max,
+                "p_init": settings.p_init}
+
+    @staticmethod
+    def settings_of(model: Model) -> dict:
+        """The learner settings (constructor keywords) ``model`` was learned with, as it records them
+        (files written before the record: what their provenance says, defaults for the rest)."""
+        prov = model.provenance or {}
+        recorded = dict(prov.get("settings") or {})
+        if not recorded:
+            recorded = {k: prov[k] for k in ("method", "xi_terminal", "terminal_radius", "gating", "mixture", "k_max",
+                                              "p_init", "max_points") if k in prov}
+            recorded["xi"] = model.xi
+        params = LPVDS().get_params(deep=False)
+        return {k: v for k, v in recorded.items() if k in params}
+
+    def _finish(self, demos: Demos, ts: TrainingSet, layout: Layout, slices, sols, rounds, settings: SolverSettings,
+                setup_s, times, record: DemoRecord, provenance: dict) -> "LPVDS":
+        """The model from the subsystems' solutions: μ-LMI, the speed factor, the independent check, and
+        every attribute ``fit`` sets. times: (start, imports [s], data, mixtures, solves done) [perf_counter s]."""
+        t_start, t_imports, t_data, t_mix, t_solve = times
         Ds = [s.D for s in sols]
         mu = solve_mu(layout, Ds)[0] if self.method != "lstsq" else np.ones(len(sols))
 
@@ -477,11 +612,12 @@ class LPVDS(RegressorMixin, BaseEstimator):
         model = Model(ts.scaling, layout, parts, mu, self.xi, tuple(demos.names),
                       provenance={"source": demos.source, "method": self.method, "layout": layout.name,
                                   "n_components": [p.mixture.n_components for p in parts],
-                                                                    "rounds": len(rounds), "samples": len(ts.x), "notes": list(demos.notes),
+                                  "rounds": len(rounds), "samples": len(ts.x), "notes": [],
                                   "xi_terminal": self.xi_terminal, "terminal_radius": self.terminal_radius,
                                   "gating": settings.gating, "mixture": settings.mixture,
                                   "k_max": settings.k_max, "p_init": settings.p_init,
-                                  "selection": None if self.selection_ is None else self.selection_.describe()})
+                                  "selection": None, "settings": self.recorded_settings(settings), **provenance},
+                      demos=record)
         # the assembled model's fit on the full training set must be the sum the subsystems reported
         self.model_fit_ = check_model_fit(model, ts, sols, settings.ridge)
         x_all = np.concatenate(demos.x)

@@ -20,7 +20,8 @@ the range of log r (r = −V̇/V of f, 1/s) its K splines span, or ``speed.gate.
 state (:class:`lpvds.speed.SpeedFactor`); ``speed.peak`` (1,), the demonstrations' peak speed it was fitted
 against [data unit/s]. Optional in ``meta``:
 ``exact``, the exact proof ``lpvds learn`` ran (:class:`lpvds.exact.ExactResult`, ``proved`` true or
-false; files without it: not run). Optional: ``signature`` and ``signer``, a coordinator's signature of every
+false; files without it: not run). Optional: ``demos.*`` and ``demos`` in ``meta``, the demonstrations it
+was learned from (:mod:`lpvds.lineage`; a file without them cannot be updated). Optional: ``signature`` and ``signer``, a coordinator's signature of every
 other field and its certificate (:mod:`lpvds.signing`).
 """
 
@@ -39,6 +40,7 @@ from lpvds.atomic import atomic_file
 from lpvds.errors import ModelFileError
 from lpvds.field import PaddedField
 from lpvds.layout import Layout, Subsystem
+from lpvds.lineage import DemoRecord
 from lpvds.mixture import Mixture, gate_input
 from lpvds.preprocessing import Scaling, basis_problem
 from lpvds.speed import SpeedFactor, decay_rate
@@ -96,6 +98,7 @@ class Model:
     provenance: dict = field(default_factory=dict)
     speed: SpeedFactor | None = None      # σ(V) of ẋ = σ f; None: σ ≡ 1
     exact: dict | None = None             # lpvds.exact.ExactResult.to_dict() of `lpvds learn`; None: not run
+    demos: DemoRecord | None = None       # the demos it was learned from (lpvds.lineage); None: not recorded
 
     @property
     def n(self) -> int:
@@ -225,7 +228,17 @@ class Model:
     def save(self, path: str | os.PathLike, signer=None) -> Path:
         """Write atomically (temporary file in the same folder, then rename); with ``signer`` (a
         :class:`lpvds.signing.Signer`) signed: ``lpvds check --trust CA`` then refuses any edit."""
+        arrays = self.to_arrays()
+        if signer is not None:
+            arrays.update(signer.sign(arrays))
         path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with atomic_file(path) as fh:   # a file object: np.savez adds no ".npz"
+            np.savez(fh, **arrays)
+        return path
+
+    def to_arrays(self) -> dict:
+        """The model file's fields (module docstring), unsigned: name → array."""
         arrays = {"target": self.scaling.target, "scale": self.scaling.scale, "mu": np.asarray(self.mu, float)}
         if self.scaling.basis is not None:
             arrays["basis"] = self.scaling.basis
@@ -241,13 +254,11 @@ class Model:
                 "certificate": self.certificate, "provenance": self.provenance}
         if self.exact is not None:
             meta["exact"] = self.exact
+        if self.demos is not None:
+            demo_arrays, meta["demos"] = self.demos.to_arrays()
+            arrays.update(demo_arrays)
         arrays["meta"] = np.array(json.dumps(meta, default=_json_default))
-        if signer is not None:
-            arrays.update(signer.sign(arrays))
-        path.parent.mkdir(parents=True, exist_ok=True)
-        with atomic_file(path) as fh:   # a file object: np.savez adds no ".npz"
-            np.savez(fh, **arrays)
-        return path
+        return arrays
 
     @classmethod
     def load(cls, path: str | os.PathLike) -> "Model":
@@ -298,6 +309,7 @@ class Model:
                 raise ModelFileError(f"{path}: field basis {problem}")
             # optional: files without a speed factor (older ones) run with σ ≡ 1
             speed = SpeedFactor.from_arrays(a) if ("speed.pace" in a or "speed.range" in a) else None
+            demos = DemoRecord.from_arrays(a, meta.get("demos") or {}, n) if "demos.lengths" in a else None
         except ModelFileError:
             raise
         except KeyError as e:
@@ -306,7 +318,7 @@ class Model:
             raise ModelFileError(f"{path}: inconsistent model file ({e})") from None
         return cls(Scaling(a["target"], a["scale"], basis), layout, parts, a["mu"], float(meta["xi"]),
                    tuple(meta.get("names", ())), meta.get("certificate", {}), meta.get("provenance", {}), speed,
-                   _exact_record(path, meta.get("exact")))
+                   _exact_record(path, meta.get("exact")), demos)
 
 
 def _exact_record(path, rec):

@@ -105,18 +105,27 @@ def safe_scale(scale: np.ndarray, target: np.ndarray | None = None) -> np.ndarra
     return scale
 
 
-def training_set(demos, *, max_points: int = MAX_POINTS, basis: np.ndarray | None = None) -> TrainingSet:
+def training_stride(n_samples: int, max_points: int = MAX_POINTS) -> int:
+    """s: a training set keeps every s-th sample of each demo (and its last) of ``n_samples`` in all."""
+    return max(1, int(np.ceil(n_samples / max_points)))
+
+
+def training_set(demos, *, max_points: int = MAX_POINTS, basis: np.ndarray | None = None,
+                 scaling: Scaling | None = None, stride: int | None = None) -> TrainingSet:
     """Shift, turn onto ``basis`` (:class:`Scaling`; None: none) and scale ``demos`` (a :class:`lpvds.data.Demos`);
     with a basis, each direction's spread is floored at MODE_SPREAD_FLOOR × the largest; a coordinate that never
     moves gets a safe scale (:func:`safe_scale`). Keeps at most ``max_points``
-    samples by taking every s-th sample of each demo (the final sample of each demo is kept)."""
-    total = demos.n_samples
-    stride = max(1, int(np.ceil(total / max_points)))
+    samples by taking every s-th sample of each demo (the final sample of each demo is kept). ``scaling``: use
+    this one (a model's, for an update) instead of the demos' own (``basis`` is then the scaling's); ``stride``:
+    every stride-th sample instead (max_points unused)."""
+    stride = training_stride(demos.n_samples, max_points) if stride is None else int(stride)
     xs, vs, ids = [], [], []
     for d, (x, v) in enumerate(zip(demos.x, demos.x_dot)):
         keep = np.unique(np.r_[np.arange(0, len(x), stride), len(x) - 1])
         xs.append(x[keep]); vs.append(v[keep]); ids.append(np.full(len(keep), d))
     q, q_dot = np.concatenate(xs), np.concatenate(vs)
+    if scaling is not None:
+        return TrainingSet(scaling.to_scaled(q), scaling.velocity_to_scaled(q_dot), np.concatenate(ids), scaling)
     target = np.asarray(demos.target, dtype=float)
     d = q - target if basis is None else (q - target) @ basis
     scale = np.sqrt(np.mean(d ** 2, axis=0))  # spread about the target

@@ -194,6 +194,7 @@ class Runtime:
         self.reached = False
         self.accepted = 1
         self.refused = 0
+        self.recorder = None             # a runtime.corrections.CorrectionRecorder: pushes kept as demonstrations
 
     @property
     def target(self) -> np.ndarray:
@@ -272,6 +273,8 @@ class Runtime:
                          f"at t = {sw.t:.3f} s, ‖q̇‖ {sw.speed:.3g} rad/s, {sw.distance:.3g} rad from its target")
         self.tau = tau
         ext = self.push_tau if self.t < self.push_until else None
+        if self.recorder is not None:
+            self.recorder.step(self.t, self.q, self.v, None if ext is None else (ext, self.push_until), self.field)
         if self.sampling and k % self.log_every == 0:
             self.samples.append((self.t, self.q.copy(), tau.copy(), float(np.linalg.norm(self.q - self.target))))
         self.q, self.v = advance(self.robot, self.q, self.v, tau, self.dt, ext)
@@ -731,11 +734,13 @@ def publish_model(session, name: str, model, *, seq: int, source: str, wait_s: f
 
 def run(session, name: str, robot, stop: threading.Event, *, start=None, seconds: float | None = None,
         pace: bool = True, rec=None, meshes: str = "light", say=print, n_samples: int = CHECK_SAMPLES,
-        ds_rate: float = 200.0, blend_s: float = BLEND_S, allow_uncertified: bool = False, trust=None) -> dict | None:
+        ds_rate: float = 200.0, blend_s: float = BLEND_S, allow_uncertified: bool = False, trust=None,
+        corrections=None) -> dict | None:
     """The runtime process's work: wait for a first certified model on lpvds/model/NAME, start the
     robot at rest at ``start`` (an int: that demo start of the first model; an array: a joint
     configuration (n,) [rad]; None: demo start 0), and run the loop until ``stop`` or ``seconds`` [s]
-    of simulated time; ds_rate [Hz], blend_s [s] as :class:`Runtime`. Returns Runtime.summary()
+    of simulated time; ds_rate [Hz], blend_s [s] as :class:`Runtime`; corrections: a folder where every push
+    is recorded as a demonstration (:mod:`runtime.corrections`). Returns Runtime.summary()
     (None when stopped before a model came)."""
     first: queue.Queue = queue.Queue()
     logger = LiveLogger(rec, robot, robot.nq, meshes=meshes) if rec is not None else None
@@ -776,6 +781,10 @@ def run(session, name: str, robot, stop: threading.Event, *, start=None, seconds
         rt = Runtime(robot, q0, field_of(inc.model, inc.seq, inc.source, None, inc.chain), ds_rate=ds_rate,
                      blend_s=blend_s, say=say)
         link.runtime = rt
+        if corrections is not None:
+            from lpvds.runtime.corrections import CorrectionRecorder
+            rt.recorder = CorrectionRecorder(corrections, robot, dt=rt.dt, say=say)
+            say(f"recording every push as a correction in {corrections} (lpvds learn {corrections} --update MODEL)")
         link.accept = lambda inc, starts: rt.inbox.put(("model", inc))
         while not first.empty():
             rt.inbox.put(("model", first.get()[0]))
@@ -786,7 +795,10 @@ def run(session, name: str, robot, stop: threading.Event, *, start=None, seconds
             + ("paced to wall-clock time" if pace else "as fast as possible"))
         rt.run(stop, seconds=seconds, pace=pace)
         rt.accepted, rt.refused = link.accepted, link.refused
-        return rt.summary()
+        if rt.recorder is not None:
+            rt.recorder.close()
+        return {**rt.summary(), **({} if rt.recorder is None else
+                                   {"corrections": [str(p) for p in rt.recorder.written]})}
     finally:
         link.publish_status("stopped")
         link.close()

@@ -35,12 +35,13 @@ def test_readme_first_lines_are_the_two_setup_commands():
 def _commands_tests_run() -> list[str]:
     """The README commands that other tests run as typed (each test keeps them in a constant)."""
     import importlib
-    netns, packaging, speed, anyarm, lasa, hygiene, live, pictures, grasp, multilimb, every = (
+    netns, packaging, speed, anyarm, lasa, hygiene, live, pictures, grasp, multilimb, every, update, corrections = (
         importlib.import_module(m) for m in (
             "test_netns", "test_packaging", "test_speed", "test_anyarm", "test_lasa", "test_cli_hygiene",
-            "test_live_solve", "test_pictures", "test_grasp", "test_multilimb", "test_every_demo"))
+            "test_live_solve", "test_pictures", "test_grasp", "test_multilimb", "test_every_demo", "test_update",
+            "test_corrections"))
     return [*netns.README.values(), packaging.README_BUILD, packaging.README_BASE, packaging.README_ALL,
-            packaging.README_DEPLOY, *speed.README_COMMANDS, *anyarm.README, *every.README,
+            packaging.README_DEPLOY, *speed.README_COMMANDS, *anyarm.README, *every.README, *update.README, *corrections.DOCS,
             lasa.MAKE_SYNTHETIC, lasa.BENCH, lasa.LEARN, lasa.PLOT, lasa.INSTALL_REAL, lasa.BENCH_REAL, lasa.BENCH_ALL,
             *WHAT_YOU_GET, *hygiene.README_COMMANDS,
             *live.README_LIVE.values(), *pictures.README_SAVED,

@@ -248,6 +248,39 @@ def make_signer(args):
     return Signer(files.cert, files.key)
 
 
+def load_parent(args, learner):
+    """The model ``--update MODEL`` names (None without it), the learner set to learn as it was learned;
+    LPVDSError (exit 2, before any work) for a flag an update cannot honour or a file that is no model."""
+    if getattr(args, "update", None) is None:
+        if args.drop:
+            raise LPVDSError("--drop K,... leaves out demos of the model --update MODEL names: give --update")
+        return None
+    from lpvds.learner import LPVDS
+    from lpvds.model import Model
+    if args.layout is not None:
+        raise LPVDSError(f"--layout {args.layout} with --update: an update keeps the model's layout "
+                         f"(learn again without --update for another)")
+    if args.save_layout is not None:
+        raise LPVDSError("--save-layout with --update: the update keeps the model's layout")
+    if args.method != "compositional":
+        raise LPVDSError(f"--method {args.method} with --update: an update keeps the model's method")
+    parent = Model.load(args.update)
+    if Path(args.update).resolve() == Path(args.out).resolve():
+        raise LPVDSError(f"--out {args.out} is the model --update reads: write the update to another file "
+                         f"(the parent stays as it was)")
+    learner.set_params(**LPVDS.settings_of(parent))
+    return parent
+
+
+def update_line(learner, parent_path) -> str:
+    """What the update did, in one line."""
+    lin = learner.model_.provenance["lineage"]
+    re = lin["resolved_subsystems"]
+    return (f"update of {parent_path} (sha256 {lin['parent_sha256'][:12]}…, generation {lin['generation']}): "
+            f"{len(re)} of {len(learner.layout_.subsystems)} subsystems solved again"
+            + (f" ({', '.join(map(str, re))})" if re else "") + "; the μ-LMI, speed factor and proof redone")
+
+
 #: the learner's parameters whose flag is not the parameter's name
 FLAGS = {"max_rounds": "--rounds", "n_components": "--components"}
 
@@ -281,6 +314,9 @@ def cmd_learn(args) -> int:
     signer = make_signer(args)
     check_replicas(args)
     learner = make_learner(args)
+    parent = load_parent(args, learner)
+    if args.data is None and parent is None:
+        raise LPVDSError("learn needs DATA, the demonstrations (or --update MODEL to teach a model again)")
     try:
         learner.solver_settings()   # every setting in its range (ξ > 0, ...) before any work
     except SettingsError as e:
@@ -289,7 +325,7 @@ def cmd_learn(args) -> int:
     t0 = time.perf_counter()
     kw = {}
     if args.target:
-        if not (Path(args.data).is_dir() or Path(args.data).suffix.lower() == ".csv"):
+        if args.data is None or not (Path(args.data).is_dir() or Path(args.data).suffix.lower() == ".csv"):
             raise LPVDSError("--target chooses the attractor of raw recordings (.csv); other formats carry theirs")
         try:
             kw["target"] = [float(v) for v in args.target.split(",")]
@@ -304,16 +340,28 @@ def cmd_learn(args) -> int:
     if args.save_layout is not None and not Path(args.save_layout).parent.is_dir():
         raise LPVDSError(f"--save-layout {args.save_layout}: folder {Path(args.save_layout).parent} does not exist")
     kw.update(robot_limits(getattr(args, "robot", None)))
+    if (parent is not None and "target" not in kw and args.data is not None
+            and (Path(args.data).is_dir() or Path(args.data).suffix.lower() == ".csv")):
+        kw["target"] = parent.target.tolist()   # recordings (corrections) go to the model's attractor
     try:
-        demos = load_demos(args.data, **kw)
+        demos = (load_demos(args.data, **kw) if args.data is not None else    # --update MODEL --drop K alone
+                 parent.demos.to_demos(parent.target, parent.names, robot=(parent.provenance or {}).get("robot", "")))
     except LPVDSError as e:  # the repairs made before the failure are printed first, then the error
         for note in getattr(e, "notes", ()):
             say(args, f"data: {note}")
         raise
     for note in demos.notes:
         say(args, f"data: {note}")
-    say(args, demos_line(demos))
-    if args.layout is None:   # the default (lpvds.layout.default_layout): proposed from the demos
+    added = demos if args.data is not None else None
+    if added is not None or parent is None:
+        say(args, demos_line(demos))
+    plan = None
+    if parent is not None:   # what the update solves again (a mismatch is an error before any work)
+        from lpvds.update import plan_update
+        plan = plan_update(parent, added, [k for k in args.drop.split(",") if k.strip()])
+        say(args, *plan.describe())
+        args.layout = parent.layout.name
+    elif args.layout is None:   # the default (lpvds.layout.default_layout): proposed from the demos
         args.layout = default_layout(demos.n, demos.n_demos, demos.chain is not None)
         if args.method == "compositional":
             why = ("proposed from how the demos differ" if args.layout == "auto" else
@@ -357,20 +405,22 @@ def cmd_learn(args) -> int:
         on_round(r)
         (sys.stderr if args.json else sys.stdout).flush()
 
-    learner.set_params(layout=args.layout, on_round=on_round_all)
+    learner.set_params(layout=args.layout if parent is None else parent.layout, on_round=on_round_all)
     args.connect = zenoh_connect
-    distributed = args.method == "compositional" and (args.connect or args.zenoh_config or getattr(args, "listen", None)
-                                                      or args.workers > 0)
+    distributed = learner.method == "compositional" and (args.connect or args.zenoh_config or getattr(args, "listen", None)
+                                                         or args.workers > 0) and (plan is None or plan.resolved)
+    fit = (lambda: learner.fit_demos(demos)) if parent is None else (
+        lambda: learner.update(parent, added, drop=[k for k in args.drop.split(",") if k.strip()]))
     args.ticker.at(("proposing the layout from the demos, then " if args.layout == "auto" else "")
                      + "the subsystems' mixtures and Gram factors")
     if distributed:
         args.on_progress = on_progress
-        fit_distributed(args, learner, demos)
+        fit_distributed(args, learner, demos, fit)
     else:
         from lpvds.learner import LocalSubsystems
         learner.backend = LocalSubsystems(on_progress=on_progress)
         try:
-            learner.fit_demos(demos)
+            fit()
         finally:
             learner.backend.close()
     model, cert, tm = learner.model_, learner.certificate_, learner.timings_
@@ -398,7 +448,8 @@ def cmd_learn(args) -> int:
 
     if cert.certified:
         args.ticker.at("the rollouts from the demo starts, against the demos' range and the joint limits")
-    checked, checked_lines, warnings = rollout_check(model, demos, kw) if cert.certified else (None, [], [])
+    learned_from = demos if parent is None else plan.record.to_demos(model.target, model.names, robot=demos.robot)
+    checked, checked_lines, warnings = rollout_check(model, learned_from, kw) if cert.certified else (None, [], [])
     rows = []
     for i, (sub, sol) in enumerate(zip(learner.layout_.subsystems, learner.solutions_)):
         rows.append({"subsystem": i, "owns": list(sub.owns), "reads": list(sub.reads), "K": sol.mixture.n_components,
@@ -415,13 +466,14 @@ def cmd_learn(args) -> int:
          exact_line(exact, model.speed is not None),
          f"fit relative error {learner.fit_rel_error_:.4f}"
          + ("" if model.speed is None else f" (of σf; f alone {learner.fit_rel_error_lpv_:.4f})")
-         + f"  MSE {learner.mse_:.4g}  ({args.method}, {learner.layout_.name}, {len(learner.rounds_)} round{'' if len(learner.rounds_) == 1 else 's'})",
+         + f"  MSE {learner.mse_:.4g}  ({learner.method}, {learner.layout_.name}, {len(learner.rounds_)} round{'' if len(learner.rounds_) == 1 else 's'})",
          *([] if learner.speed_fit_ is None else [speed_line(model.provenance["speed"], model.speed is not None)]),
          *checked_lines,
          *replication_line(learner),
          f"time: data {tm.data_s:.3f} s, mixtures {tm.mixtures_s:.3f} s, subsystem solves {tm.solves_s:.3f} s, "
          f"composition {tm.composition_s:.3f} s (speed factor {tm.speed_s:.3f} s), check {tm.check_s:.3f} s  (learn {tm.total_s:.3f} s; "
          f"+ {tm.imports_s + getattr(args, 'startup_s', 0.0):.2f} s start-up: importing and warming cvxpy, scikit-learn)",
+         *([] if parent is None else [update_line(learner, args.update)]),
          f"model written to {args.out}" + (f", signed by {signer.identity.name}" if signer else ""),
          *([] if cert.certified else [uncertified_line(args)]))
     if not cert.certified and getattr(args, "quiet", False):   # said even with --quiet
@@ -435,7 +487,7 @@ def cmd_learn(args) -> int:
                      "fit_rel_error_lpv": learner.fit_rel_error_lpv_, "speed": model.provenance.get("speed"),
                      "margin": cert.margin, "wall_s": wall, "learn_s": tm.total_s, "rounds": len(learner.rounds_),
                      "exact": exact.proved, "exact_s": exact.seconds, "exact_failures": list(exact.failures),
-                     "n": model.n, "method": args.method, "layout": learner.layout_.name, "subsystems": rows,
+                     "n": model.n, "method": learner.method, "layout": learner.layout_.name, "subsystems": rows,
                      "timings": {"imports_s": tm.imports_s, "data_s": tm.data_s, "mixtures_s": tm.mixtures_s, "solves_s": tm.solves_s,
                                  "composition_s": tm.composition_s, "speed_s": tm.speed_s, "check_s": tm.check_s},
                      "round_history": [{"round": r.round, "fit": r.fit, "certified_fit": r.certified_fit,
@@ -448,6 +500,8 @@ def cmd_learn(args) -> int:
                          "chosen": learner.selection_.label, "held_out": list(learner.selection_.held_out),
                          "held_out_dtw": {k: (v if np.isfinite(v) else None) for k, v in learner.selection_.scores},
                          "seconds": learner.selection_.seconds},
+                     "resolved_subsystems": list(getattr(learner, "resolved_subsystems_", range(len(rows)))),
+                     "update": None if parent is None else model.provenance["lineage"],
                      "demos_kept": list(demos.kept), "demos_tails": dict(demos.tails),
                      "demos_dropped": [{"demo": k, "reason": why} for k, why in demos.dropped.items()]}))
     if rec is not None:
@@ -455,7 +509,7 @@ def cmd_learn(args) -> int:
     return EXIT_OK if cert.certified and exact.proved else EXIT_NOT_CERTIFIED
 
 
-def fit_distributed(args, learner, demos) -> None:
+def fit_distributed(args, learner, demos, fit=None) -> None:
     """The job over Zenoh (coordinator.job): workers already running (--connect / --listen /
     --zenoh-config, with --mode and --tls) or N local ones (--workers)."""
     from lpvds.coordinator.job import fit_over_zenoh
@@ -473,7 +527,8 @@ def fit_distributed(args, learner, demos) -> None:
     args.startup_s = fit_over_zenoh(learner, demos, conf, local_workers=args.workers,
                                     worker_timeout=args.worker_timeout, say=events,
                                     on_progress=getattr(args, "on_progress", None), replicas=replicas,
-                                    audit=args.audit, owner=(args.tls_name if args.tls and args.tls_name else "local"))
+                                    audit=args.audit, owner=(args.tls_name if args.tls and args.tls_name else "local"),
+                                    fit=fit)
 
 
 def check_publish(args) -> None:
@@ -515,7 +570,9 @@ def register(sub) -> None:
                                "(or stayed busy 30 × that without delivering) and no other worker was left "
                                "(the message names the worker, the subsystem and how long it was silent); "
                                "no model is written unless the exit status is 0 or 3")
-    lp.add_argument("data", type=Path, help="demonstrations: .npz, LASA .mat, libfranka .csv or a folder of .csv")
+    lp.add_argument("data", type=Path, nargs="?",
+                    help="demonstrations: .npz, LASA .mat, libfranka .csv or a folder of .csv (with --update: the "
+                         "demos to add; none, to only --drop some)")
     lp.add_argument("--layout", default=None,
                     help='per-joint | per-arm | monolithic | auto (proposed from the demos) | '
                          'principal or principal=M (subsystems of the demos\' principal directions, M of them '
@@ -601,5 +658,11 @@ def register(sub) -> None:
                     help="after writing a certified model, publish it over Zenoh on lpvds/model/NAME for "
                          "`lpvds runtime --model NAME` (through --connect EP, --listen EP or --zenoh-config FILE; "
                          "an uncertified model is never published)")
+    lp.add_argument("--update", type=Path, metavar="MODEL",
+                    help="teach MODEL again: learn from its own demos plus DATA's (those it has are not added "
+                         "twice), in its layout and settings, solving again only the subsystems the change touches "
+                         "(the others keep their solution); the μ-LMI, speed factor and proof are redone")
+    lp.add_argument("--drop", metavar="K,...", default="",
+                    help="with --update: leave out MODEL's demos K,... (their labels, as the update prints them)")
     lp.add_argument("--quiet", action="store_true")
     lp.set_defaults(run=cmd_learn)

@@ -51,6 +51,8 @@ def cmd_runtime(args) -> int:
         if not args.trust.is_file():
             raise LPVDSError(f"--trust {args.trust}: no such file (the CA certificate, DIR/ca.pem from lpvds certs)")
     start = parse_start(args.start)
+    if args.record_corrections is not None and args.record_corrections.exists() and not args.record_corrections.is_dir():
+        raise LPVDSError(f"--record-corrections {args.record_corrections}: exists and is not a folder")
     stop = threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: stop.set())
@@ -76,7 +78,7 @@ def cmd_runtime(args) -> int:
                 summary = live.run(session, args.name, robot, stop, start=start, seconds=args.seconds,
                                    pace=not args.as_fast_as_possible, rec=rec, meshes=args.meshes, say=say,
                                    n_samples=args.samples, allow_uncertified=args.allow_uncertified,
-                                   trust=args.trust)
+                                   trust=args.trust, corrections=args.record_corrections)
     finally:
         if rec is not None:
             from lpvds.runtime import viz
@@ -143,6 +145,10 @@ def register(sub) -> None:
                       help="stream to a running viewer, e.g. rerun+http://127.0.0.1:9876/proxy")
     up.add_argument("--meshes", default="light", choices=["light", "visual"],
                     help="the Panda's meshes in the recording (any other robot: its visual meshes)")
+    up.add_argument("--record-corrections", type=Path, metavar="DIR",
+                    help="record every push as a demonstration in DIR (one CSV each: the pushed path, then the "
+                         "way home to the target; recording.json gives each one's context); "
+                         "lpvds learn DIR --update MODEL --publish NAME teaches them to the model")
     up.add_argument("--json", action="store_true", help="on exit, print a JSON summary on stdout")
     up.add_argument("--quiet", action="store_true")
     up.set_defaults(run=cmd_runtime)
