@@ -43,6 +43,7 @@ from lpvds.coordinator.zenoh_config import open_session, zenoh_config  # noqa: E
 from lpvds import wire  # noqa: E402
 from lpvds.examples import OPENBOX  # noqa: E402
 from lpvds.model import Model  # noqa: E402
+from results import record  # noqa: E402
 
 LPVDS = [sys.executable, "-m", "lpvds.cli"]
 ENV = dict(os.environ, TELEMETRY_ENABLED="false", PYTHONPATH=str(ROOT))
@@ -184,19 +185,21 @@ def _run(args, m1: Path, m2: Path) -> int:
     summary = json.loads(next(line for line in reversed(seen) if line.startswith("{")))
     swap = next((s for s in summary["swaps"] if s["seq"] == 2), None)
     steps = max(1, summary["steps"])
-    print(f"runtime ({args.robot}, {first.n} joints), "
-          f"{'paced to wall-clock time' if summary['paced'] else 'as fast as possible'}, "
-          f"{summary['sim_seconds']:.1f} s simulated, {summary['steps']} steps"
-          + (f", Rerun to {args.rrd}" if args.rrd else ", no Rerun"))
-    print(f"  deadline misses {summary['deadline_misses']} ({100 * summary['deadline_misses'] / steps:.2f} % of steps), "
-          f"worst {summary['worst_late_ms']:.1f} ms late")
-    print(f"  step time p50 {summary['step_p50_us']:.0f} µs, p99 {summary['step_p99_us']:.0f} µs")
+    lines = [f"runtime ({args.robot}, {first.n} joints), "
+             f"{'paced to wall-clock time' if summary['paced'] else 'as fast as possible'}, "
+             f"{summary['sim_seconds']:.1f} s simulated, {summary['steps']} steps"
+             + (f", Rerun to {args.rrd}" if args.rrd else ", no Rerun"),
+             f"  deadline misses {summary['deadline_misses']} ({100 * summary['deadline_misses'] / steps:.2f} % of steps), "
+             f"worst {summary['worst_late_ms']:.1f} ms late",
+             f"  step time p50 {summary['step_p50_us']:.0f} µs, p99 {summary['step_p99_us']:.0f} µs"]
     if swap:
-        print(f"  swap to model 2 at t = {swap['t']:.2f} s (‖q̇‖ {swap['speed_rad_s']:.3f} rad/s, "
-              f"{swap['distance_rad']:.3f} rad from its target): torque step during the blend ≤ "
-              f"{swap['torque_jump_nm']:.3f} N·m, before ≤ {swap['torque_step_before_nm']:.3f} N·m, "
-              f"instant swap would step {swap['instant_swap_nm']:.3f} N·m")
-    print(f"  machine: {os.cpu_count()} cores, load average {load_before[0]:.1f} before, {load_after[0]:.1f} after (1 min)")
+        lines.append(f"  swap to model 2 at t = {swap['t']:.2f} s (‖q̇‖ {swap['speed_rad_s']:.3f} rad/s, "
+                     f"{swap['distance_rad']:.3f} rad from its target): torque step during the blend ≤ "
+                     f"{swap['torque_jump_nm']:.3f} N·m, before ≤ {swap['torque_step_before_nm']:.3f} N·m, "
+                     f"instant swap would step {swap['instant_swap_nm']:.3f} N·m")
+    lines.append(f"  machine: {os.cpu_count()} cores, load average {load_before[0]:.1f} before, {load_after[0]:.1f} after (1 min)")
+    print("\n".join(lines))
+    record("runtime" + (" with --rrd" if args.rrd else ""), lines)
     if args.json:
         args.json.write_text(json.dumps({**summary, "load_before": load_before, "load_after": load_after}, indent=1))
     return 0

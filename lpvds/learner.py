@@ -35,7 +35,7 @@ from lpvds.negotiation import NegotiationSettings, RoundReport, SolveRequest, ne
 from lpvds.principal import is_principal, principal_layout, requested_modes
 from lpvds.lineage import DemoRecord
 from lpvds.preprocessing import MAX_POINTS, TrainingSet, training_set, training_stride
-from lpvds.speed import PEAK_RELAXED, SpeedSettings, fit_speed
+from lpvds.speed import PEAK_RELAXED, SpeedSettings, fit_speed, keep_speed
 from lpvds.subsystem import SolverSettings, SubsystemData, SubsystemSolution, SubsystemSolver
 from lpvds.subsystem import lmi_max_eig
 from lpvds.update import UPDATE_TOL, plan_update
@@ -387,7 +387,10 @@ class LPVDS(RegressorMixin, BaseEstimator):
                 prov[k] = parent.provenance[k]
         return self._finish(demos, ts, layout, slices, sols, rounds, settings, setup_s,
                             (t_start, t_imports, t_data, t_mix, t_solve),
-                            plan.record.thinned(stride), prov)
+                            plan.record.thinned(stride), prov,
+                            warm_speed=None if parent.speed is None else (
+                                parent.speed, float(((parent.provenance or {}).get("speed") or {}).get("peak_ratio", 1.0)),
+                                ((parent.provenance or {}).get("speed") or {}).get("gate")))
 
     def partial_fit_demos(self, demos: Demos, *, drop: Sequence[str] = ()) -> "LPVDS":
         """:meth:`update` of this learner's own model by ``demos`` (scikit-learn's partial_fit, for demos)."""
@@ -601,9 +604,11 @@ class LPVDS(RegressorMixin, BaseEstimator):
         return {k: v for k, v in recorded.items() if k in params}
 
     def _finish(self, demos: Demos, ts: TrainingSet, layout: Layout, slices, sols, rounds, settings: SolverSettings,
-                setup_s, times, record: DemoRecord, provenance: dict) -> "LPVDS":
+                setup_s, times, record: DemoRecord, provenance: dict, warm_speed=None) -> "LPVDS":
         """The model from the subsystems' solutions: μ-LMI, the speed factor, the independent check, and
-        every attribute ``fit`` sets. times: (start, imports [s], data, mixtures, solves done) [perf_counter s]."""
+        every attribute ``fit`` sets. times: (start, imports [s], data, mixtures, solves done) [perf_counter s];
+        warm_speed: (a parent's SpeedFactor, the peak ratio it was fitted under, its kind of gate), kept when it
+        still holds (:func:`lpvds.speed.keep_speed`), else σ is fitted anew with that kind of gate alone."""
         t_start, t_imports, t_data, t_mix, t_solve = times
         Ds = [s.D for s in sols]
         mu = solve_mu(layout, Ds)[0] if self.method != "lstsq" else np.ones(len(sols))
@@ -630,16 +635,24 @@ class LPVDS(RegressorMixin, BaseEstimator):
             model.provenance["chain"] = demos.chain.to_dict()
         self.speed_fit_ = None
         t_speed0 = time.perf_counter()
+        kept = None
         if self.speed and self.method != "lstsq":   # the unconstrained floor is left as it is
             sc = ts.scaling
-            self.speed_fit_, model.speed = fit_speed(
-                model.f_lpv_scaled, model.V_scaled, [sc.to_scaled(x) for x in demos.x], list(demos.t), sc.scale,
-                SpeedSettings() if self.speed_max is None else SpeedSettings(
-                    s_max=self.speed_max, relaxed=((self.speed_max, PEAK_RELAXED),)),
-                [sc.velocity_to_scaled(v) for v in demos.x_dot],
-                limit=lambda speed: limit_speed(speed, model, ts), rate=model.decay_rate_scaled)
+            problem = (model.f_lpv_scaled, model.V_scaled, [sc.to_scaled(x) for x in demos.x], list(demos.t), sc.scale,
+                       SpeedSettings() if self.speed_max is None else SpeedSettings(
+                           s_max=self.speed_max, relaxed=((self.speed_max, PEAK_RELAXED),)),
+                       [sc.velocity_to_scaled(v) for v in demos.x_dot])
+            if warm_speed is not None:   # an update: the parent's σ, where it still does what a fit asks
+                kept = keep_speed(warm_speed[0], *problem, peak_ratio=warm_speed[1], rate=model.decay_rate_scaled)
+                if kept is not None and limit_speed(kept[1], model, ts) is not kept[1]:
+                    kept = None
+                if kept is None and warm_speed[2] in problem[5].gates:   # refitted with the parent's kind of gate alone
+                    problem = problem[:5] + (replace(problem[5], gates=(warm_speed[2],)),) + problem[6:]
+            self.speed_fit_, model.speed = kept or fit_speed(
+                *problem, limit=lambda speed: limit_speed(speed, model, ts), rate=model.decay_rate_scaled)
         model.provenance["speed"] = ({**self.speed_fit_.summary(),
-                                      "limited_by_fit": model.speed is not self.speed_fit_.speed}
+                                      "limited_by_fit": model.speed is not self.speed_fit_.speed,
+                                      "kept_from_parent": kept is not None}
                                      if self.speed_fit_ is not None else None)
         if self.speed_fit_ is not None and model.speed is not self.speed_fit_.speed:   # the range σ kept
             model.provenance["speed"].update(s_min=1.0 if model.speed is None else model.speed.s_min,

@@ -502,6 +502,51 @@ def fit_speed(f_scaled, V_scaled, demos_x: list[np.ndarray], demos_t: list[np.nd
     return best
 
 
+def keep_speed(speed: SpeedFactor, f_scaled, V_scaled, demos_x: list[np.ndarray], demos_t: list[np.ndarray],
+               scale: np.ndarray, settings: SpeedSettings = SpeedSettings(), demos_x_dot: list[np.ndarray] | None = None,
+               *, peak_ratio: float = 1.0, rate=None) -> tuple[SpeedFit, SpeedFactor] | None:
+    """An existing factor (a model's, when the model is updated: :meth:`lpvds.learner.LPVDS.update`) kept for a new
+    LPV-DS ``f_scaled`` where it still does what a fit would ask of it: the rollouts of σ f from every demo start
+    within ``settings.target_ratio`` of the demo's time, and nowhere faster than ``peak_ratio`` × the demonstrated
+    peak speed (or than 1 + peak_slack × f where f alone is faster). Arguments as :func:`fit_speed`: demos_x,
+    demos_x_dot lists of scaled (T_d, n) arrays, demos_t of (T_d,) [s], scale (n,); ``rate``: f's decay rate (M,)
+    of states (M, n), for a factor gated on it. Returns (the fit, the factor with the demos' peak) or None: fit it anew
+    (also where f alone is within the target: then no factor is needed)."""
+    if demos_x_dot is None:
+        demos_x_dot = [np.gradient(x, t, axis=0) if len(x) > 1 else np.zeros_like(x) for x, t in zip(demos_x, demos_t)]
+    peak = max(float(np.linalg.norm(v * scale, axis=1).max()) for v in demos_x_dot)
+    kept = replace(speed, peak=peak)
+    st = settings
+    demo_s, radius = [], []
+    for x, t in zip(demos_x, demos_t):
+        t = np.asarray(t, dtype=float) - t[0]
+        dist = np.linalg.norm(x * scale, axis=1)
+        radius.append(max(st.tol, float(dist[-1]) * (1 + 1e-9)))
+        demo_s.append(max(float(t[min(_converge_index(dist, radius[-1]), len(x) - 1)]), 1e-6))
+    demo_s = np.array(demo_s)
+    dt = max(1e-3, float(np.min(demo_s)) / 500)
+    t_max = max(120.0, 20 * float(demo_s.max()))
+    starts = np.array([x[0] for x in demos_x])
+
+    # σ is a scalar: σ f runs along f's paths, re-timed (dt / σ), so f's rollouts tell both
+    tau, y = _integrate(f_scaled, starts, scale, st.tol, t_max, st.rtol, dt)
+    T, D, n = y.shape
+    xs = y.reshape(-1, n)
+    sigma = kept(V_scaled(xs), xs, None if rate is None else rate(xs)).reshape(T, D)
+    dtau = np.diff(tau)
+    base_s, fitted_s = np.zeros(D), np.zeros(D)
+    for d, r in enumerate(radius):
+        k = min(_converge_index(np.linalg.norm(y[:, d] * scale, axis=1), r), T - 1)
+        base_s[d] = tau[k]
+        fitted_s[d] = float(np.sum(dtau[:k] * 2.0 / (sigma[:k, d] + sigma[1:k + 1, d])))   # ∫ dt / σ, trapezoids
+    if np.max(base_s / demo_s) <= st.target_ratio or np.max(fitted_s / demo_s) > st.target_ratio + 0.01:
+        return None
+    f_speed = np.linalg.norm(f_scaled(xs) * scale, axis=1)
+    if np.any(sigma.ravel() * f_speed > np.maximum(peak_ratio * peak, (1 + st.peak_slack) * f_speed) * (1 + 1e-6)):
+        return None
+    return SpeedFit(kept, base_s, demo_s, fitted_s, bounds=(speed.s_max, peak_ratio)), kept
+
+
 def _unfaithful(fitted: tuple[SpeedFit, SpeedFactor | None], st: SpeedSettings) -> bool:
     """Whether the kept factor changes f at the demo states by more than ``unfaithful`` = (ratio, slack):
     σf's velocity error above ratio × f's + slack."""

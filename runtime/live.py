@@ -195,6 +195,7 @@ class Runtime:
         self.accepted = 1
         self.refused = 0
         self.recorder = None             # a runtime.corrections.CorrectionRecorder: pushes kept as demonstrations
+        self.clipping = False            # the swap's torque rate limit is holding τ back
 
     @property
     def target(self) -> np.ndarray:
@@ -260,12 +261,19 @@ class Runtime:
                     self.old = None
             self.vd = vd
         tau = reactive_torque(self.robot, self.q, self.v, self.vd)
+        if self.swaps and (not self.swaps[-1].done or self.clipping):
+            # during a swap, and until the torque has caught up, rate-limited as libfranka's limitRate does:
+            # at most the blend's budget a step (or the loop's own steps before the swap, when larger)
+            lim = max(STEP_BUDGET_NM, self.swaps[-1].before)
+            change = tau - self.tau
+            self.clipping = bool(np.any(np.abs(change) > lim))
+            tau = self.tau + np.clip(change, -lim, lim)
         step = float(np.max(np.abs(tau - self.tau))) if k else 0.0
         self.dtau[k % len(self.dtau)] = step
         if self.swaps and not self.swaps[-1].done:
             sw = self.swaps[-1]
             sw.jump = max(sw.jump, step)
-            if self.t - sw.t >= sw.blend_s + 0.02:
+            if self.t - sw.t >= sw.blend_s + 0.02 and not self.clipping:
                 sw.done = True
                 self.say(f"{sw.what} #{sw.seq} in use after a {sw.blend_s * 1e3:.0f} ms blend: torque step at the "
                          f"swap ≤ {sw.jump:.3g} N·m (before it ≤ {sw.before:.3g}; an instant swap: {sw.instant:.3g}; "
