@@ -39,15 +39,17 @@ class AuditedSubsystems:
     def __getattr__(self, name):        # job, assignment, losses, live_workers, replicas, ...: the backend's
         return getattr(self.backend, name)
 
-    def start(self, slices: Sequence[SubsystemData], settings: SolverSettings, layout=None) -> None:
-        """The backend's start, then the audited subsystems drawn and their solvers built here."""
-        self.backend.start(slices, settings, layout)
+    def start(self, slices: Sequence[SubsystemData], settings: SolverSettings, layout=None, numbers=None) -> None:
+        """The backend's start, then the audited subsystems drawn and their solvers built here (numbers: as
+        ZenohSubsystems.start)."""
+        self.backend.start(slices, settings, layout, numbers)
+        self.numbers = list(numbers) if numbers is not None else list(range(len(slices)))
         n = len(slices)
         rng = np.random.default_rng(zlib.crc32(self.backend.job.encode()))
         self.audited = sorted(int(i) for i in rng.choice(n, size=max(1, math.ceil(self.fraction * n)), replace=False))
         self._solvers = {i: SubsystemSolver(slices[i], settings) for i in self.audited}
         self.on_event(f"audit: subsystem{'s' if len(self.audited) > 1 else ''} "
-                      f"{', '.join(map(str, self.audited))} of {n} re-solved by the coordinator")
+                      f"{', '.join(str(self.numbers[i]) for i in self.audited)} of {n} re-solved by the coordinator")
 
     def __call__(self, requests: Sequence[SolveRequest]) -> list[SubsystemSolution]:
         answers = list(self.backend(requests))
@@ -63,7 +65,7 @@ class AuditedSubsystems:
             worker = self.answered_by(r.subsystem)
             self.failed.append({"subsystem": r.subsystem, "round": r.round, "worker": worker, "why": why})
             self.exclude(worker)
-            self.on_event(f"audit: worker {worker}'s answer for subsystem {r.subsystem} round {r.round} cannot be "
+            self.on_event(f"audit: worker {worker}'s answer for subsystem {self.numbers[r.subsystem]} round {r.round} cannot be "
                           f"reproduced ({why}); the coordinator's own is used and {worker} is not used again for this job")
             answers[k] = own
         return answers

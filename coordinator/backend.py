@@ -224,9 +224,11 @@ class ZenohSubsystems:
         return workers
 
     # -- the backend protocol ------------------------------------------------------------------
-    def start(self, slices: Sequence[SubsystemData], settings: SolverSettings, layout=None) -> None:
-        """Publish the decomposition on lpvds/job/<owner>/<job>/decomposition, then send every slice."""
+    def start(self, slices: Sequence[SubsystemData], settings: SolverSettings, layout=None, numbers=None) -> None:
+        """Publish the decomposition on lpvds/job/<owner>/<job>/decomposition, then send every slice; numbers:
+        the subsystems' numbers in messages (an update sends some of a layout's; default 0, 1, ...)."""
         self.slices, self.settings = list(slices), settings
+        self.numbers = list(numbers) if numbers is not None else list(range(len(self.slices)))
         self.secrets = {i: secrets.token_hex(16) for i in range(len(self.slices))}  # per subsystem, 128 bits
         if layout is not None:
             self.session.put(f"lpvds/job/{self.owner}/{self.job}/decomposition", wire.encode_decomposition(self.job, layout))
@@ -244,6 +246,11 @@ class ZenohSubsystems:
         """Undeclare the reply and heartbeat subscribers (the session stays the caller's)."""
         self._subscriber.undeclare()
         self._heartbeat_sub.undeclare()
+
+    def _number(self, i):
+        """Subsystem i's number in messages (``start``'s numbers); i itself when it is none of this job's."""
+        numbers = getattr(self, "numbers", [])
+        return numbers[i] if isinstance(i, int) and 0 <= i < len(numbers) else i
 
     # -- queries ----------------------------------------------------------------------------------
     def _send(self, i: int, request: SolveRequest | None) -> _Pending:
@@ -269,9 +276,8 @@ class ZenohSubsystems:
                          cancellation_token=cancel)
         return _Pending(i, worker, attempt, token, time.monotonic(), request, cancel)
 
-    @staticmethod
-    def _what(p: _Pending) -> str:
-        return f"subsystem {p.subsystem} ({'its setup' if p.request is None else f'round {p.request.round}'})"
+    def _what(self, p: _Pending) -> str:
+        return f"subsystem {self._number(p.subsystem)} ({'its setup' if p.request is None else f'round {p.request.round}'})"
 
     def _check(self, p: _Pending) -> None:
         """Raise WorkerLost when p's worker left, WorkerSilent when it was silent for worker_timeout
@@ -312,7 +318,7 @@ class ZenohSubsystems:
                 if "has no setup" in reason:  # the worker restarted: give it the slice again
                     raise WorkerLost(reason)
             if p.errors:
-                why = f"subsystem {p.subsystem} on worker {p.worker}: {p.errors[0]}"
+                why = f"subsystem {self.numbers[p.subsystem]} on worker {p.worker}: {p.errors[0]}"
                 if "solver status" in p.errors[0] or "Clarabel" in p.errors[0]:   # the SDP stalled there
                     raise SolverError(why, "remote")
                 raise LPVDSError(why)
@@ -378,7 +384,7 @@ class ZenohSubsystems:
             self.on_event(f"worker {p.worker} sent a reply that fails verification: {why}; not used again for this job")
             why = f"worker {p.worker} excluded"
         if self.attempts[i] > self.max_attempts:
-            raise (WorkerTimeout if silent else LPVDSError)(f"subsystem {i} failed on {self.attempts[i]} workers; "
+            raise (WorkerTimeout if silent else LPVDSError)(f"subsystem {self.numbers[i]} failed on {self.attempts[i]} workers; "
                                                             f"last: {why}; no model is written")
         with self._lock:
             if silent:
@@ -392,7 +398,7 @@ class ZenohSubsystems:
         target = min(workers, key=lambda w: (w == p.worker, load[w], w))
         self.assignment = {k: (target if v == p.worker else v) for k, v in self.assignment.items()}
         self.assignment[i] = target
-        self.on_event(f"{why}; subsystem {i} goes to worker {target} (attempt {self.attempts[i]})")
+        self.on_event(f"{why}; subsystem {self.numbers[i]} goes to worker {target} (attempt {self.attempts[i]})")
 
     def _run(self, items: list[tuple[int, SolveRequest | None]]) -> list:
         answers: list = [None] * len(items)
@@ -432,7 +438,7 @@ class ZenohSubsystems:
         for w in sorted({p.worker for _, p in pending.values()}):
             st = status.get(w)
             if st is not None and st["job"] == self.job and st["subsystem"] >= 0:
-                busy.append(f"{w} on subsystem {st['subsystem']} for {st['busy_s']:.0f} s, {st['queued']} queued")
+                busy.append(f"{w} on subsystem {self._number(st['subsystem'])} for {st['busy_s']:.0f} s, {st['queued']} queued")
             elif st is None:
                 busy.append(f"{w}: no heartbeat yet")
             else:
@@ -475,7 +481,7 @@ class ZenohSubsystems:
             self.on_event(f"a reply on worker {p.worker}'s key fails verification ({p.rejected[0]}) while another "
                           f"passes: another session answers on that key; the passing answer is used")
         if p.request is None:
-            self.on_event(f"subsystem {i} ready on worker {p.worker}: K = {out['K']}, "
+            self.on_event(f"subsystem {self.numbers[i]} ready on worker {p.worker}: K = {out['K']}, "
                           f"mixture and Gram factor built in {out['setup_s']:.2f} s")
         if p.request is None and items[k][1] is not None:   # the re-sent setup is in place
             needs_setup.discard(i)

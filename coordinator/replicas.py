@@ -105,8 +105,10 @@ class ReplicatedSubsystems:
         return sorted({identity_of(w) for w in alive - self.excluded})
 
     # -- the backend protocol ------------------------------------------------------------------
-    def start(self, slices: Sequence[SubsystemData], settings: SolverSettings, layout=None) -> None:
-        """Once R identities are live (within wait_for_workers), every replica sends every slice."""
+    def start(self, slices: Sequence[SubsystemData], settings: SolverSettings, layout=None, numbers=None) -> None:
+        """Once R identities are live (within wait_for_workers), every replica sends every slice (numbers: as
+        ZenohSubsystems.start)."""
+        self.numbers = list(numbers) if numbers is not None else list(range(len(slices)))
         deadline, first = time.monotonic() + self.wait_s, None
         while len(self.identities()) < self.replicas and time.monotonic() < deadline:
             if first is None and self.identities():
@@ -128,7 +130,7 @@ class ReplicatedSubsystems:
                              f"{self.replicas} workers of distinct identities (start more, or --replicas 1)")
         for w in self.live_workers():
             self.replica_of(w)
-        self._parallel(lambda r, b: b.start(slices, settings, layout if r == 0 else None))
+        self._parallel(lambda r, b: b.start(slices, settings, layout if r == 0 else None, numbers))
         self.setup_s = self.backends[0].setup_s
 
     def __call__(self, requests: Sequence[SolveRequest]) -> list[SubsystemSolution]:
@@ -169,8 +171,8 @@ class ReplicatedSubsystems:
             kept, how = min(range(len(sols)), key=lambda r: sols[r].fit), "the best verified fit"
         why = disagreement(sols[clusters[0][0]], sols[clusters[1][0]])
         self.kept_by[i] = workers[kept]
-        self.disagreements.append({"subsystem": i, "round": request.round, "workers": workers,
+        self.disagreements.append({"subsystem": self.numbers[i], "round": request.round, "workers": workers,
                                    "fits": [float(s.fit) for s in sols], "kept": workers[kept], "why": why})
-        self.on_event(f"subsystem {i} round {request.round}: workers {', '.join(workers)} disagree ({why}; fits "
+        self.on_event(f"subsystem {self.numbers[i]} round {request.round}: workers {', '.join(workers)} disagree ({why}; fits "
                       f"{', '.join(f'{s.fit:.4g}' for s in sols)}): kept {workers[kept]}'s, {how}")
         return sols[kept]

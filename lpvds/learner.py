@@ -118,8 +118,10 @@ class LocalSubsystems:
         self.solvers: list[SubsystemSolver] = []
         self.on_progress, self.progress_every = on_progress, progress_every
 
-    def start(self, slices: Sequence[SubsystemData], settings: SolverSettings, layout: Layout | None = None) -> None:
-        """Fit every subsystem's mixture and Gram factor (one SubsystemSolver per slice); setup_s [s] per subsystem."""
+    def start(self, slices: Sequence[SubsystemData], settings: SolverSettings, layout: Layout | None = None,
+              numbers=None) -> None:
+        """Fit every subsystem's mixture and Gram factor (one SubsystemSolver per slice); setup_s [s] per subsystem.
+        (numbers: the subsystems' numbers in a remote backend's messages; unused here.)"""
         # serially: the mixture fits hold the GIL, threads would only add contention. Subsystems
         # gated on the same coordinates (per-joint, gating "inputs": all of them) share one fit.
         cache: dict = {}
@@ -414,7 +416,7 @@ class LPVDS(RegressorMixin, BaseEstimator):
             else:                      # D_i ⪯ the parent's D_i: the parent's μ still composes them
                 requests.append(SolveRequest(j, 0, part.D, part.D, part.P, self.refine_p))
         try:
-            backend.start(slices, settings, None)
+            backend.start(slices, settings, None, numbers=list(indices))
             t_mix = time.perf_counter()
             answers = list(backend(requests))
         finally:

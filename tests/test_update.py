@@ -158,3 +158,18 @@ def test_the_readme_commands_teach_again_and_bad_updates_write_nothing(tmp_path)
     assert Model.load(tmp_path / "panda-stack-4.npz").provenance["lineage"]["dropped"] == ["4"]
     assert "cannot update the model: other target" in run(f"lpvds learn {OPENBOX} --update panda-stack.npz --out bad.npz",
                                                          tmp_path).stderr
+
+
+def test_over_zenoh_workers_only_the_touched_subsystems_are_sent(stack, tmp_path):
+    """`lpvds learn NEW --update MODEL` with local workers: the workers get the subsystems solved again, named by
+    their numbers in the model's layout, and no other."""
+    _, parent, new = stack
+    parent.model_.save(tmp_path / "p.npz")
+    np.savez(tmp_path / "new.npz", q=np.stack(new.x), dq=np.stack(new.x_dot), t=new.t[0], q_target=new.target,
+             names=np.array(new.names))
+    r = run("lpvds learn new.npz --update p.npz --out u.npz --workers 2 --json", tmp_path)
+    assert r.returncode == 0, r.stderr[-2000:]
+    rep = json.loads(r.stdout)
+    sent = sorted(int(m) for m in re.findall(r"coordinator: subsystem (\d+) ready on worker", r.stderr))
+    assert sent == sorted(rep["resolved_subsystems"]) and 0 < len(sent) < len(rep["subsystems"]), (sent, rep)
+    assert rep["update"]["added"] == ["8"] and rep["certified"]
