@@ -5,8 +5,9 @@ there; :func:`lpvds.wire.encode_model`), re-checks every model's certificate its
 (:func:`lpvds.certificate.check`, the check ``lpvds check`` runs, on states sampled in the box the
 message carries) and refuses one that fails. An accepted model is swapped in while the robot moves:
 the commanded velocity is blended from the old field to the new one over ``blend_s`` (a C¹ ramp),
-so that the commanded torque has no jump (the blend lasts ``BLEND_S``, longer when the fields
-differ so much that its steepest step would exceed half of libfranka's torque rate limit).
+and until the commanded torque has caught up with the new field's it is rate-limited to half of
+libfranka's torque rate limit a step (``STEP_BUDGET_NM``), as libfranka's limitRate does: no jump, and
+the new field takes over as fast as that allows.
 
 The loop is the reactive mode of :mod:`runtime.simulation` (q̇_d = f(q), τ = 2D(q̇_d − q̇) + g + Cq̇,
 ``reactive_torque`` and ``advance``), at 1 kHz paced to wall-clock time (each step's deadline is
@@ -47,7 +48,7 @@ from lpvds.runtime.simulation import PEAK_CAP, speed_cap, trackable   # the DS n
 MODEL_KEY = "lpvds/model/{name}"
 RUNTIME_KEY = "lpvds/runtime/{name}/{what}"
 BLEND_S = 0.08               # [s] a swapped-in model (or target) takes over the commanded velocity in this time,
-BLEND_MAX_S = 1.0            # or longer (up to this), so that the blend changes τ by at most STEP_BUDGET_NM a step
+                             # its torque rate-limited to STEP_BUDGET_NM a step until it has caught up
 #: libfranka's torque rate limit (franka/rate_limiting.h, kMaxTorqueRate): 1000 N·m/s, 1 N·m per 1 kHz step
 TORQUE_RATE_LIMIT = 1000.0
 STEP_BUDGET_NM = 0.5         # [N·m] a blend's own share of a step: half of what libfranka allows
@@ -213,8 +214,9 @@ class Runtime:
         old = self.field
         jump = self._command(new) - self.vd   # the command's change [rad/s]
         inst = float(np.max(np.abs(mass_matrix(self.robot, self.q) @ (REACTIVE_RATE * jump))))   # its torque [N·m]
-        # the C¹ ramp's steepest step is (π/2)·dt/T of the whole change: T long enough for STEP_BUDGET_NM
-        self.blend_T = min(BLEND_MAX_S, max(self.blend_s, 0.5 * np.pi * self.dt * inst / STEP_BUDGET_NM))
+        # a fast ramp, the torque rate-limited meanwhile (step): a longer ramp would follow the old field for
+        # longer, and a robot moving fast would overshoot the new target by that much more
+        self.blend_T = self.blend_s
         self.old, self.field, self.blend_t0 = old, new, self.t
         before = float(self.dtau[:min(self.k, len(self.dtau))].max(initial=0.0))
         sw = Swap(what, new.seq, self.t, float(np.linalg.norm(self.v)), float(np.linalg.norm(self.q - new.target)),
@@ -263,8 +265,9 @@ class Runtime:
         tau = reactive_torque(self.robot, self.q, self.v, self.vd)
         if self.swaps and (not self.swaps[-1].done or self.clipping):
             # during a swap, and until the torque has caught up, rate-limited as libfranka's limitRate does:
-            # at most the blend's budget a step (or the loop's own steps before the swap, when larger)
-            lim = max(STEP_BUDGET_NM, self.swaps[-1].before)
+            # at most the blend's budget a step (or the loop's own steps before the swap, when larger, up to
+            # libfranka's limit)
+            lim = max(STEP_BUDGET_NM, min(self.swaps[-1].before, TORQUE_RATE_LIMIT * self.dt))
             change = tau - self.tau
             self.clipping = bool(np.any(np.abs(change) > lim))
             tau = self.tau + np.clip(change, -lim, lim)

@@ -379,3 +379,35 @@ def test_runtime_trust_takes_only_signed_models_and_keeps_the_last_good_one(tmp_
     assert "is not signed" in refusals[0] and "was changed after 'coordinator' signed it" in refusals[1]
     assert "did not issue" in refusals[2]
     assert any("signed by coordinator, a coordinator of" in ln for ln in lines)
+
+
+def test_a_target_change_is_rate_limited_and_overshoots_little_more_than_an_instant_swap(tmp_path):
+    """A new target mid-motion: the torque changes by at most half of libfranka's 1 N·m a step, and the distance to
+    the new target rises (the robot's momentum, the field's own path) at most a little more than it does with an
+    instant, unlimited swap."""
+    import threading
+    from lpvds.runtime.live import STEP_BUDGET_NM, Field, Runtime
+    from lpvds.runtime.robot import load_panda
+    m = Model.load(_second_model(tmp_path))
+    stop = threading.Event()
+
+    def run(target, blend_s, limited):
+        rt = Runtime(load_panda(), np.array(m.provenance["starts"][0]), Field(m, 1, "m", m.target),
+                     say=lambda line: None, blend_s=blend_s)
+        rt.run(stop, seconds=1.0, pace=False)
+        rt.inbox.put(("target", target))
+        d = []
+        for k in range(150):
+            if not limited:
+                rt.swaps = []      # no swap in progress, so no rate limit: the instant swap
+            rt.run(stop, seconds=1.0 + 0.01 * (k + 1), pace=False)
+            d.append(np.linalg.norm(rt.q - target))
+        return np.array(d), rt
+
+    for s in (1, 3):
+        target = np.array(m.provenance["starts"][s])
+        blended, rt = run(target, 0.08, True)
+        instant, _ = run(target, 1e-3, False)
+        (sw,) = rt.swaps
+        assert sw.jump <= STEP_BUDGET_NM + 1e-9 < sw.instant, (sw.jump, sw.instant)
+        assert blended.max() - blended[0] <= instant.max() - instant[0] + 0.03, (s, blended.max(), instant.max())
