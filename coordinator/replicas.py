@@ -10,8 +10,12 @@ first appears, to the replica that has the fewest, so no identity works on two r
 subsystem. Every call sends the same requests to all R and compares the answers subsystem by subsystem
 (:func:`lpvds.verify.disagreement`, the agreement tolerance). When they agree, the answer is taken; when
 not, the disagreement is named (``on_event`` and ``disagreements``: the subsystem, the round, the
-workers and their fits) and the answer kept is the majority's when more than half agree (R ≥ 3), else
-the best verified fit: a liar cannot make the job end with a worse model, only cost a replica's time.
+workers and their fits) and the answer kept is the majority's when more than half agree (R ≥ 3); else
+the coordinator solves that request itself (it holds the slice it sent) and keeps the answer that agrees
+with its own, or its own when none does. The best verified fit is no arbiter: a liar can answer the honest
+A, B (the honest fit) with P and D scaled, which every check accepts but which steers the supply-rate
+negotiation. So a liar cannot make the job end with a worse model, only cost a replica's and, where it
+disagrees, this process's time.
 """
 
 from __future__ import annotations
@@ -130,6 +134,7 @@ class ReplicatedSubsystems:
                              f"{self.replicas} workers of distinct identities (start more, or --replicas 1)")
         for w in self.live_workers():
             self.replica_of(w)
+        self.slices, self.settings, self._solvers = list(slices), settings, {}
         self._parallel(lambda r, b: b.start(slices, settings, layout if r == 0 else None, numbers))
         self.setup_s = self.backends[0].setup_s
 
@@ -167,12 +172,28 @@ class ReplicatedSubsystems:
         majority = max(clusters, key=len)
         if len(majority) * 2 > len(sols):
             kept, how = min(majority, key=lambda r: sols[r].fit), f"the majority's ({len(majority)} of {len(sols)})"
-        else:
-            kept, how = min(range(len(sols)), key=lambda r: sols[r].fit), "the best verified fit"
+            chosen = sols[kept]
+        else:   # no majority: this process solves the request itself and takes the answer that agrees with it
+            own = self._solve_here(request)
+            agree = [r for r, sol in enumerate(sols) if disagreement(own, sol) is None]
+            kept = agree[0] if agree else None
+            chosen = sols[kept] if agree else own
+            how = "the one the coordinator's own solve reproduces" if agree else "the coordinator's own solve (none reproduced it)"
         why = disagreement(sols[clusters[0][0]], sols[clusters[1][0]])
-        self.kept_by[i] = workers[kept]
+        who = workers[kept] if kept is not None else "coordinator"
+        self.kept_by[i] = who
         self.disagreements.append({"subsystem": self.numbers[i], "round": request.round, "workers": workers,
-                                   "fits": [float(s.fit) for s in sols], "kept": workers[kept], "why": why})
+                                   "fits": [float(s.fit) for s in sols], "kept": who, "why": why})
         self.on_event(f"subsystem {self.numbers[i]} round {request.round}: workers {', '.join(workers)} disagree ({why}; fits "
-                      f"{', '.join(f'{s.fit:.4g}' for s in sols)}): kept {workers[kept]}'s, {how}")
-        return sols[kept]
+                      f"{', '.join(f'{s.fit:.4g}' for s in sols)}): kept {who}'s, {how}")
+        return chosen
+
+    def _solve_here(self, request: SolveRequest) -> SubsystemSolution:
+        """The request solved in this process, on the slice this job sent (its solver built once)."""
+        from lpvds.subsystem import SubsystemSolver
+        i = request.subsystem
+        if i not in self._solvers:
+            self._solvers[i] = SubsystemSolver(self.slices[i], self.settings)
+        sv = self._solvers[i]
+        return sv.solve_refined(request.center, request.P, request.cap) if request.refine_p else \
+            sv.solve(request.center, request.P, request.cap)

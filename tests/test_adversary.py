@@ -186,12 +186,21 @@ def test_a_lying_worker_with_honest_fits_passes_verification_alone(router, sessi
     assert est.fit_rel_error_ > 1.5 * honest.fit_rel_error_
 
 
-@pytest.mark.parametrize("replicas", [2, 3])
-def test_replicas_keep_the_honest_fit_against_a_lying_worker(router, session, demos, honest, replicas):
+def scaled_p_d(sol):
+    """The same A, B (so the same fit, honestly) with P and D doubled: every LMI still holds (it scales with
+    them), only the supply rates it feeds the negotiation are not the honest ones."""
+    sol.P, sol.D = 2.0 * sol.P, 2.0 * sol.D
+    return sol
+
+
+@pytest.mark.parametrize("replicas, forge", [(2, minus_5i_honest_fit), (3, minus_5i_honest_fit), (2, scaled_p_d)],
+                         ids=["2-A-5I", "3-A-5I", "2-P,D-scaled"])
+def test_replicas_keep_the_honest_fit_against_a_lying_worker(router, session, demos, honest, replicas, forge):
     """--replicas R: every subsystem on R workers of distinct identities; the liar's answers disagree
-    with the honest ones and are never kept (R = 2: the best verified fit; R = 3: the majority)."""
+    with the honest ones and are never kept (R = 2: the one the coordinator's own solve reproduces; R = 3: the
+    majority), also where the lie has the honest fit (P and D scaled: the same A, B)."""
     from lpvds.coordinator.replicas import ReplicatedSubsystems
-    fake = FakeWorker(router, "liar", minus_5i_honest_fit)
+    fake = FakeWorker(router, "liar", forge)
     events = []
     backend = ReplicatedSubsystems(session, replicas, wait_for_workers=60, on_event=events.append)
     try:
@@ -207,7 +216,7 @@ def test_replicas_keep_the_honest_fit_against_a_lying_worker(router, session, de
     assert est.certificate_.certified
     assert est.fit_rel_error_ == pytest.approx(honest.fit_rel_error_, rel=1e-6)
     assert backend.disagreements and all(d["kept"] != "liar" and "liar" in d["workers"] for d in backend.disagreements)
-    how = "the majority's (2 of 3)" if replicas == 3 else "the best verified fit"
+    how = "the majority's (2 of 3)" if replicas == 3 else "the one the coordinator's own solve reproduces"
     assert any("disagree" in e and how in e for e in events), events
 
 

@@ -639,7 +639,7 @@ def register(sub) -> None:
     add_tls_flags(lp)
     lp.add_argument("--replicas", type=int, metavar="R",
                     help="solve every subsystem on R workers of distinct identities and take an answer only when "
-                         "they agree (else the majority's, or the best verified fit; each disagreement named). "
+                         "they agree (else the majority's, or the one this process's own solve reproduces; each disagreement named). "
                          "Default: 2 for workers on other machines with --tls when two identities come, else 1")
     lp.add_argument("--audit", type=float, default=0.0, metavar="F",
                     help="re-solve a random fraction F of the subsystems in this process and exclude a worker whose "
