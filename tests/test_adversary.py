@@ -193,8 +193,18 @@ def scaled_p_d(sol):
     return sol
 
 
-@pytest.mark.parametrize("replicas, forge", [(2, minus_5i_honest_fit), (3, minus_5i_honest_fit), (2, scaled_p_d)],
-                         ids=["2-A-5I", "3-A-5I", "2-P,D-scaled"])
+def replay():
+    """A forge that answers every request for a subsystem with its first answer for it (a replayed reply:
+    honest once, for another request)."""
+    first = {}
+
+    def forge(sol, data, settings):
+        return first.setdefault(id(data), sol)
+    return forge
+
+
+@pytest.mark.parametrize("replicas, forge", [(2, minus_5i_honest_fit), (3, minus_5i_honest_fit), (2, scaled_p_d),
+                                             (2, replay())], ids=["2-A-5I", "3-A-5I", "2-P,D-scaled", "2-replayed"])
 def test_replicas_keep_the_honest_fit_against_a_lying_worker(router, session, demos, honest, replicas, forge):
     """--replicas R: every subsystem on R workers of distinct identities; the liar's answers disagree
     with the honest ones and are never kept (R = 2: the one the coordinator's own solve reproduces; R = 3: the
