@@ -232,9 +232,15 @@ def provenance_check(model, demos) -> tuple[dict, list[str]]:
     (``data_sha256``, ``data_matches``, ``fit_on_data``, ``fit_recorded``, ``scaling_matches``),
     causes a list of sentences, empty when the model is the one learned from these data. A model file
     that records no digest or no fit (data_matches None) cannot be matched with any data: that is a
-    cause too, never a pass."""
+    cause too, never a pass. A model taught again (``lpvds learn --update``) is learned from these data when
+    its demo record names exactly their demos (:func:`_record_check`)."""
     from lpvds.preprocessing import training_set
     prov = model.provenance or {}
+    record = getattr(model, "demos", None)
+    if record is not None and (prov.get("lineage") or {}).get("parent_sha256"):   # an update: its own record
+        from lpvds.lineage import demo_digest
+        if [demo_digest(x, v) for x, v in zip(demos.x, demos.x_dot)] == list(record.digests):
+            return _record_check(model, demos, record, prov)
     digest = data_digest(demos)
     recorded = prov.get("data_sha256")
     causes = []
@@ -260,6 +266,36 @@ def provenance_check(model, demos) -> tuple[dict, list[str]]:
     facts["fit_recorded"] = fit_rec
     if fit_rec is not None and not (np.isfinite(fit) and abs(fit - float(fit_rec)) <= 1e-8 * max(abs(float(fit_rec)), 1e-12)):
         causes.append(f"its fit on the data is {fit:.6g}, the recorded fit {float(fit_rec):.6g}")
+    return facts, causes
+
+
+def _thinned_from(record, demos) -> bool:
+    """Whether every demo of ``record`` is samples of the matching demo of ``demos``: its times among the demo's, and
+    its positions and velocities there exactly the demo's."""
+    for xr, vr, tr, x, v, t in zip(record.x, record.x_dot, record.t, demos.x, demos.x_dot, demos.t):
+        t = np.asarray(t, float)
+        idx = np.searchsorted(t, tr)
+        if not (np.all(idx < len(t)) and np.array_equal(t[np.minimum(idx, len(t) - 1)], tr)
+                and np.array_equal(x[idx], xr) and np.array_equal(v[idx], vr)):
+            return False
+    return len(record.x) == len(demos.x)
+
+
+def _record_check(model, demos, record, prov) -> tuple[dict, list[str]]:
+    """provenance_check for an updated model whose record names exactly these demos (each demo's digest, in
+    order): its fit on the record, in its scaling (the parent's), against the recorded fit."""
+    from lpvds.preprocessing import training_set
+    facts = {"data_sha256": data_digest(demos), "data_matches": True, "scaling_matches": True,
+             "learned_by_update": True}
+    ts = training_set(record.to_demos(model.target, model.names), scaling=model.scaling, stride=1)
+    fit, fit_rec = training_fit(model, ts), prov.get("fit_rel_error")
+    facts["fit_on_data"], facts["fit_recorded"] = (float(fit) if np.isfinite(fit) else None), fit_rec
+    causes = [] if _thinned_from(record, demos) else [
+        "the demonstrations it records are not samples of these data's (their digests match, their samples do not)"]
+    if fit_rec is None:
+        causes.append("no provenance (fit_rel_error missing from the model file)")
+    elif not (np.isfinite(fit) and abs(fit - float(fit_rec)) <= 1e-8 * max(abs(float(fit_rec)), 1e-12)):
+        causes.append(f"its fit on the demos it records is {fit:.6g}, the recorded fit {float(fit_rec):.6g}")
     return facts, causes
 
 

@@ -173,3 +173,20 @@ def test_over_zenoh_workers_only_the_touched_subsystems_are_sent(stack, tmp_path
     sent = sorted(int(m) for m in re.findall(r"coordinator: subsystem (\d+) ready on worker", r.stderr))
     assert sent == sorted(rep["resolved_subsystems"]) and 0 < len(sent) < len(rep["subsystems"]), (sent, rep)
     assert rep["update"]["added"] == ["8"] and rep["certified"]
+
+
+def test_check_knows_an_updated_model_learned_from_the_grown_data_and_refuses_an_edited_record(stack, tmp_path):
+    from lpvds.lineage import DemoRecord
+    from lpvds.verify import provenance_check
+    demos, parent, new = stack
+    upd = LPVDS(**{**LPVDS.settings_of(parent.model_), "check_samples": 20_000}).update(parent.model_, new)
+    head = take(demos, range(8))
+    grown = replace(head, x=head.x + new.x, x_dot=head.x_dot + new.x_dot, t=head.t + new.t)
+    facts, causes = provenance_check(upd.model_, grown)
+    assert not causes and facts["learned_by_update"], causes
+    assert provenance_check(upd.model_, head)[1]                    # the parent's data alone: not these
+    rec = upd.model_.demos
+    edited = DemoRecord((rec.x[0] + 1e-3,) + rec.x[1:], rec.x_dot, rec.t, rec.labels, rec.digests, rec.stride,
+                        rec.source)
+    causes = provenance_check(replace(upd.model_, demos=edited), grown)[1]
+    assert any("not samples of these data" in c for c in causes), causes
