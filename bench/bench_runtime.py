@@ -1,17 +1,18 @@
 """The runtime process, paced to wall-clock time: deadline misses, step time, torque step at a swap.
 
-    python bench/bench_runtime.py [--seconds 30] [--swap-at 3] [--models M1 M2] [--rrd FILE]
+    python bench/bench_runtime.py [--seconds 30] [--swap-at 3] [--target-at 2] [--models M1 M2] [--rrd FILE]
                                   [--as-fast-as-possible] [--json FILE] [--robot panda|baxter|g1]
 
 Real processes on loopback: an lpvds router and `lpvds runtime --connect ... --seconds S --json`;
 this script publishes model 1 with the wire encoder (the message `lpvds learn --publish` sends),
 waits for the runtime to start driving the Panda, and publishes model 2 ``--swap-at`` seconds later
-(mid-motion: the openbox motion takes ~9 s). Without --models, two certified openbox models are
+(mid-motion: the openbox motion takes ~9 s), then a new target ``--target-at`` seconds after that (model 2's
+last demo start; the distance to it is read from the runtime's status around the change). Without --models, two certified openbox models are
 learned first (per-joint; ξ 0.05 with K auto, ξ 0.1 with K = 3). It prints the runtime's own
 summary: steps, deadline misses (steps that ended after their deadline start + k·1 ms), the worst
 lateness, step time p50/p99 (the control step's compute, Zenoh and Rerun threads running beside it),
-and at the swap the largest per-step torque change during the blend, the largest in the 256 ms
-before, and the step an instant swap would have made; with the machine's load average before and
+and at the swap and at the target change the largest per-step torque change during the blend, the largest
+in the 256 ms before, and the step an instant swap would have made; with the machine's load average before and
 after (the figures depend on what else runs).
 
 ``--robot baxter`` (or g1): `lpvds runtime --robot baxter` drives Baxter's 14 arm joints; without
@@ -120,6 +121,8 @@ def main() -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--seconds", type=float, default=30.0, help="simulated (= wall, paced) seconds of the run")
     ap.add_argument("--swap-at", type=float, default=3.0, help="publish model 2 this long after the robot starts")
+    ap.add_argument("--target-at", type=float, default=2.0,
+                    help="send a new target (model 2's last demo start) this long after model 2")
     ap.add_argument("--models", type=Path, nargs=2, metavar=("M1", "M2"))
     ap.add_argument("--rrd", type=Path, help="also stream the run to Rerun (written to FILE)")
     ap.add_argument("--as-fast-as-possible", action="store_true")
@@ -173,8 +176,17 @@ def _run(args, m1: Path, m2: Path) -> int:
             time.sleep(args.swap_at)   # a benchmark's schedule: the swap lands mid-motion
             pub.put(wire.encode_model("bench", 2, second, box=second.provenance["box"],
                                       starts=second.provenance["starts"], source=str(m2)))
+            # a target change mid-motion (toward another demo start of model 2), the distance to it sampled
+            # from the runtime's status (5 Hz) around the change
+            status: list = []
+            status_sub = session.declare_subscriber("lpvds/runtime/bench/status",
+                                             lambda smp: status.append(wire.decode_status(bytes(smp.payload))))
+            time.sleep(args.target_at)
+            target = np.asarray(second.provenance["starts"][-1], float)
+            session.put("lpvds/runtime/bench/target", wire.encode_target("bench", target))
             if runtime.wait(args.seconds + 120) != 0:
                 raise SystemExit("runtime failed:\n" + "\n".join(seen[-20:]))
+            status_sub.undeclare()
         load_after = os.getloadavg()
     finally:
         for p in procs:
@@ -183,7 +195,7 @@ def _run(args, m1: Path, m2: Path) -> int:
                 p.wait(10)
     time.sleep(0.2)
     summary = json.loads(next(line for line in reversed(seen) if line.startswith("{")))
-    swap = next((s for s in summary["swaps"] if s["seq"] == 2), None)
+    swap = next((s for s in summary["swaps"] if s["seq"] == 2 and s["what"] == "model"), None)
     steps = max(1, summary["steps"])
     lines = [f"runtime ({args.robot}, {first.n} joints), "
              f"{'paced to wall-clock time' if summary['paced'] else 'as fast as possible'}, "
@@ -197,6 +209,15 @@ def _run(args, m1: Path, m2: Path) -> int:
                      f"{swap['distance_rad']:.3f} rad from its target): torque step during the blend ≤ "
                      f"{swap['torque_jump_nm']:.3f} N·m, before ≤ {swap['torque_step_before_nm']:.3f} N·m, "
                      f"instant swap would step {swap['instant_swap_nm']:.3f} N·m")
+    tgt = next((s for s in summary["swaps"] if s["what"] == "target"), None)
+    if tgt:
+        near = [(st["sim_time"], float(np.linalg.norm(np.asarray(st["q"]) - target))) for st in status
+                if tgt["t"] - 0.5 <= st["sim_time"] <= tgt["t"] + 3.0]
+        lines.append(f"  target change at t = {tgt['t']:.2f} s (‖q̇‖ {tgt['speed_rad_s']:.3f} rad/s, "
+                     f"{tgt['distance_rad']:.3f} rad from it): torque step during the blend ≤ {tgt['torque_jump_nm']:.3f} N·m, "
+                     f"before ≤ {tgt['torque_step_before_nm']:.3f} N·m, instant swap would step {tgt['instant_swap_nm']:.3f} N·m")
+        lines.append("  distance to the new target [rad] at t − t_change [s]: "
+                     + ", ".join(f"{t - tgt['t']:+.1f}: {d:.3f}" for t, d in near))
     lines.append(f"  machine: {os.cpu_count()} cores, load average {load_before[0]:.1f} before, {load_after[0]:.1f} after (1 min)")
     print("\n".join(lines))
     record("runtime" + (" with --rrd" if args.rrd else ""), lines)
