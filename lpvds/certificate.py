@@ -144,3 +144,33 @@ def mixture_box(model, n_sigma: float = 3.0) -> tuple[np.ndarray, np.ndarray]:
         lo[cols] = np.minimum(lo[cols], (mix.means - n_sigma * sd).min(axis=0))
         hi[cols] = np.maximum(hi[cols], (mix.means + n_sigma * sd).max(axis=0))
     return model.scaling.box_from_scaled(lo, hi)
+
+
+def sampling_box(model, q: np.ndarray | None = None) -> tuple[tuple[np.ndarray, np.ndarray], str]:
+    """Where the V̇ check samples states, and why ("data", "recorded" or "mixtures"): the data's bounding box,
+    else the one learn recorded, else the box of the model's own mixtures: never nowhere.
+    q: data states (M, n) or None; the box is (lo, hi), each (n,) in data units."""
+    if q is not None and len(q):
+        return (np.min(q, axis=0), np.max(q, axis=0)), "data"
+    box = (model.provenance or {}).get("box")
+    if box:
+        return (np.asarray(box[0], float), np.asarray(box[1], float)), "recorded"
+    return mixture_box(model), "mixtures"
+
+
+def require_certified(model, *, n_samples: int = CHECK_SAMPLES, exact: bool = False) -> Certificate:
+    """The gate before a model moves a robot: its certificate checked again here (:func:`check`, on
+    ``sampling_box``'s states) and, with ``exact``, proved in rational arithmetic (:func:`lpvds.exact.prove`).
+    Returns the Certificate; raises NotCertifiedError (exit 3) naming every failure otherwise."""
+    from lpvds.errors import NotCertifiedError
+    box, _ = sampling_box(model)
+    cert = check(model, n_samples=n_samples, box=box)
+    failures = list(cert.failures)
+    if cert.certified and exact:
+        from lpvds.exact import prove
+        proof = prove(model)
+        failures += [f"exact proof: {f}" for f in proof.failures] if not proof.proved else []
+    if failures or not cert.certified:
+        why = "; ".join(failures) or "its certificate does not hold"
+        raise NotCertifiedError(f"NOT certified: {why}", failures)
+    return cert

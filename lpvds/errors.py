@@ -50,5 +50,16 @@ class SolverError(LPVDSError, RuntimeError):
         self.problem = problem
 
 
+class NotCertifiedError(LPVDSError):
+    """A model whose certificate does not hold, refused before it moves a robot
+    (:func:`lpvds.certificate.require_certified`); ``failures`` lists why; ``exit_code`` 3."""
+
+    exit_code = 3
+
+    def __init__(self, message: str, failures=()):
+        super().__init__(message)
+        self.failures = tuple(failures)
+
+
 class NotFittedError(LPVDSError, AttributeError):
     """A learner used before ``fit``."""

@@ -253,7 +253,8 @@ class LPVDS(RegressorMixin, BaseEstimator):
     (their defaults keep the learner as it was; the 2-D benchmark, bench/bench_lasa.py, shows what
     "direction", 10 and "best" buy); the certificate holds whatever they are.
 
-    After ``fit``: model_, certificate_, rounds_, timings_, fit_rel_error_, mse_, layout_,
+    After ``fit``: model_, certificate_, exact_ (the exact proof, :class:`lpvds.exact.ExactResult`, recorded in
+    model_), rounds_, timings_, fit_rel_error_, mse_, layout_,
     solutions_ and subsystem_fit_ (per subsystem), setup_s_, speed_fit_ (a :class:`lpvds.speed.SpeedFit`
     or None), fit_rel_error_lpv_ (the relative error of f alone, σ ≡ 1; fit_rel_error_ is that of σ f;
     on the training samples fit_rel_error_ = 1 − score), n_features_in_.
@@ -666,6 +667,9 @@ class LPVDS(RegressorMixin, BaseEstimator):
         cert = check(model, q, n_samples=self.check_samples, seed=self.seed)
         model.certificate = cert.to_dict()
         t_check = time.perf_counter()
+        from lpvds.exact import prove    # the proof in rational arithmetic, recorded in the model (its own time)
+        self.exact_ = prove(model)
+        model.exact = self.exact_.to_dict()
 
         f_q = model.f(q)
         self.layout_, self.model_, self.certificate_, self.rounds_ = layout, model, cert, rounds

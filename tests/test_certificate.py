@@ -143,3 +143,19 @@ def test_check_with_box_and_without_samples(model, data_q):
     assert cert.certified and cert.n_samples == 1000 and cert.vdot_data_max == -np.inf
     cert = check(model, data_q, n_samples=0)
     assert cert.certified and cert.n_samples == 0 and cert.vdot_sample_max == -np.inf
+
+
+def test_require_certified_refuses_a_broken_model_naming_why_and_passes_a_good_one():
+    """The library's gate before a robot moves: NotCertifiedError (exit 3) with every failure, else the Certificate."""
+    from lpvds.certificate import require_certified
+    from lpvds.errors import NotCertifiedError
+    from lpvds.learner import LPVDS
+    from lpvds.data import load_demos
+    from lpvds.examples import OPENBOX
+    model = LPVDS("monolithic", n_components=2, check_samples=2000, speed=False).fit_demos(load_demos(OPENBOX)).model_
+    assert require_certified(model, n_samples=2000, exact=True).certified
+    part = model.parts[0]
+    bad = replace(model, parts=[replace(part, A=part.A + 5 * np.eye(part.A.shape[1]))])
+    with pytest.raises(NotCertifiedError, match="Theorem-2 LMI has eigenvalue") as e:
+        require_certified(bad, n_samples=2000)
+    assert e.value.exit_code == 3 and e.value.failures

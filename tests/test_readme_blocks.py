@@ -45,6 +45,10 @@ def test_python_block_runs_as_written_after_lpvds_examples(tmp_path):
                           "assert est.predict(q).shape == (10, 7)\n"],
                          cwd=tmp_path, env=ENV, capture_output=True, text=True, timeout=300)
     assert run.returncode == 0, run.stderr[-3000:]
+    (gate,) = [b for b in blocks("python") if "require_certified" in b]   # docs/python.md: the gate, as written
+    run = subprocess.run([sys.executable, "-c", gate + "\nassert cert.certified\n"], cwd=tmp_path, env=ENV,
+                         capture_output=True, text=True, timeout=300)
+    assert run.returncode == 0, run.stderr[-3000:]
     c = sh("lpvds check model.npz --json --samples 5000", tmp_path)
     out = json.loads(c.stdout)
     assert c.returncode == 0 and out["certified"] is True and out["n_samples"] == 5000

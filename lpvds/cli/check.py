@@ -19,19 +19,6 @@ BOX_SOURCES = {"data": "the bounding box of the data given",
                            "the model file records no sampling box"}
 
 
-def sampling_box(model, q: np.ndarray | None) -> tuple[tuple[np.ndarray, np.ndarray], str]:
-    """Where the V̇ check samples states, and why (a key of BOX_SOURCES): the data's bounding box,
-    else the one learn recorded, else the box of the model's own mixtures: never nowhere.
-    q: data states (M, n) or None; the box is (lo, hi), each (n,) in data units."""
-    from lpvds.certificate import mixture_box
-    if q is not None and len(q):
-        return (np.min(q, axis=0), np.max(q, axis=0)), "data"
-    box = model.provenance.get("box")
-    if box:
-        return (np.asarray(box[0], float), np.asarray(box[1], float)), "recorded"
-    return mixture_box(model), "mixtures"
-
-
 def signed_or_refuse(args, what: str) -> tuple[str | None, str | None]:
     """With ``--trust CA.pem``: (the signer's name, None) when ``args.model`` is signed by a coordinator
     the CA issued and unchanged since (:mod:`lpvds.signing`), else (None, the refusal: exit 3);
@@ -50,12 +37,13 @@ def certified_or_refuse(args, model, what: str) -> tuple[bool, str | None]:
     """Re-check ``model``'s certificate (as `lpvds check MODEL` does) before ``what`` uses it:
     (certified, None) when it holds; else, without --allow-uncertified, (False, the refusal's
     message: exit 3); with it, a warning on stderr and (False, None)."""
-    from lpvds.certificate import check
-    box, source = sampling_box(model, None)
-    cert = check(model, n_samples=CHECK_SAMPLES, box=box)
-    if cert.certified:
+    from lpvds.certificate import require_certified
+    from lpvds.errors import NotCertifiedError
+    try:
+        require_certified(model, n_samples=CHECK_SAMPLES)
         return True, None
-    why = "; ".join(cert.failures) or "its certificate does not hold"
+    except NotCertifiedError as e:
+        why = "; ".join(e.failures) or "its certificate does not hold"
     method = (model.provenance or {}).get("method")
     how = f" (learned with --method {method})" if method == "lstsq" else ""
     if getattr(args, "allow_uncertified", False):
@@ -104,6 +92,7 @@ def cmd_check(args) -> int:
     if args.samples < 1:
         raise LPVDSError(f"--samples {args.samples}: at least 1 (with no sampled state V̇ is checked on nothing "
                          f"but the data)")
+    from lpvds.certificate import sampling_box
     box, box_source = sampling_box(model, q)
     cert = check(model, q, n_samples=args.samples, box=box)
     out = {"certified": cert.certified, "margin": cert.margin, **{k: v for k, v in cert.to_dict().items() if k not in ("certified", "margin")}}

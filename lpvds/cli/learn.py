@@ -437,10 +437,8 @@ def cmd_learn(args) -> int:
         say(args, f"layout written to {args.save_layout} (use it with --layout {args.save_layout})")
     # how the data were loaded (attractor, joint limits): `lpvds check MODEL DATA` loads them the same way
     model.provenance["load"] = {k: (np.asarray(v, float).tolist() if k != "robot" else v) for k, v in kw.items()}
-    args.ticker.at("the exact proof of the certificate, then writing the model")
-    from lpvds.exact import prove      # after learn_s was measured: its own time (exact_s)
-    exact = prove(model)
-    model.exact = exact.to_dict()
+    args.ticker.at("writing the model")
+    exact = learner.exact_      # the learner's proof in rational arithmetic (its own time, exact_s)
     model.save(args.out, signer=signer)
     wall = time.perf_counter() - t0
     if round_logger:
