@@ -349,10 +349,34 @@ class LPVDS(RegressorMixin, BaseEstimator):
         stride = training_stride(demos.n_samples - demos.n_demos, self.max_points)
         ts = training_set(demos, scaling=parent.scaling, stride=stride)
         layout = parent.layout
+        resolved = plan.resolved
+        from lpvds.signing import digest
+        lineage = {"parent_sha256": digest(parent.to_arrays()).hex(), "parent_source": (parent.provenance or {}).get("source"),
+                   "generation": int(((parent.provenance or {}).get("lineage") or {}).get("generation", 0)) + 1,
+                   "added": list(plan.added), "dropped": list(plan.dropped), "resolved_subsystems": resolved,
+                   "changes": [c.change for c in plan.changes], "tol": tol}
+        prov = {"source": plan.record.source, "lineage": lineage,
+                "notes": [f"updated from a model of {lineage['parent_source']}"]}
+        for k in ("chain", "load"):
+            if k in (parent.provenance or {}):
+                prov[k] = parent.provenance[k]
+        proposed = ((parent.provenance or {}).get("settings") or {}).get("layout") in ("default", "auto")
+        if proposed and len(resolved) == len(layout.subsystems) > 1 and self.method == "compositional":
+            # every subsystem touched, the layout proposed from the demos: learned in full, the layout proposed again
+            # (one subsystem is solved again in place: that is a whole learn of it already)
+            lineage.update(learned_in_full="every subsystem is touched: the layout is proposed again from the demos")
+            own = self.layout
+            self.layout = ((parent.provenance or {}).get("settings") or {}).get("layout")
+            try:
+                self._fit(demos, t_start - t_imports, record=plan.record.thinned(stride), stride=stride, provenance=prov)
+            finally:
+                self.layout = own
+            self.update_ = plan
+            self.resolved_subsystems_ = lineage["resolved_subsystems"] = list(range(len(self.layout_.subsystems)))
+            return self
         slices = subsystem_slices(layout, ts)
         t_data = time.perf_counter()
         self.fallback_ = None
-        resolved = plan.resolved
         sols: list = [None] * len(slices)
         for i, (part, d) in enumerate(zip(parent.parts, slices)):   # kept: their fit on the new training set
             if i not in resolved:
@@ -378,16 +402,7 @@ class LPVDS(RegressorMixin, BaseEstimator):
                 resolved = list(range(len(slices)))
         t_solve = time.perf_counter()
         self.update_, self.resolved_subsystems_ = plan, resolved
-        from lpvds.signing import digest
-        lineage = {"parent_sha256": digest(parent.to_arrays()).hex(), "parent_source": (parent.provenance or {}).get("source"),
-                   "generation": int(((parent.provenance or {}).get("lineage") or {}).get("generation", 0)) + 1,
-                   "added": list(plan.added), "dropped": list(plan.dropped), "resolved_subsystems": resolved,
-                   "changes": [c.change for c in plan.changes], "tol": tol}
-        prov = {"source": plan.record.source, "lineage": lineage,
-                "notes": [f"updated from a model of {lineage['parent_source']}"]}
-        for k in ("chain", "load"):
-            if k in (parent.provenance or {}):
-                prov[k] = parent.provenance[k]
+        lineage["resolved_subsystems"] = resolved
         return self._finish(demos, ts, layout, slices, sols, rounds, settings, setup_s,
                             (t_start, t_imports, t_data, t_mix, t_solve),
                             plan.record.thinned(stride), prov,
@@ -536,7 +551,10 @@ class LPVDS(RegressorMixin, BaseEstimator):
                 backend.close()
         return sols, rounds, t_mix, list(getattr(backend, "setup_s", []))
 
-    def _fit(self, demos: Demos, t_start: float) -> "LPVDS":
+    def _fit(self, demos: Demos, t_start: float, *, record: DemoRecord | None = None, stride: int | None = None,
+             provenance: dict | None = None) -> "LPVDS":
+        """The whole fit; an update that learns in full passes its demo ``record``, the training ``stride``
+        on it and its ``provenance`` (the lineage)."""
         self.solver_settings()   # every setting in its range before any work
         t_imports = import_solvers()
         t_start += t_imports
@@ -558,7 +576,7 @@ class LPVDS(RegressorMixin, BaseEstimator):
         else:
             layout = spec if isinstance(spec, Layout) else parse_layout(spec, n)
         ts = training_set(demos, max_points=self.max_points,
-                          basis=None if self.principal_ is None else self.principal_.basis)
+                          basis=None if self.principal_ is None else self.principal_.basis, stride=stride)
         if layout.n != n:
             raise DataError(f"layout is for {layout.n} coordinates, the data has {n}")
         if self.method in ("monolithic", "lstsq"):
@@ -581,9 +599,10 @@ class LPVDS(RegressorMixin, BaseEstimator):
         t_solve = time.perf_counter()
         return self._finish(demos, ts, layout, slices, sols, rounds, settings, setup_s,
                             (t_start, t_imports, t_data, t_mix, t_solve),
-                            DemoRecord.of(demos, training_stride(demos.n_samples, self.max_points)),
+                            record or DemoRecord.of(demos, training_stride(demos.n_samples, self.max_points)),
                             {"source": demos.source, "notes": list(demos.notes),
-                             "selection": None if self.selection_ is None else self.selection_.describe()})
+                             "selection": None if self.selection_ is None else self.selection_.describe(),
+                             **(provenance or {})})
 
     def recorded_settings(self, settings: SolverSettings) -> dict:
         """The settings a model records (``provenance["settings"]``) so that an update learns as this fit
@@ -591,7 +610,7 @@ class LPVDS(RegressorMixin, BaseEstimator):
         keep = ("method", "n_components", "xi", "max_points", "max_rounds", "seed", "check_samples", "refine_p",
                 "xi_terminal", "terminal_radius", "speed", "speed_max", "gating")
         return {**{k: getattr(self, k) for k in keep}, "mixture": settings.mixture, "k_max": settings.k_max,
-                "p_init": settings.p_init}
+                "p_init": settings.p_init, "layout": self.layout if isinstance(self.layout, str) else "custom"}
 
     @staticmethod
     def settings_of(model: Model) -> dict:
@@ -604,7 +623,7 @@ class LPVDS(RegressorMixin, BaseEstimator):
                                               "p_init", "max_points") if k in prov}
             recorded["xi"] = model.xi
         params = LPVDS().get_params(deep=False)
-        return {k: v for k, v in recorded.items() if k in params}
+        return {k: v for k, v in recorded.items() if k in params and k != "layout"}
 
     def _finish(self, demos: Demos, ts: TrainingSet, layout: Layout, slices, sols, rounds, settings: SolverSettings,
                 setup_s, times, record: DemoRecord, provenance: dict, warm_speed=None) -> "LPVDS":

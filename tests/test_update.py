@@ -190,3 +190,17 @@ def test_check_knows_an_updated_model_learned_from_the_grown_data_and_refuses_an
                         rec.source)
     causes = provenance_check(replace(upd.model_, demos=edited), grown)[1]
     assert any("not samples of these data" in c for c in causes), causes
+
+
+def test_a_demo_touching_every_subsystem_of_a_proposed_layout_is_learned_in_full(stack):
+    """Every subsystem touched and the layout was proposed from the demos: the update learns in full (the layout
+    proposed again), keeps the lineage and certifies."""
+    demos, parent, _ = stack
+    both_arms = take(demos, [8], ["new"])
+    model = parent.model_
+    assert len(model.layout.subsystems) > 1 and model.provenance["settings"]["layout"] == "default"
+    upd = LPVDS(**{**LPVDS.settings_of(model), "check_samples": 20_000}).update(model, both_arms)
+    lin = upd.model_.provenance["lineage"]
+    assert "learned_in_full" in lin and lin["added"] == ["8"] and upd.certificate_.certified
+    assert upd.resolved_subsystems_ == list(range(len(upd.layout_.subsystems)))
+    assert upd.model_.demos.n_demos == 9 and upd.model_.provenance["settings"]["layout"] == "default"

@@ -276,8 +276,10 @@ def update_line(learner, parent_path) -> str:
     """What the update did, in one line."""
     lin = learner.model_.provenance["lineage"]
     re = lin["resolved_subsystems"]
-    return (f"update of {parent_path} (sha256 {lin['parent_sha256'][:12]}…, generation {lin['generation']}): "
-            f"{len(re)} of {len(learner.layout_.subsystems)} subsystems solved again"
+    head = f"update of {parent_path} (sha256 {lin['parent_sha256'][:12]}…, generation {lin['generation']}): "
+    if lin.get("learned_in_full"):
+        return head + f"learned in full ({lin['learned_in_full']}; {len(learner.layout_.subsystems)} subsystems)"
+    return (head + f"{len(re)} of {len(learner.layout_.subsystems)} subsystems solved again"
             + (f" ({', '.join(map(str, re))})" if re else "") + "; the μ-LMI, speed factor and proof redone")
 
 
