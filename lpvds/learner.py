@@ -254,7 +254,7 @@ class LPVDS(RegressorMixin, BaseEstimator):
     "direction", 10 and "best" buy); the certificate holds whatever they are.
 
     After ``fit``: model_, certificate_, exact_ (the exact proof, :class:`lpvds.exact.ExactResult`, recorded in
-    model_), rounds_, timings_, fit_rel_error_, mse_, layout_,
+    model_), resolved_subsystems_ (those solved: all of them; an update's, :meth:`update`), rounds_, timings_, fit_rel_error_, mse_, layout_,
     solutions_ and subsystem_fit_ (per subsystem), setup_s_, speed_fit_ (a :class:`lpvds.speed.SpeedFit`
     or None), fit_rel_error_lpv_ (the relative error of f alone, σ ≡ 1; fit_rel_error_ is that of σ f;
     on the training samples fit_rel_error_ = 1 − score), n_features_in_.
@@ -597,6 +597,7 @@ class LPVDS(RegressorMixin, BaseEstimator):
             slices = subsystem_slices(layout, ts)
             sols, rounds, t_mix, setup_s = self._solve(layout, slices, ts, settings, negotiation)
         t_solve = time.perf_counter()
+        self.update_, self.resolved_subsystems_ = None, list(range(len(layout.subsystems)))   # a fit solves them all
         return self._finish(demos, ts, layout, slices, sols, rounds, settings, setup_s,
                             (t_start, t_imports, t_data, t_mix, t_solve),
                             record or DemoRecord.of(demos, training_stride(demos.n_samples, self.max_points)),

@@ -107,13 +107,13 @@ def new_file_mode() -> int:
 
 
 # -- stop signals -----------------------------------------------------------------------------------
-STOP_SIGNALS = (signal.SIGTERM, signal.SIGHUP)
+STOP_SIGNALS = (signal.SIGTERM, signal.SIGHUP, signal.SIGINT)   # Ctrl-C stops the workers at once too
 GRACE_S = 8.0  # after a stop signal, cleanup longer than this ends the process at once
 on_stop: list[Callable[[], None]] = []  # quick, non-blocking actions run first (e.g. SIGTERM to workers)
 
 
 class Stopped(BaseException):
-    """A stop signal (SIGTERM, SIGHUP) received; ``exit_code`` is 128 + its number."""
+    """A stop signal (SIGTERM, SIGHUP, SIGINT) received; ``exit_code`` is 128 + its number."""
 
     def __init__(self, signum: int):
         super().__init__(signum)
@@ -132,7 +132,7 @@ class Stopped(BaseException):
 
 @contextlib.contextmanager
 def stop_on_signals():
-    """Within the block, SIGTERM and SIGHUP run ``on_stop`` and raise Stopped in the main thread. A
+    """Within the block, SIGTERM, SIGHUP and SIGINT run ``on_stop`` and raise Stopped in the main thread. A
     second signal, or a cleanup that lasts GRACE_S, ends the process with the exit code at once.
     Outside the main thread this does nothing (signals are the main thread's)."""
     if threading.current_thread() is not threading.main_thread():

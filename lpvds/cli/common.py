@@ -33,7 +33,7 @@ EXIT_SOLVER = 5    # learn: an SDP stalled after every retry and the fallback to
 
 
 def stoppable(cmd):
-    """SIGTERM/SIGHUP during ``cmd`` raise lpvds.procs.Stopped: workers and viewers stop in the
+    """SIGTERM/SIGHUP/SIGINT during ``cmd`` raise lpvds.procs.Stopped: workers and viewers stop in the
     ``finally`` blocks, nothing partial is written, and main exits 128 + the signal number."""
     @functools.wraps(cmd)
     def run(args):

@@ -500,7 +500,7 @@ def cmd_learn(args) -> int:
                          "chosen": learner.selection_.label, "held_out": list(learner.selection_.held_out),
                          "held_out_dtw": {k: (v if np.isfinite(v) else None) for k, v in learner.selection_.scores},
                          "seconds": learner.selection_.seconds},
-                     "resolved_subsystems": list(getattr(learner, "resolved_subsystems_", range(len(rows)))),
+                     "resolved_subsystems": list(learner.resolved_subsystems_),
                      "update": None if parent is None else model.provenance["lineage"],
                      "demos_kept": list(demos.kept), "demos_tails": dict(demos.tails),
                      "demos_dropped": [{"demo": k, "reason": why} for k, why in demos.dropped.items()]}))
