@@ -145,19 +145,19 @@ def test_the_readme_commands_teach_again_and_bad_updates_write_nothing(tmp_path)
         rep["update"]["resolved_subsystems"]
     assert "--drop" not in out[README[4]].stdout and "1 dropped (4)" in out[README[4]].stdout
     # data of another task (its attractor elsewhere), a layout the model does not have, --out the parent: exit 2
-    for bad in [f"lpvds learn {OPENBOX} --update panda-stack.npz --out bad.npz",
-                "lpvds learn more --update panda-stack.npz --layout per-joint --out bad.npz",
-                "lpvds learn more --update panda-stack.npz --out panda-stack.npz"]:
-        r = run(bad, tmp_path)
-        assert r.returncode == 2 and "Traceback" not in r.stderr, (bad, r.stderr[-800:])
+    bad = {}
+    for line in [f"lpvds learn {OPENBOX} --update panda-stack.npz --out bad.npz",
+                 "lpvds learn more --update panda-stack.npz --layout per-joint --out bad.npz",
+                 "lpvds learn more --update panda-stack.npz --out panda-stack.npz"]:
+        bad[line] = r = run(line, tmp_path)
+        assert r.returncode == 2 and "Traceback" not in r.stderr, (line, r.stderr[-800:])
         assert not (tmp_path / "bad.npz").exists()
+    assert "cannot update the model: other target" in next(iter(bad.values())).stderr
     # the Python block of docs/teaching-again.md, as written, in the same folder
     (code,) = re.findall(r"```python\n(.*?)```", (ROOT / "docs" / "teaching-again.md").read_text(), re.S)
     r = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True, text=True, timeout=600)
     assert r.returncode == 0 and "update: 1 demo added" in r.stdout, r.stderr[-1500:]
     assert Model.load(tmp_path / "panda-stack-4.npz").provenance["lineage"]["dropped"] == ["4"]
-    assert "cannot update the model: other target" in run(f"lpvds learn {OPENBOX} --update panda-stack.npz --out bad.npz",
-                                                         tmp_path).stderr
 
 
 def test_over_zenoh_workers_only_the_touched_subsystems_are_sent(stack, tmp_path):

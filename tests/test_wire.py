@@ -8,6 +8,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from fuzzing import examples  # noqa: E402
 from lpvds import wire
 from lpvds.errors import WireError
 from lpvds.mixture import Mixture
@@ -82,13 +83,13 @@ def _decode_all(payload: bytes) -> None:
             pass
 
 
-@settings(max_examples=5000, deadline=None, suppress_health_check=list(HealthCheck))
+@settings(max_examples=examples(5000), deadline=None, suppress_health_check=list(HealthCheck))
 @given(st.binary(max_size=2048))
 def test_random_payloads_never_crash(payload):
     _decode_all(payload)
 
 
-@settings(max_examples=5000, deadline=None, suppress_health_check=list(HealthCheck))
+@settings(max_examples=examples(5000), deadline=None, suppress_health_check=list(HealthCheck))
 @given(st.sampled_from(VALID), st.lists(st.tuples(st.integers(0, 10**6), st.integers(0, 255)), min_size=1, max_size=8),
        st.integers(0, 10**6))
 def test_mutated_payloads_never_crash(payload, flips, cut):
@@ -179,7 +180,7 @@ def _coordinator_side(payload: bytes) -> None:
         pass
 
 
-@settings(max_examples=4000, deadline=None, suppress_health_check=list(HealthCheck))
+@settings(max_examples=examples(4000), deadline=None, suppress_health_check=list(HealthCheck))
 @given(st.sampled_from([VALID[2], READY]),
        st.lists(st.tuples(st.integers(0, 10**6), st.integers(0, 255)), min_size=1, max_size=8), st.integers(0, 10**6))
 def test_mutated_replies_never_crash_the_coordinator(payload, flips, cut):
@@ -198,7 +199,7 @@ _array = st.fixed_dictionaries({"nd": st.sampled_from([1, 2]), "dtype": st.sampl
                                 "data": st.binary(max_size=256).map(lambda b: b[: len(b) // 8 * 8])})
 
 
-@settings(max_examples=3000, deadline=None, suppress_health_check=list(HealthCheck))
+@settings(max_examples=examples(3000), deadline=None, suppress_health_check=list(HealthCheck))
 @given(st.dictionaries(st.sampled_from(list(wire.SCHEMA["reply"]) + ["x"]), st.one_of(_values, _array), max_size=20))
 def test_structured_replies_never_crash_the_coordinator(fields):
     real = msgpack.unpackb(VALID[2], raw=False)
@@ -206,7 +207,7 @@ def test_structured_replies_never_crash_the_coordinator(fields):
     _coordinator_side(msgpack.packb(real, use_bin_type=True))
 
 
-@settings(max_examples=3000, deadline=None, suppress_health_check=list(HealthCheck))
+@settings(max_examples=examples(3000), deadline=None, suppress_health_check=list(HealthCheck))
 @given(st.binary(max_size=512))
 def test_random_replies_never_crash_the_coordinator(payload):
     _coordinator_side(payload)
