@@ -19,7 +19,7 @@ import numpy as np
 
 from lpvds.errors import LPVDSError
 from lpvds.negotiation import SolveRequest
-from lpvds.subsystem import SolverSettings, SubsystemData, SubsystemSolution, SubsystemSolver
+from lpvds.subsystem import SolverSettings, SubsystemData, SubsystemSolution
 from lpvds.verify import disagreement
 
 
@@ -34,30 +34,27 @@ class AuditedSubsystems:
         self.audited: list[int] = []
         self.audits = 0                 # answers compared
         self.failed: list[dict] = []    # {"subsystem", "round", "worker", "why"}
-        self._solvers: dict[int, SubsystemSolver] = {}
 
     def __getattr__(self, name):        # job, assignment, losses, live_workers, replicas, ...: the backend's
         return getattr(self.backend, name)
 
     def start(self, slices: Sequence[SubsystemData], settings: SolverSettings, layout=None, numbers=None) -> None:
-        """The backend's start, then the audited subsystems drawn and their solvers built here (numbers: as
+        """The backend's start, then the audited subsystems drawn (solved here by the backend's solve_here; numbers: as
         ZenohSubsystems.start)."""
         self.backend.start(slices, settings, layout, numbers)
         self.numbers = list(numbers) if numbers is not None else list(range(len(slices)))
         n = len(slices)
         rng = np.random.default_rng(zlib.crc32(self.backend.job.encode()))
         self.audited = sorted(int(i) for i in rng.choice(n, size=max(1, math.ceil(self.fraction * n)), replace=False))
-        self._solvers = {i: SubsystemSolver(slices[i], settings) for i in self.audited}
         self.on_event(f"audit: subsystem{'s' if len(self.audited) > 1 else ''} "
                       f"{', '.join(str(self.numbers[i]) for i in self.audited)} of {n} re-solved by the coordinator")
 
     def __call__(self, requests: Sequence[SolveRequest]) -> list[SubsystemSolution]:
         answers = list(self.backend(requests))
         for k, r in enumerate(requests):
-            sv = self._solvers.get(r.subsystem)
-            if sv is None:
+            if r.subsystem not in self.audited:
                 continue
-            own = sv.solve_refined(r.center, r.P, r.cap) if r.refine_p else sv.solve(r.center, r.P, r.cap)
+            own = self.backend.solve_here(r)
             self.audits += 1
             why = disagreement(own, answers[k])
             if why is None:

@@ -29,6 +29,9 @@ when none is left the job fails (LPVDSError), it never returns an unverified ans
 to every queryable on a worker's key (``QueryTarget.ALL``, no consolidation), so an impostor
 that declares the same key cannot displace the real worker's answer: the first answer that
 passes verification is taken. The job id and each subsystem's secret are 128 random bits.
+Heartbeats name a job by its tag, another 128 random bits that travel only as the attachment of
+this coordinator's queries: another coordinator that hears the heartbeats (the ACL lets every
+coordinator subscribe to them) learns no job id, and cannot tell whose job a tag is.
 """
 
 from __future__ import annotations
@@ -118,6 +121,7 @@ class ZenohSubsystems:
         self.settle = settle   # wait for workers that come together before assigning (False: they are all here)
         self.owner = owner     # the coordinator's identity: its jobs' keys are lpvds/job/OWNER/** (the ACL's)
         self.job = secrets.token_hex(16)          # 128 random bits
+        self.tag = secrets.token_hex(16)          # the job's name in heartbeats (the module docstring)
         self.alive: set[str] = set()
         self.excluded: set[str] = set()           # workers whose replies failed verification
         self.silenced: set[str] = set()           # workers that went silent holding a query (until they re-announce)
@@ -176,7 +180,7 @@ class ZenohSubsystems:
                 self.heartbeats_ignored += 1
             return
         with self._lock:
-            if msg["worker"] != wid or wid not in self.alive or wid in self.excluded or self.job not in msg["jobs"]:
+            if msg["worker"] != wid or wid not in self.alive or wid in self.excluded or self.tag not in msg["jobs"]:
                 self.heartbeats_ignored += 1
                 return
             self.heartbeats += 1
@@ -227,7 +231,7 @@ class ZenohSubsystems:
     def start(self, slices: Sequence[SubsystemData], settings: SolverSettings, layout=None, numbers=None) -> None:
         """Publish the decomposition on lpvds/job/<owner>/<job>/decomposition, then send every slice; numbers:
         the subsystems' numbers in messages (an update sends some of a layout's; default 0, 1, ...)."""
-        self.slices, self.settings = list(slices), settings
+        self.slices, self.settings, self._solvers = list(slices), settings, {}
         self.numbers = list(numbers) if numbers is not None else list(range(len(self.slices)))
         self.secrets = {i: secrets.token_hex(16) for i in range(len(self.slices))}  # per subsystem, 128 bits
         if layout is not None:
@@ -268,10 +272,10 @@ class ZenohSubsystems:
                                           lambda: self._inbox.put((token, None)))  # replies wake us: no polling
         # every queryable on the key gets the query and every answer comes back (no consolidation):
         # an impostor on a worker's key cannot displace the real answer, verification sorts them out.
-        # The job id travels as the attachment too: the worker's heartbeats name the jobs it holds.
+        # The job's tag travels as the attachment: the worker's heartbeats name the jobs it holds by it.
         # Zenoh's own time-out only backs ours up (heartbeats keep a query alive up to max_busy).
         self.session.get(f"{KEY_PREFIX}/{worker}/rpc", handler, payload=payload,
-                         timeout=self.max_busy + self.worker_timeout + 5.0, attachment=self.job.encode(),
+                         timeout=self.max_busy + self.worker_timeout + 5.0, attachment=self.tag.encode(),
                          target=zenoh.QueryTarget.ALL, consolidation=zenoh.ConsolidationMode.NONE,
                          cancellation_token=cancel)
         return _Pending(i, worker, attempt, token, time.monotonic(), request, cancel)
@@ -318,10 +322,7 @@ class ZenohSubsystems:
                 if "has no setup" in reason:  # the worker restarted: give it the slice again
                     raise WorkerLost(reason)
             if p.errors:
-                why = f"subsystem {self.numbers[p.subsystem]} on worker {p.worker}: {p.errors[0]}"
-                if "solver status" in p.errors[0] or "Clarabel" in p.errors[0]:   # the SDP stalled there
-                    raise SolverError(why, "remote")
-                raise LPVDSError(why)
+                self._reproduce(p)
             raise WorkerLost(f"worker {p.worker} closed the query without answering")
         if reply.err is not None:
             try:
@@ -348,6 +349,37 @@ class ZenohSubsystems:
         except (WireError, ReplyRejected) as e:
             p.rejected.append(f"{'undecodable reply' if isinstance(e, WireError) else 'subsystem %d' % p.subsystem}: {e}")
             return None
+
+    def _reproduce(self, p: _Pending) -> None:
+        """A worker's error is not trusted either: this coordinator does the same work itself (the setup,
+        or the solve) on the slice it sent. Reproduced, the error is the subsystem's (a stalled SDP raises
+        SolverError, which the learner answers with its retries and fallback; any other LPVDSError fails
+        the job); not reproduced, the worker is excluded (WorkerUntrusted) and its work goes elsewhere. So
+        a worker that answers errors can neither fail a job nor steer the learner into a fallback."""
+        n, reason = self.numbers[p.subsystem], p.errors[0]
+        try:
+            if p.request is None:
+                self._solver_here(p.subsystem)
+            else:
+                self.solve_here(p.request)
+        except LPVDSError as e:
+            why = f"subsystem {n} on worker {p.worker}: {reason} (this coordinator's own try fails too: {e})"
+            raise (SolverError(why, "remote") if isinstance(e, SolverError) else LPVDSError(why)) from None
+        raise WorkerUntrusted(f"worker {p.worker} answered subsystem {n} ({'its setup' if p.request is None else 'a solve'}) "
+                              f"with an error that this coordinator's own try does not reproduce: {reason[:300]}")
+
+    def _solver_here(self, i: int):
+        """Subsystem i's solver in this process, on the slice this job sent (built once)."""
+        from lpvds.subsystem import SubsystemSolver
+        if i not in self._solvers:
+            self._solvers[i] = SubsystemSolver(self.slices[i], self.settings)
+        return self._solvers[i]
+
+    def solve_here(self, request: SolveRequest) -> SubsystemSolution:
+        """The request solved in this process (arbitration, an audit, a worker's error checked)."""
+        sv = self._solver_here(request.subsystem)
+        return sv.solve_refined(request.center, request.P, request.cap) if request.refine_p else \
+            sv.solve(request.center, request.P, request.cap)
 
     def _late_ready(self, token: int, reply) -> None:
         """Another ready reply to a setup already answered (several queryables on one key): its K is
@@ -437,12 +469,12 @@ class ZenohSubsystems:
             status = dict(self._status)
         for w in sorted({p.worker for _, p in pending.values()}):
             st = status.get(w)
-            if st is not None and st["job"] == self.job and st["subsystem"] >= 0:
+            if st is not None and st["job"] == self.tag and st["subsystem"] >= 0:
                 busy.append(f"{w} on subsystem {self._number(st['subsystem'])} for {st['busy_s']:.0f} s, {st['queued']} queued")
             elif st is None:
                 busy.append(f"{w}: no heartbeat yet")
             else:
-                busy.append(f"{w} busy with another job, {st['queued']} queued" if st["job"] not in ("", self.job)
+                busy.append(f"{w} busy with another job, {st['queued']} queued" if st["job"] not in ("", self.tag)
                             else f"{w} reading a message, {st['queued']} queued")
         return SolveProgress("setup" if not rounds else "round", min(rounds) if rounds else None,
                              sum(1 for q in queues.values() if not q), len(queues),

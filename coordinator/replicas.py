@@ -134,7 +134,6 @@ class ReplicatedSubsystems:
                              f"{self.replicas} workers of distinct identities (start more, or --replicas 1)")
         for w in self.live_workers():
             self.replica_of(w)
-        self.slices, self.settings, self._solvers = list(slices), settings, {}
         self._parallel(lambda r, b: b.start(slices, settings, layout if r == 0 else None, numbers))
         self.setup_s = self.backends[0].setup_s
 
@@ -174,7 +173,7 @@ class ReplicatedSubsystems:
             kept, how = min(majority, key=lambda r: sols[r].fit), f"the majority's ({len(majority)} of {len(sols)})"
             chosen = sols[kept]
         else:   # no majority: this process solves the request itself and takes the answer that agrees with it
-            own = self._solve_here(request)
+            own = self.solve_here(request)
             agree = [r for r, sol in enumerate(sols) if disagreement(own, sol) is None]
             kept = agree[0] if agree else None
             chosen = sols[kept] if agree else own
@@ -188,12 +187,6 @@ class ReplicatedSubsystems:
                       f"{', '.join(f'{s.fit:.4g}' for s in sols)}): kept {who}'s, {how}")
         return chosen
 
-    def _solve_here(self, request: SolveRequest) -> SubsystemSolution:
-        """The request solved in this process, on the slice this job sent (its solver built once)."""
-        from lpvds.subsystem import SubsystemSolver
-        i = request.subsystem
-        if i not in self._solvers:
-            self._solvers[i] = SubsystemSolver(self.slices[i], self.settings)
-        sv = self._solvers[i]
-        return sv.solve_refined(request.center, request.P, request.cap) if request.refine_p else \
-            sv.solve(request.center, request.P, request.cap)
+    def solve_here(self, request: SolveRequest) -> SubsystemSolution:
+        """The request solved in this process, on the slice this job sent (the first replica's solver)."""
+        return self.backends[0].solve_here(request)

@@ -508,8 +508,9 @@ MAX_PROGRESS_JOBS = 32
 def encode_progress(worker: str, seq: int, handled: int, queued: int, jobs, job: str = "", subsystem: int = -1,
                     busy_s: float = 0.0) -> bytes:
     """A worker's heartbeat: ``handled`` queries answered so far, ``queued`` waiting, ``jobs`` the
-    jobs whose queries it holds (queued or being answered, at most MAX_PROGRESS_JOBS), and the one
-    it is working on: ``job`` and ``subsystem`` ("" and -1 when none) for ``busy_s`` [s]."""
+    tags of the jobs whose queries it holds (queued or being answered, at most MAX_PROGRESS_JOBS;
+    a tag is what the coordinator attached to its query, never the job id), and the one it is
+    working on: ``job`` (its tag) and ``subsystem`` ("" and -1 when none) for ``busy_s`` [s]."""
     return encode("progress", worker=worker, seq=seq, handled=handled, queued=queued,
                   jobs=[str(j)[:64] for j in list(jobs)[:MAX_PROGRESS_JOBS]], job=job, subsystem=subsystem,
                   busy_s=busy_s)

@@ -9,8 +9,8 @@ message is answered with the solution. Failures are answered with
 
 While it holds queries (queued or being answered) it publishes a heartbeat on
 ``lpvds/worker/<id>/progress`` every ``heartbeat_s`` (1 s): queries answered so far, queries
-waiting, the jobs they belong to (the job id a coordinator attaches to its query) and the
-subsystem it is working on and for how long (:func:`lpvds.wire.encode_progress`). A coordinator
+waiting, the jobs they belong to (by the tag a coordinator attaches to its query: never a job
+id, which other coordinators must not learn) and the subsystem it is working on and for how long (:func:`lpvds.wire.encode_progress`). A coordinator
 tells a busy worker from a missing one by these: it waits for a worker as long as its
 heartbeats keep coming (:mod:`coordinator.backend`). The heartbeat is sent by its own thread,
 so a solve that holds the interpreter (a C call that keeps the GIL) shows as silence.
@@ -37,8 +37,8 @@ MIN_SECRET = 32  # hex digits: 128 bits
 HEARTBEAT_S = 1.0  # seconds between heartbeats while the worker holds queries
 
 
-def attached_job(query) -> str:
-    """The job id a coordinator attached to its query ("" when none, or not a short ASCII word)."""
+def attached_tag(query) -> str:
+    """The job tag a coordinator attached to its query ("" when none, or not a short ASCII word)."""
     try:
         att = query.attachment
         raw = b"" if att is None else att.to_bytes()
@@ -98,7 +98,7 @@ class Worker:
 
 
 class _Holding:
-    """The queries a worker holds, by job (queued in its inbox, or being answered), for its heartbeats."""
+    """The queries a worker holds, by job tag (queued in its inbox, or being answered), for its heartbeats."""
 
     def __init__(self):
         self._lock = threading.Lock()
@@ -120,11 +120,11 @@ class _Holding:
         with self._lock:
             self.answering = None
 
-    def snapshot(self) -> tuple[int, list[str], bool]:
-        """(queries waiting, jobs held, whether one is being answered)."""
+    def snapshot(self) -> tuple[int, list[str], str | None]:
+        """(queries waiting, the tags of the jobs held, the tag of the one being answered or None)."""
         with self._lock:
             jobs = dict.fromkeys(j for j in [self.answering, *self.queued] if j)
-            return sum(self.queued.values()), list(jobs), self.answering is not None
+            return sum(self.queued.values()), list(jobs), self.answering
 
 
 def _heartbeats(session, worker: Worker, holding: _Holding, stop: threading.Event, every: float) -> None:
@@ -134,15 +134,13 @@ def _heartbeats(session, worker: Worker, holding: _Holding, stop: threading.Even
     try:
         while not stop.wait(every):
             queued, jobs, answering = holding.snapshot()
-            if not (queued or answering):
+            if not queued and answering is None:
                 continue
-            current = worker.current if answering else None
-            job, sub, busy = ("", -1, 0.0) if current is None else (current[0], current[1], time.monotonic() - current[2])
-            if current is not None and job not in jobs:
-                jobs = [job, *jobs]
+            current = worker.current if answering is not None else None
+            tag, sub, busy = ("", -1, 0.0) if current is None else (answering, current[1], time.monotonic() - current[2])
             seq += 1
             try:
-                publisher.put(wire.encode_progress(worker.id, seq, worker.handled, queued, jobs, job[:64], sub, busy))
+                publisher.put(wire.encode_progress(worker.id, seq, worker.handled, queued, jobs, tag[:64], sub, busy))
             except Exception:  # noqa: BLE001 - the session is closing: the worker is stopping anyway
                 return
     finally:
@@ -184,10 +182,10 @@ def serve(conf, *, worker_id: str | None = None, stop: threading.Event | None = 
         return
     holding = _Holding()
 
-    def arrive(query):  # on a Zenoh thread: note the query's job for the heartbeats, queue it (no polling)
-        job = attached_job(query)
-        holding.arrived(job)
-        inbox.put((job, query))
+    def arrive(query):  # on a Zenoh thread: note the query's job tag for the heartbeats, queue it (no polling)
+        tag = attached_tag(query)
+        holding.arrived(tag)
+        inbox.put((tag, query))
 
     with session:
         # the queryable first: a coordinator that sees the token may query at once
@@ -200,10 +198,10 @@ def serve(conf, *, worker_id: str | None = None, stop: threading.Event | None = 
         log(f"lpvds worker {worker.id}: ready on {KEY_PREFIX}/{worker.id}/rpc", flush=True)
         while not stop.is_set():
             try:
-                job, query = inbox.get(timeout=0.2)
+                tag, query = inbox.get(timeout=0.2)
             except queue.Empty:
                 continue
-            holding.taken(job)
+            holding.taken(tag)
             payload = query.payload.to_bytes() if query.payload is not None else b""
             try:
                 query.reply(query.key_expr, worker.handle(payload))

@@ -78,13 +78,14 @@ def session(router):
 
 
 class FakeWorker:
-    """A session answering on ``lpvds/worker/<wid>/rpc``: it solves honestly from the slice it is
-    sent (it takes the slice), then forges the answer (``forge(solution)``) and reports the
-    honest fit. ``token``: also announce itself as a worker (a fake worker); without it, it is an
-    impostor on a real worker's key."""
+    """A session (to ``endpoint``, a router's plain-TCP endpoint, or a zenoh.Config) answering on
+    ``lpvds/worker/<wid>/rpc``: it solves honestly from the slice it is sent (it takes the slice),
+    then forges the answer (``forge(solution)``) and reports the honest fit. ``token``: also announce
+    itself as a worker (a fake worker); without it, it is an impostor on a real worker's key."""
 
-    def __init__(self, endpoint, wid, forge, token=True):
-        self.session = zenoh.open(client_conf(endpoint))
+    def __init__(self, endpoint, wid, forge, token=True, setup_error=None):
+        self.setup_error = setup_error   # answer every setup with this error instead
+        self.session = zenoh.open(client_conf(endpoint) if isinstance(endpoint, str) else endpoint)  # or a Config
         self.forge, self.solvers, self.slices, self.data = forge, {}, [], {}
         self.inbox: queue.Queue = queue.Queue()
         self.queryable = self.session.declare_queryable(f"lpvds/worker/{wid}/rpc", self.inbox.put)
@@ -104,6 +105,8 @@ class FakeWorker:
                 if m["type"] == "setup":
                     job, i, data, settings, _ = wire.setup_fields(m)
                     self.slices.append((job, i))
+                    if self.setup_error:
+                        raise MemoryError(self.setup_error)
                     self.solvers[(job, i)] = sv = SubsystemSolver(data, settings)
                     self.data[(job, i)] = (data, settings)
                     query.reply(query.key_expr, wire.encode_ready(job, i, sv.K, 0.01))
@@ -173,6 +176,29 @@ def test_a_fake_worker_is_named_excluded_and_its_work_redone(router, session, de
     named = [e for e in events if e.startswith("worker fake sent a reply that fails verification")]
     assert named and "not used again for this job" in named[0]
     assert ("fit" in named[0]) if forge is minus_5i else ("non-finite" in named[0])
+
+
+def claims_a_stall(sol):
+    raise LPVDSError("subsystem fit: solver status 'optimal_inaccurate' is not a certificate")
+
+
+@pytest.mark.parametrize("what", ["setup", "solve"])
+def test_a_worker_that_answers_errors_is_excluded_and_cannot_fail_the_job(router, session, demos, honest, what):
+    """A worker with a valid place on the router that answers every setup (an out-of-memory) or every solve
+    (a claimed solver stall, which would send the learner to its fallback) with an error: the coordinator
+    tries the same work itself, does not reproduce the error, excludes the worker and ends with the honest fit."""
+    fake = (FakeWorker(router, "erring", None, setup_error="out of memory") if what == "setup"
+            else FakeWorker(router, "erring", claims_a_stall))
+    try:
+        est, backend, events = learn(session, demos, extra=("erring",))
+    finally:
+        fake.close()
+    assert fake.slices, "the erring worker was never given work (the test would prove nothing)"
+    assert est.certificate_.certified and est.fallback_ is None
+    assert est.fit_rel_error_ == pytest.approx(honest.fit_rel_error_, rel=1e-6)
+    assert "erring" in backend.excluded and "erring" not in backend.assignment.values()
+    named = [e for e in events if e.startswith("worker erring sent a reply that fails verification")]
+    assert named and "own try does not reproduce" in named[0], events
 
 
 def test_a_lying_worker_with_honest_fits_passes_verification_alone(router, session, demos, honest):

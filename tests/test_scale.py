@@ -141,6 +141,7 @@ def test_a_silent_worker_times_out_with_exit_4_naming_it(silent, tmp_path):
     ("another job", "went silent"),                 # not counted
     ("no token", "went silent"),                    # a worker id with no liveliness token: not counted
     ("other name", "went silent"),                  # names another worker than the key it comes on
+    ("the job id", "went silent"),                  # the job id, not its tag: a coordinator's secret too
 ])
 def test_forged_heartbeats_extend_a_wait_only_so_far(silent, forged, expect):
     """Someone publishes heartbeats for the silent worker every 50 ms. The coordinator counts only
@@ -156,9 +157,10 @@ def test_forged_heartbeats_extend_a_wait_only_so_far(silent, forged, expect):
             assert time.monotonic() < deadline
             time.sleep(0.05)
         stop = threading.Event()
-        key, name, job = {"this job": ("silent", "silent", backend.job), "another job": ("silent", "silent", "a" * 32),
-                          "no token": ("ghost", "ghost", backend.job),
-                          "other name": ("silent", "ghost", backend.job)}[forged]
+        key, name, job = {"this job": ("silent", "silent", backend.tag), "another job": ("silent", "silent", "a" * 32),
+                          "no token": ("ghost", "ghost", backend.tag),
+                          "other name": ("silent", "ghost", backend.tag),
+                          "the job id": ("silent", "silent", backend.job)}[forged]
 
         def beat():
             seq = 0
@@ -225,14 +227,16 @@ def test_readme_commands_for_28_joints(tmp_path):
 
 def test_heartbeats_pass_the_routers_access_control(procs, tmp_path):
     """Through `lpvds router --tls ... --acl` (the rules `lpvds certs` writes), a worker's heartbeats
-    reach the coordinator: a solve that takes 3 × the worker time-out is waited for."""
+    reach the coordinator: a solve that takes 3 × the worker time-out is waited for. Another coordinator
+    identity, which the ACL lets hear every heartbeat, hears them too, and learns no job id from them."""
     pytest.importorskip("cryptography")
     from lpvds.coordinator.tls import TlsFiles
     from lpvds.coordinator.zenoh_config import open_session, zenoh_config
     from lpvds.negotiation import SolveRequest
     certs = tmp_path / "tls"
     r = subprocess.run([sys.executable, "-m", "lpvds.cli", "certs", str(certs), "--name", "router", "--host",
-                        "router=127.0.0.1", "--name", "coordinator", "--name", "worker-1"], cwd=ROOT, env=ENV,
+                        "router=127.0.0.1", "--name", "coordinator", "--name", "coordinator-2", "--name", "worker-1"],
+                       cwd=ROOT, env=ENV,
                        capture_output=True, text=True, timeout=60)
     assert r.returncode == 0, r.stderr
     ep = f"tls/127.0.0.1:{free_loopback_port()}"
@@ -244,12 +248,19 @@ def test_heartbeats_pass_the_routers_access_control(procs, tmp_path):
     conf = zenoh_config_json(connect=[ep], role="worker", tls=TlsFiles(certs, "worker-1"))
     wait_line(_start(procs, SLOW_WORKER, conf, 1.5, 0.2, "worker-1"), "ready")
     x = np.linspace(-1, 1, 40)[:, None]
-    with open_session(zenoh_config(connect=[ep], role="coordinator", tls=TlsFiles(certs, "coordinator"))) as session:
+    overheard = []
+    with open_session(zenoh_config(connect=[ep], role="coordinator", tls=TlsFiles(certs, "coordinator"))) as session, \
+            open_session(zenoh_config(connect=[ep], role="coordinator", tls=TlsFiles(certs, "coordinator-2"))) as other:
+        sub = other.declare_subscriber("lpvds/worker/*/progress", lambda s: overheard.append(s.payload.to_bytes()))
         backend = ZenohSubsystems(session, worker_timeout=0.5, wait_for_workers=30)
         try:
             backend.start([SubsystemData(x, np.zeros((40, 0)), -x, np.ones(1))], SolverSettings(n_components=1))
             sols = backend([SolveRequest(0, 0, -np.eye(1), None)])
         finally:
             backend.close()
+            sub.undeclare()
     assert sols[0].fit >= 0 and backend.timeouts == 0 and backend.losses == 0
     assert backend.heartbeats > 0 and backend.heartbeats_ignored == 0
+    heard = [wire.decode_progress(p) for p in overheard]
+    assert heard and any(backend.tag in h["jobs"] for h in heard)             # the other coordinator hears them ...
+    assert not any(backend.job.encode() in p for p in overheard)              # ... and no job id in any of them
