@@ -483,8 +483,8 @@ class LPVDS(RegressorMixin, BaseEstimator):
         check_settings(self, LEARNER_CONSTRAINTS)
         chosen = {"mixture": "position" if self.mixture == "auto" else self.mixture, "k_max": self.k_max,
                   "p_init": self.p_init, **{k: v for k, v in (chosen or {}).items() if k != "layout"}}
-        settings = SolverSettings(xi=self.xi, n_components=self.n_components, seed=self.seed,
-                                  xi_terminal=self.xi_terminal,
+        chosen.setdefault("seed", self.seed)   # the selection's restarts may choose another mixture seed
+        settings = SolverSettings(xi=self.xi, n_components=self.n_components, xi_terminal=self.xi_terminal,
                                   terminal_radius=self.terminal_radius, gating=self.gating, **chosen)
         return settings, NegotiationSettings(max_rounds=self.max_rounds, rho=settings.rho, refine_p=self.refine_p)
 
@@ -502,8 +502,9 @@ class LPVDS(RegressorMixin, BaseEstimator):
 
         def make(params):
             return LPVDS(**{**base, "mixture": params["mixture"], "k_max": params.get("k_max", self.k_max),
-                            "p_init": params["p_init"], "layout": params.get("layout", self.layout)})
-        return select(make, demos, layout_default)
+                            "p_init": params["p_init"], "layout": params.get("layout", self.layout),
+                            "seed": params.get("seed", self.seed)})
+        return select(make, demos, layout_default, seed=self.seed)
 
     def _solve(self, layout: Layout, slices, ts: TrainingSet, settings: SolverSettings,
                negotiation: NegotiationSettings) -> tuple[list, list, float, list]:
@@ -608,10 +609,10 @@ class LPVDS(RegressorMixin, BaseEstimator):
     def recorded_settings(self, settings: SolverSettings) -> dict:
         """The settings a model records (``provenance["settings"]``) so that an update learns as this fit
         did: the learner's own, with the mixture, K bound and P the selection chose."""
-        keep = ("method", "n_components", "xi", "max_points", "max_rounds", "seed", "check_samples", "refine_p",
+        keep = ("method", "n_components", "xi", "max_points", "max_rounds", "check_samples", "refine_p",
                 "xi_terminal", "terminal_radius", "speed", "speed_max", "gating")
         return {**{k: getattr(self, k) for k in keep}, "mixture": settings.mixture, "k_max": settings.k_max,
-                "p_init": settings.p_init, "layout": self.layout if isinstance(self.layout, str) else "custom"}
+                "p_init": settings.p_init, "seed": settings.seed, "layout": self.layout if isinstance(self.layout, str) else "custom"}
 
     @staticmethod
     def settings_of(model: Model) -> dict:

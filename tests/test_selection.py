@@ -9,7 +9,7 @@ import pytest
 
 from conftest import make_demos
 from lpvds import LPVDS
-from lpvds.selection import SELECT_MAX_N, candidates
+from lpvds.selection import RESTARTS, SELECT_MAX_N, candidates
 
 
 @pytest.fixture(scope="module")
@@ -32,6 +32,18 @@ def test_the_chosen_candidate_has_the_least_held_out_dtw(selected, planar):
     assert selected.model_.provenance["mixture"] == sel.chosen["mixture"]
     assert ("one subsystem" in sel.label) == (len(selected.layout_.subsystems) == 1 and "monolithic" in selected.layout_.name)
     assert "held-out rollout DTW" in sel.describe() and "--mixture position|direction" in sel.describe()
+
+
+def test_the_chosen_candidate_is_learned_from_the_seed_whose_rollouts_stray_least(selected):
+    """The restarts: the chosen candidate from RESTARTS mixture seeds on every demo; the kept seed has the least
+    rollout DTW, is the model's, and is recorded for an update (which then learns from it too)."""
+    sel = selected.selection_
+    seeds, dtws = zip(*sel.restarts)
+    assert seeds == tuple(range(RESTARTS)) and all(np.isfinite(dtws))
+    assert sel.chosen["seed"] == seeds[int(np.argmin(dtws))]
+    assert selected.model_.provenance["settings"]["seed"] == sel.chosen["seed"]
+    assert LPVDS.settings_of(selected.model_)["seed"] == sel.chosen["seed"]
+    assert f"mixture seed {sel.chosen['seed']} of 0, 1, 2" in sel.describe()
 
 
 def test_no_selection_when_the_mixture_is_given_or_the_data_are_larger(planar):

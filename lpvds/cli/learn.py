@@ -499,7 +499,8 @@ def cmd_learn(args) -> int:
                      "selection": None if learner.selection_ is None else {
                          "chosen": learner.selection_.label, "held_out": list(learner.selection_.held_out),
                          "held_out_dtw": {k: (v if np.isfinite(v) else None) for k, v in learner.selection_.scores},
-                         "seconds": learner.selection_.seconds},
+                         "seconds": learner.selection_.seconds, "seed": learner.selection_.chosen.get("seed"),
+                         "restarts_dtw": {str(k): (v if np.isfinite(v) else None) for k, v in learner.selection_.restarts}},
                      "resolved_subsystems": list(learner.resolved_subsystems_),
                      "update": None if parent is None else model.provenance["lineage"],
                      "demos_kept": list(demos.kept), "demos_tails": dict(demos.tails),
