@@ -98,7 +98,10 @@ class ZenohSubsystems:
     default; a replica's share, :mod:`coordinator.replicas`); settle: before assigning, wait until
     no new worker has come for 1 s (at most 5 s) when there are fewer workers than subsystems (False:
     they are all here already); owner: the coordinator's identity (its TLS name; "local" without), under
-    which its jobs' keys are; on_event(str) hears about losses and re-sends;
+    which its jobs' keys are; solve_alone: once every worker it may use is excluded, this process solves
+    the job's remaining work itself instead of failing it (a replica, whose share a liar alone held: the
+    other replicas' answers are still compared, with the coordinator's own); on_event(str) hears about
+    losses and re-sends;
     on_progress(SolveProgress) hears, every progress_every [s] of a call that lasts longer, how
     many subsystems are done."""
 
@@ -106,7 +109,8 @@ class ZenohSubsystems:
                  wait_for_workers: float = 10.0, max_attempts: int = 6,
                  on_event: Callable[[str], None] | None = None,
                  on_progress: Callable[[SolveProgress], None] | None = None, progress_every: float = 2.0,
-                 accepts: Callable[[str], bool] | None = None, settle: bool = True, owner: str = "local"):
+                 accepts: Callable[[str], bool] | None = None, settle: bool = True, owner: str = "local",
+                 solve_alone: bool = False):
         if not worker_timeout > 0:
             raise LPVDSError(f"the worker time-out must be positive, got {worker_timeout!r} s")
         self.session = session
@@ -120,6 +124,7 @@ class ZenohSubsystems:
         self.accepts = accepts or (lambda worker: True)   # the workers this backend may use (a replica's share)
         self.settle = settle   # wait for workers that come together before assigning (False: they are all here)
         self.owner = owner     # the coordinator's identity: its jobs' keys are lpvds/job/OWNER/** (the ACL's)
+        self.solve_alone, self.alone = solve_alone, False   # alone: no usable worker left, solved here
         self.job = secrets.token_hex(16)          # 128 random bits
         self.tag = secrets.token_hex(16)          # the job's name in heartbeats (the module docstring)
         self.alive: set[str] = set()
@@ -425,6 +430,11 @@ class ZenohSubsystems:
         if silent and not self.live_workers():
             raise WorkerTimeout(f"{why}; no other worker is left to take its work, no model is written "
                                 f"(a slower worker: raise the time-out, lpvds learn --worker-timeout SECONDS)")
+        if self.solve_alone and self.excluded and not self.live_workers():
+            if not self.alone:
+                self.on_event(f"{why}; no other worker may take its work: this coordinator solves it itself")
+            self.alone = True
+            return
         workers = self.live_workers() or self._wait_for_workers(lost=why)
         load = {w: sum(1 for v in self.assignment.values() if v == w) for w in workers}
         target = min(workers, key=lambda w: (w == p.worker, load[w], w))
@@ -442,6 +452,14 @@ class ZenohSubsystems:
         pending: dict[int, tuple[int, _Pending]] = {}
 
         def launch(i):
+            if self.alone:   # no usable worker left (solve_alone): this subsystem's queue solved here
+                pending.pop(i, None)
+                for k in queues[i]:
+                    req = items[k][1]
+                    answers[k] = ({"job": self.job, "subsystem": i, "K": self._solver_here(i).K, "setup_s": 0.0}
+                                  if req is None else self.solve_here(req))
+                queues[i].clear()
+                return
             k = queues[i][0]
             req = None if i in needs_setup else items[k][1]
             pending[i] = (k, self._send(i, req))

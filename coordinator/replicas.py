@@ -58,7 +58,7 @@ class ReplicatedSubsystems:
         self.disagreements: list[dict] = []
         self.kept_by: dict[int, str] = {}          # subsystem -> the worker whose answer was taken last
         self.compared = 0                          # answers compared (subsystem solves, all rounds)
-        self.backends = [ZenohSubsystems(session, wait_for_workers=wait_for_workers, on_event=self._tagged(r),
+        self.backends = [ZenohSubsystems(session, wait_for_workers=wait_for_workers, on_event=self._tagged(r), solve_alone=True,
                                          on_progress=on_progress if r == 0 else None,
                                          accepts=lambda w, r=r: self.replica_of(w) == r, **kw)
                          for r in range(replicas)]
