@@ -52,14 +52,26 @@ def test_a_signed_model_verifies_and_loads(signed, pki, learned):
     assert np.array_equal(m.f(q), learned.model_.f(q))
 
 
-@pytest.mark.parametrize("edit", ["A", "meta", "added", "removed"])
+@pytest.mark.parametrize("edit", ["A", "P", "target", "scaling", "xi", "fit", "provenance removed", "added",
+                                  "removed"])
 def test_any_edit_is_refused(signed, pki, edit):
     a = arrays(signed)
+    meta = json.loads(str(a["meta"]))
     if edit == "A":
         a["s0.A"] = a["s0.A"] - 5 * np.eye(a["s0.A"].shape[-1])
-    elif edit == "meta":
-        meta = json.loads(str(a["meta"]))
-        meta["provenance"]["fit_rel_error"] = 0.01
+    elif edit == "P":
+        a["s0.P"] = 2.0 * a["s0.P"]
+    elif edit == "target":
+        a["target"] = a["target"] + 0.1
+    elif edit == "scaling":
+        a["scale"] = 2.0 * a["scale"]
+    elif edit in ("xi", "fit", "provenance removed"):
+        if edit == "xi":
+            meta["xi"] = -1.0
+        elif edit == "fit":
+            meta["provenance"]["fit_rel_error"] = 0.01
+        else:
+            del meta["provenance"]
         a["meta"] = np.array(json.dumps(meta))
     elif edit == "added":
         a["extra"] = np.zeros(1)
