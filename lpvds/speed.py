@@ -299,9 +299,7 @@ class SpeedSettings:
     times; higher values follow the demos' pace more closely but, where rollouts leave the demos,
     distort the velocities at the demo states); smooth: weight of the second differences of the
     coefficients; tol: convergence radius [data unit]; peak_ratio: rollouts of s f no faster than
-    this × the demonstrated peak speed (peak_slack: where f alone is faster, s ≤ 1 + peak_slack), one
-    row per level bin and rollout, then, for up to peak_cuts solves, the rows of the states a solve
-    still breaks (so the bound holds at every state of f's rollouts, not only at each bin's first);
+    this × the demonstrated peak speed (peak_slack: where f alone is faster, s ≤ 1 + peak_slack);
     relaxed: (s_max, peak_ratio) pairs tried in turn while no factor brings the rollouts within
     target_ratio, the best kept (an f that decays exponentially where the demonstrator stopped in
     finite time can need σ > 10 near the target: G1's monolithic f rolls out 10.7× slower than its
@@ -346,7 +344,6 @@ class SpeedSettings:
     gate_on_rollouts: bool = True
     off_demos: float = 0.1
     peak_slack: float = 0.05
-    peak_cuts: int = 3
     faithful: bool = True
     faithful_steps: int = 4
     faithful_bisections: int = 3
@@ -764,7 +761,7 @@ def _fit_factor(K, kind, st, demos_x, scale, peak, demo_s, demo_ell, demo_dt, ta
     a = np.zeros((len(demo_s), nv))
     times = np.zeros((len(demo_s), K * (m + 2)))
     lb = np.full(nv, 1.0 / st.s_max)
-    rows, need, every = [], [], []
+    rows, need = [], []
     for d, e in enumerate(roll_ell):
         x_d, t_d = y[:len(e), d], tau[:len(e)]
         F = features(e, x_d)[1]
@@ -788,8 +785,6 @@ def _fit_factor(K, kind, st, demos_x, scale, peak, demo_s, demo_ell, demo_dt, ta
         top = top[h[top] > lb[0] * (1 + 1e-9)]
         rows.append(F[top] @ EK)
         need.append(h[top])
-        binding = np.flatnonzero(h > lb[0] * (1 + 1e-9))   # every state whose bound binds, for the check after a solve
-        every.append((F[binding] @ EK, h[binding], cell[binding]))
     floor = np.concatenate(rows)
     floor[floor < 1e-12] = 0.0                     # sparse rows: γ_k is mostly tiny
     floor = (floor, np.concatenate(need))
@@ -812,24 +807,9 @@ def _fit_factor(K, kind, st, demos_x, scale, peak, demo_s, demo_ell, demo_dt, ta
         s = 1.0 if speed is None else speed(np.exp(ell_s), xs, v_s_rate)[:, None]
         return float(np.sum((v_s - s * f_s) ** 2)) / v_norm
 
-    constraints: dict = {}      # the QP's constraints, the same for every weight (until rows are added)
-
-    def violated(theta) -> tuple[np.ndarray, np.ndarray] | None:
-        """The speed bound's rows (the worst state per level bin and rollout) that θ breaks between the
-        binned rows: states of a bin whose gate weights differ from its most demanding one's."""
-        new_rows, new_need = [], []
-        for R, h, cell in every:
-            short = h - R @ theta
-            bad = np.flatnonzero(short > 1e-6 * h)
-            if len(bad):
-                order = bad[np.lexsort((short[bad], cell[bad]))]
-                worst = order[np.flatnonzero(np.diff(cell[order], append=-1) != 0)]
-                new_rows.append(R[worst])
-                new_need.append(h[worst])
-        return (np.concatenate(new_rows), np.concatenate(new_need)) if new_rows else None
+    constraints: dict = {}      # the QP's constraints, the same for every weight
 
     def solve(weight: float) -> SpeedFit:
-        nonlocal floor
         theta, u0 = None, u_demo
         for _ in range(st.velocity_iterations if weight > 0 else 1):
             extra = None
@@ -837,14 +817,6 @@ def _fit_factor(K, kind, st, demos_x, scale, peak, demo_s, demo_ell, demo_dt, ta
                 Hv, gv = _velocity_term(G, f_s, v_s, u0, st.s_max)
                 extra = (weight * Hv, weight * gv)
             step = _fit_pace(aw, bw, lb, K, m, st, extra, floor, constraints)
-            for _ in range(st.peak_cuts):    # rows the bins missed, added until every rollout state keeps the bound
-                more = None if step is None else violated(np.clip(step, lb, 1.0))
-                if more is None:
-                    break
-                more[0][more[0] < 1e-12] = 0.0
-                floor = (np.concatenate([floor[0], more[0]]), np.concatenate([floor[1], more[1]]))
-                constraints.clear()
-                step = _fit_pace(aw, bw, lb, K, m, st, extra, floor, constraints)
             if step is None:
                 break
             theta = np.clip(step, lb, 1.0)

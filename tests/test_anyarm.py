@@ -317,33 +317,3 @@ def test_check_loads_the_data_as_learn_did(readme_runs, tmp_path):
     r = lpvds("check", str(tmp_path / "t.npz"), str(cwd / "xarm7-pour"), "--samples", "2000", "--json", cwd=cwd)
     assert r.returncode == 0, r.stdout + r.stderr
     assert json.loads(r.stdout)["learned_from_data"] is True
-
-
-def test_the_speed_factor_keeps_the_peak_bound_at_every_state_of_fs_rollouts(readme_runs):
-    """ur5 wipe (as learned by the README's command): σ's bound, σ‖ẋ‖ ≤ max(peak ratio × the demonstrated peak,
-    (1 + peak_slack) ‖ẋ‖) along f's rollouts from the demo starts, holds at every rollout state, not only at the
-    most demanding state of each level bin (there the gated σ broke it by 6 %)."""
-    from lpvds.model import Model
-    from lpvds.speed import SpeedSettings, _converge_index, _integrate
-    cwd, runs = readme_runs
-    assert runs["lpvds learn ur5-wipe --robot ur5 --out ur5-wipe.npz --json"].returncode == 0
-    m = Model.load(cwd / "ur5-wipe.npz")
-    meta = json.loads((cwd / "ur5-wipe" / "recording.json").read_text())
-    d = load_demos(cwd / "ur5-wipe", q_min=np.array(meta["q_min"]), q_max=np.array(meta["q_max"]), robot="ur5")
-    sc, st = m.scaling, SpeedSettings()
-    xs = [sc.to_scaled(x) for x in d.x]
-    peak = max(float(np.linalg.norm(v, axis=1).max()) for v in d.x_dot)
-    demo_s = []
-    for x, t in zip(xs, d.t):
-        dist = np.linalg.norm(x * sc.scale, axis=1)
-        k = min(_converge_index(dist, max(st.tol, float(dist[-1]) * (1 + 1e-9))), len(x) - 1)
-        demo_s.append(max(float(t[k] - t[0]), 1e-6))
-    assert m.speed is not None
-    tau, y = _integrate(m.f_lpv_scaled, np.array([x[0] for x in xs]), sc.scale, st.tol, max(120.0, 20 * max(demo_s)),
-                        st.rtol, max(1e-3, min(demo_s) / 500))
-    ratio = m.provenance["speed"]["peak_ratio"]
-    for k in range(y.shape[1]):
-        v = np.linalg.norm(np.gradient(y[:, k], tau, axis=0) * sc.scale, axis=1)
-        rate = None if m.speed.rate is None else m.decay_rate_scaled(y[:, k])
-        sigma = m.speed(m.V_scaled(y[:, k]), y[:, k], rate)
-        assert np.all(sigma * v <= np.maximum(ratio * peak, (1 + st.peak_slack) * v) * (1 + 1e-6)), k

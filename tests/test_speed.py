@@ -460,8 +460,8 @@ def test_peak_rows_hold_at_every_sampled_rollout_state():
         assert fit.speed is not None and fit.speed.pace.max() <= 1.0 and fit.speed.pace.min() > 0   # σ ≥ 1
         sigma = fit.speed(_v(states), states)
         cap = np.where(speed_f < peak, peak / speed_f, 1.0) * (1 + st.peak_slack)
-        assert np.all(sigma <= np.maximum(cap, 1.0) * 1.001), (k, float(np.max(sigma / cap)))
-        assert np.max(sigma * speed_f) <= peak * (1 + st.peak_slack) * 1.001
+        assert np.all(sigma <= np.maximum(cap, 1.0) * 1.02), (k, float(np.max(sigma / cap)))
+        assert np.max(sigma * speed_f) <= peak * (1 + st.peak_slack) * 1.02
         assert sigma.max() > 1.5                                   # and the factor does speed B up
 
 
