@@ -344,6 +344,21 @@ def load_npz(path, *, end_tolerance: float = 0.05) -> Demos:
     return demos
 
 
+def on_chain(demos: Demos, chain: ChainSpec) -> Demos:
+    """Joint demos (their names: ``chain.joints``, in order) in the chain's coordinates: the joints the grasp
+    leaves free, ``joints`` keeping every joint (what ``lpvds grasp`` writes, in memory). DataError when
+    the demos are not on the chain's joints or do not end at its attractor."""
+    if tuple(demos.names) != tuple(chain.joints):
+        raise DataError(f"{demos.source}: field 'names': the chain's joints {', '.join(chain.joints)} in its order "
+                        f"(the grasp's coordinates are of {chain.robot}), got {', '.join(demos.names)}")
+    if not np.allclose(demos.target, chain.q_target, atol=1e-9, rtol=0.0):
+        raise DataError(f"{demos.source}: field 'q_target': not the chain's attractor")
+    free = [chain.joints.index(j) for j in chain.state]
+    return replace(demos, x=tuple(_readonly(x[:, free]) for x in demos.x),
+                   x_dot=tuple(_readonly(v[:, free]) for v in demos.x_dot), target=_readonly(demos.target[free]),
+                   names=chain.state, robot=chain.robot, chain=chain, joints=tuple(demos.x))
+
+
 def _chain_joints(q, demos: Demos, chain: ChainSpec, source: str) -> tuple[np.ndarray, ...]:
     """A closed chain's ``q_joints`` (D, T, N) checked against the demos (its free joints are theirs), as
     one (T_d, N) array per demo; () when the field is absent."""

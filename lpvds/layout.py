@@ -159,7 +159,7 @@ AUTO_MIN_DEMOS = 4
 ONE_BLOCK_UP_TO = 7
 
 
-def default_layout(n: int, n_demos: int, chain: bool = False) -> str:
+def default_layout(n: int, n_demos: int, chain: bool = False, modes: int | None = None) -> str:
     """The default layout's name for n coordinates learned from n_demos demonstrations: "auto"
     (:mod:`lpvds.autolayout`: coordinates that move together in one subsystem, reads where the data
     show coupling; on one arm's demos usually one or two subsystems). Measured on five tasks
@@ -169,9 +169,14 @@ def default_layout(n: int, n_demos: int, chain: bool = False) -> str:
     subsystem) up to ONE_BLOCK_UP_TO coordinates, else "per-arm" for a multiple of 7, else
     "monolithic". chain: the coordinates are a closed chain's free joints (:mod:`lpvds.chain`: two hands
     holding one object): "monolithic", for the grasp makes the arms one mechanism (8 joints on Baxter;
-    auto split the leading arm from 6 demos for 3 seeds of 4 and fitted 2-5x worse)."""
+    auto split the leading arm from 6 demos for 3 seeds of 4 and fitted 2-5x worse). modes: the
+    demos' leading principal directions (:func:`lpvds.principal.synergy_modes`); more than one arm's
+    coordinates moving in fewer directions than there are (postural synergies: a whole body reaching)
+    get "principal" (G1 reach: 1.08x the monolithic fit, where auto fits 26x)."""
     if chain:
         return "monolithic"
+    if modes is not None and ONE_BLOCK_UP_TO < n and modes < n:
+        return "principal"
     if n_demos >= AUTO_MIN_DEMOS:
         return "auto"
     return "per-arm" if n > ONE_BLOCK_UP_TO and n % 7 == 0 else "monolithic"

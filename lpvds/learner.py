@@ -32,7 +32,7 @@ from lpvds.layout import Layout, Subsystem, default_layout, monolithic, parse_la
 from lpvds.metrics import mse, relative_error
 from lpvds.model import Model, SubsystemModel
 from lpvds.negotiation import NegotiationSettings, RoundReport, SolveRequest, negotiate
-from lpvds.principal import is_principal, principal_layout, requested_modes
+from lpvds.principal import is_principal, principal_layout, requested_modes, synergy_modes
 from lpvds.lineage import DemoRecord
 from lpvds.preprocessing import MAX_POINTS, TrainingSet, training_set, training_stride
 from lpvds.speed import PEAK_RELAXED, SpeedSettings, fit_speed, keep_speed
@@ -564,7 +564,7 @@ class LPVDS(RegressorMixin, BaseEstimator):
         settings, negotiation = self.solver_settings(chosen)
         n = demos.n
         self.auto_layout_ = self.principal_ = None
-        spec = chosen.get("layout") or (default_layout(n, demos.n_demos, demos.chain is not None)
+        spec = chosen.get("layout") or (default_layout(n, demos.n_demos, demos.chain is not None, synergy_modes(demos))
                                         if isinstance(self.layout, str) and self.layout.strip() == "default"
                                         else self.layout)
         if isinstance(spec, str) and spec.strip() == "auto":

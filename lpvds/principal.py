@@ -74,6 +74,12 @@ def leading_modes(velocity_share: np.ndarray, tol: float = TOL) -> int:
     return int(max(1, np.flatnonzero(rest <= tol)[0]))
 
 
+def synergy_modes(demos, tol: float = TOL) -> int:
+    """The leading principal directions of ``demos`` (:func:`leading_modes`): n when the demos move in every
+    direction, fewer when a few synergies carry their motion."""
+    return leading_modes(principal_directions(demos)[1], tol)
+
+
 def principal_layout(demos, *, modes: int | None = None, tol: float = TOL, block: int = BLOCK) -> PrincipalLayout:
     """The layout of the module docstring for ``demos``; ``modes``: the leading subsystem's size m
     (None: from ``tol``)."""

@@ -14,6 +14,8 @@ diffeomorphism where J_f (6 × 6) is invertible; ``sigma_min`` is its distance f
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
 from lpvds.chain import ChainSpec
@@ -138,11 +140,11 @@ class ClosedChain:
 
 
 def choose_free_joint(robot, frames: tuple[str, str], leader: list[int], follower_arm: list[int],
-                      q_target: np.ndarray, Q: np.ndarray, every: int = 10) -> int:
+                      q_target: np.ndarray, Q, every: int = 10) -> int:
     """The joint of the follower arm (an index of ``follower_arm``'s, into q) whose freedom leaves the grasp's
-    IK best conditioned over the samples Q (D, T, N) (the largest smallest σ_min of J_f)."""
+    IK best conditioned over the samples of Q (demos, each (T, N)) (the largest smallest σ_min of J_f)."""
     best, best_s = None, -1.0
-    samples = Q.reshape(-1, Q.shape[-1])[::every]
+    samples = np.concatenate([np.asarray(q, float) for q in Q])[::every]
     for j in follower_arm:
         spec = grasp_spec(robot, frames, [k for k in follower_arm if k != j], q_target)
         chain = ClosedChain(spec, robot)
@@ -170,6 +172,75 @@ def grasp_spec(robot, frames: tuple[str, str], follower: list[int], q_target: np
 HOLD_POS, HOLD_ROT = 1e-3, np.radians(0.5)
 
 
+def grasp_limbs(robot, leader: str | None = None) -> tuple[str, str] | None:
+    """(leader, follower): two of ``robot``'s arms (limbs named "... arm"), the leader ``leader`` or the
+    right arm (else the first); None when the robot has no two arms."""
+    arms = [limb for limb in robot.limbs if "arm" in limb]
+    leader = leader or ("right arm" if "right arm" in robot.limbs else arms[0] if arms else None)
+    follower = next((limb for limb in arms if limb != leader), None)
+    return None if leader is None or follower is None else (leader, follower)
+
+
+@dataclass(frozen=True)
+class Hold:
+    """How far the hands' relative pose strays along demos from the attractor's: the worst position
+    [m] and rotation [rad] deviations, and the first (demo, sample) where it strays past HOLD_POS or
+    HOLD_ROT (None: nowhere, the hands hold one rigid object)."""
+
+    pos: float
+    rot: float
+    first_off: tuple[int, int] | None
+
+    @property
+    def holds(self) -> bool:
+        """Whether the hands hold one rigid object (within HOLD_POS and HOLD_ROT all along)."""
+        return self.first_off is None
+
+    def describe(self) -> str:
+        """The deviations in mm and degrees."""
+        return f"{self.pos * 1e3:.3g} mm, {np.degrees(self.rot):.3g}°"
+
+
+def _limb_frames(robot, limbs: tuple[str, str]) -> tuple[list[int], list[int], tuple[str, str]]:
+    """(leader joints, follower joints, their hand frames) of ``robot``'s two ``limbs``; LPVDSError when
+    they are not two limbs of it or the follower has not 7 joints."""
+    for limb in limbs:
+        if limb not in robot.limbs:
+            raise LPVDSError(f"{robot.name}: no limb {limb!r} (limbs: {', '.join(robot.limbs)})")
+    if limbs[0] == limbs[1]:
+        raise LPVDSError(f"the leader and the follower must be two limbs, got {limbs[0]!r} twice")
+    leader, follower = (list(robot.limbs[limb]) for limb in limbs)
+    if len(follower) != 7:
+        raise LPVDSError(f"{robot.name}'s {limbs[1]} has {len(follower)} joints: the grasp's coordinates need a "
+                         f"7-joint follower (6 follow the grasp, one stays free)")
+    return leader, follower, tuple(robot.model.frames[robot.ees[limb]].name for limb in limbs)
+
+
+def hands_hold(robot, Q, q_target: np.ndarray, limbs: tuple[str, str]) -> Hold:
+    """How far the relative pose of ``robot``'s hands (of ``limbs``) strays from q_target's (N,) along the
+    demos Q (each (T, N) [rad])."""
+    leader, follower, frames = _limb_frames(robot, limbs)
+    check = ClosedChain(grasp_spec(robot, frames, follower[:6], q_target), robot)   # any follower set: the residual is the grasp's
+    pos = rot = 0.0
+    first_off = None
+    for d, q in enumerate(Q):
+        for k, qk in enumerate(np.asarray(q, float)):
+            c = check.residual(qk)[0]
+            p, r = float(np.linalg.norm(c[:3])), float(np.linalg.norm(c[3:]))
+            pos, rot = max(pos, p), max(rot, r)
+            if first_off is None and (p > HOLD_POS or r > HOLD_ROT):
+                first_off = (d, k)
+    return Hold(pos, rot, first_off)
+
+
+def grasp_chain(robot, Q, q_target: np.ndarray, limbs: tuple[str, str]) -> ChainSpec:
+    """The closed chain of ``robot``'s hands holding the grasp they have at q_target (N,), its free follower
+    joint the one that keeps the IK best conditioned over the demos Q (each (T, N))."""
+    leader, follower, frames = _limb_frames(robot, limbs)
+    free = choose_free_joint(robot, frames, leader, follower, q_target, Q)
+    return grasp_spec(robot, frames, [k for k in follower if k != free], q_target)
+
+
 def grasp_fields(robot, Q: np.ndarray, dQ: np.ndarray, q_target: np.ndarray, limbs: tuple[str, str],
                  source: str = "the demos") -> dict:
     """Joint demos of ``robot`` whose two hands hold one object, in the grasp's coordinates: the npz fields
@@ -180,28 +251,32 @@ def grasp_fields(robot, Q: np.ndarray, dQ: np.ndarray, q_target: np.ndarray, lim
     DataError (naming ``source``, the demo and the sample) when the hands' relative pose strays more
     than HOLD_POS / HOLD_ROT from the attractor's, LPVDSError when the limbs are not two arms."""
     from lpvds.errors import DataError
-    for limb in limbs:
-        if limb not in robot.limbs:
-            raise LPVDSError(f"{robot.name}: no limb {limb!r} (limbs: {', '.join(robot.limbs)})")
-    if limbs[0] == limbs[1]:
-        raise LPVDSError(f"the leader and the follower must be two limbs, got {limbs[0]!r} twice")
-    leader, follower = (robot.limbs[limb] for limb in limbs)
-    if len(follower) != 7:
-        raise LPVDSError(f"{robot.name}'s {limbs[1]} has {len(follower)} joints: the grasp's coordinates need a "
-                         f"7-joint follower (6 follow the grasp, one stays free)")
-    frames = tuple(robot.model.frames[robot.ees[limb]].name for limb in limbs)
-    rough = grasp_spec(robot, frames, follower[:6], q_target)   # any follower set: its residual is the grasp's
-    check = ClosedChain(rough, robot)
-    for d in range(len(Q)):
-        for k in range(0, Q.shape[1]):
-            c = check.residual(Q[d, k])[0]
-            if np.linalg.norm(c[:3]) > HOLD_POS or np.linalg.norm(c[3:]) > HOLD_ROT:
-                raise DataError(f"{source}: demo {d}, sample {k}: the hands' relative pose is "
-                                f"{np.linalg.norm(c[:3]) * 1e3:.3g} mm, {np.degrees(np.linalg.norm(c[3:])):.3g}° from "
-                                f"the target's (at most {HOLD_POS * 1e3:g} mm, {np.degrees(HOLD_ROT):g}°): these demos "
-                                f"do not hold one object")
-    free = choose_free_joint(robot, frames, leader, follower, q_target, Q)
-    spec = grasp_spec(robot, frames, [k for k in follower if k != free], q_target)
+    hold = hands_hold(robot, Q, q_target, limbs)
+    if not hold.holds:
+        d, k = hold.first_off
+        raise DataError(f"{source}: demo {d}, sample {k}: the hands' relative pose leaves the target's (up to "
+                        f"{hold.describe()} along the demos, at most {HOLD_POS * 1e3:g} mm, {np.degrees(HOLD_ROT):g}° "
+                        f"allowed): these demos do not hold one object")
+    spec = grasp_chain(robot, Q, q_target, limbs)
     keep = [robot.joint_names.index(j) for j in spec.state]
     return {"q": Q[:, :, keep], "dq": dQ[:, :, keep], "q_target": q_target[keep], "names": np.array(spec.state),
             "q_joints": Q, **spec.npz_fields()}
+
+
+def grasp_of(robot, demos, leader: str | None = None) -> tuple[ChainSpec | None, str]:
+    """The closed chain of joint ``demos`` (:class:`lpvds.data.Demos` on ``robot``'s joints, in its order)
+    when two of its arms' hands keep one relative pose along every demo (within HOLD_POS, HOLD_ROT of the
+    attractor's: they hold one object), else None; and why, in words."""
+    limbs = grasp_limbs(robot, leader)
+    if limbs is None:
+        return None, f"the {robot.name} has no two arms"
+    try:
+        hold = hands_hold(robot, demos.x, np.asarray(demos.target, float), limbs)
+    except LPVDSError as e:   # the follower is no 7-joint arm
+        return None, str(e)
+    if not hold.holds:
+        return None, (f"the {robot.name}'s hands hold no one object: their relative pose changes by up to "
+                      f"{hold.describe()} along the demos")
+    spec = grasp_chain(robot, demos.x, np.asarray(demos.target, float), limbs)
+    return spec, (f"the {robot.name}'s {limbs[0]} and {limbs[1]} keep one relative pose along every demo, within "
+                  f"{hold.describe()}: they hold one object")

@@ -28,6 +28,11 @@ NOTE = ["lpvds demos carry --robot baxter --coordinates grasp --out grasp.npz",
 #: the README's block for joint demos of one's own (here the generated ones on every joint)
 CONVERT = ["lpvds demos carry --robot baxter --out carry.npz",
            "lpvds grasp carry.npz --out carry-grasp.npz"]
+#: the README's multi-limb block: joint demos of both hands, learned with the defaults
+DEFAULT = ["lpvds demos carry --robot baxter --out carry.npz",
+           "lpvds learn carry.npz --out carry-model.npz",
+           "lpvds simulate carry-model.npz --data carry.npz --start 1 --json",
+           "lpvds simulate carry-model.npz --data carry.npz --start 2 --mode reactive --json"]
 
 
 def typed(line: str, cwd, timeout=300):
@@ -81,6 +86,44 @@ def test_the_default_layout_of_a_chain_is_one_mechanism(folder):
     model = Model.load(folder / "grasp-model.npz")
     assert model.layout.name == "monolithic" and len(model.layout.subsystems) == 1 and model.n == 8
     assert model.provenance["chain"]["robot"] == "baxter"
+
+
+def test_the_default_learns_two_hands_holding_one_object_in_the_grasps_coordinates(folder, capsys):
+    """Joint demos of Baxter's two hands holding one box, learned with the defaults: the learner finds the
+    grasp (said in one line, with the override), learns the 8 free joints, and simulate, given the joint
+    demos, keeps the hands' relative pose within the issue's 1 cm and 2° in plan and reactive mode.
+    The same data on all 14 joints (--coordinates joints) is what the grasp saves the user from."""
+    for line in DEFAULT[:2]:
+        r = typed(line, folder)
+        assert r.returncode == 0, line + "\n" + r.stdout + r.stderr
+    assert "coordinates: the grasp's (the baxter's right arm and left arm keep one relative pose" in r.stdout
+    assert "--coordinates joints learns all 14" in r.stdout and "layout: monolithic, the default" in r.stdout
+    from lpvds.model import Model
+    model = Model.load(folder / "carry-model.npz")
+    assert model.n == 8 and model.certified and model.provenance["chain"]["robot"] == "baxter"
+    for line in DEFAULT[2:]:
+        r = typed(line, folder)
+        assert r.returncode == 0, line + "\n" + r.stderr
+        out = last_json(r.stdout)
+        assert out["converged"] and out["robot"] == "baxter"
+        assert out["relative_drift_mm"] < 10.0 and out["relative_drift_deg"] < 2.0, out
+    # check takes the joint demos too, and finds the model learned from them
+    r = typed("lpvds check carry-model.npz carry.npz --json", folder)
+    assert r.returncode == 0 and last_json(r.stdout)["learned_from_data"] is True, r.stdout + r.stderr
+    # --coordinates grasp on demos whose hands let go: exit 2 naming why; nothing written
+    arrays = dict(np.load(folder / "carry.npz"))
+    arrays["q"] = arrays["q"].copy()
+    arrays["q"][1, 150:, 3] += 0.05
+    np.savez(folder / "loose.npz", **arrays)
+    r = typed("lpvds learn loose.npz --coordinates grasp --out loose-model.npz", folder)
+    assert r.returncode == 2 and "hold no one object" in r.stderr and not (folder / "loose-model.npz").exists()
+    # auto on them: the joints, and why (in process: the choice, not another learn)
+    import argparse
+    from lpvds.cli.learn import learned_coordinates
+    args = argparse.Namespace(coordinates="auto", robot=None, layout=None, data="loose.npz", quiet=False, json=False)
+    loose = load_demos(folder / "loose.npz")
+    assert learned_coordinates(args, loose) is loose and args.coordinates == "joints"
+    assert "coordinates: the joints (the baxter's hands hold no one object" in capsys.readouterr().out
 
 
 def test_the_residual_jacobian_is_the_derivative(chain):

@@ -222,24 +222,27 @@ def test_reach_learn_and_simulate_g1(folder):
         assert out["converged"], (k, out)   # within 12 s of simulated time (--seconds 12)
 
 
-#: the README's whole-body example ("Whole-body motions: the principal layout"), run as typed
+#: the README's whole-body example ("Whole-body motions: the principal layout"), run as typed: the default
+#: chooses the principal layout for the G1's demos
 PRINCIPAL = ["lpvds demos reach --robot g1 --out reach.npz",
-             "lpvds learn reach.npz --layout principal --out reach-principal.npz",
-             "lpvds simulate reach-principal.npz --data reach.npz --start 1 --mode reactive"]
+             "lpvds learn reach.npz --out reach-model.npz",
+             "lpvds simulate reach-model.npz --data reach.npz --start 1 --mode reactive"]
 
 
 @pytest.mark.slow
 def test_principal_layout_on_g1_certifies_and_runs_reactive_from_every_start(tmp_path):
-    """G1 reach in the demos' principal directions: certified (and proved), the leading subsystem one
-    block of modes, no reads, one round, a fit far closer to the demos than auto's (25x monolithic's
-    with auto); the reactive loop reaches the target from every demo start, the feet kept in place."""
+    """G1 reach in the demos' principal directions, the default's choice (said in one line): certified
+    (and proved), the leading subsystem one block of modes, no reads, one round, a fit far closer to the
+    demos than auto's (25x monolithic's with auto); the reactive loop reaches the target from every demo
+    start, the feet kept in place."""
     from lpvds.model import Model
     from lpvds.principal import is_principal
     for line in PRINCIPAL[:2]:
         r = typed(line, tmp_path, timeout=600)
         assert r.returncode == 0, r.stdout + r.stderr
     assert "principal layout: the demos' 29 principal directions" in r.stdout and "proved" in r.stdout
-    model = Model.load(tmp_path / "reach-principal.npz")
+    assert "layout: principal, the default (the demos move in 19 of their 29 principal directions" in r.stdout
+    model = Model.load(tmp_path / "reach-model.npz")
     assert model.certified and is_principal(model.layout.name) and model.scaling.basis is not None
     assert not any(s.reads for s in model.layout.subsystems) and model.provenance["rounds"] == 1
     assert model.provenance["fit_rel_error_lpv"] < 0.01
@@ -287,13 +290,14 @@ def test_rerun_entities_per_limb():
 
 #: the README's G1 --seed 1 example ("Multi-limb robots"), run as typed
 SEED1 = ["lpvds demos reach --robot g1 --seed 1 --out reach1.npz",
-         "lpvds learn reach1.npz --out reach1-model.npz",
+         "lpvds learn reach1.npz --layout auto --out reach1-model.npz",
          "lpvds simulate reach1-model.npz --data reach1.npz --start 1"]
 
 
 @pytest.mark.slow
 def test_learn_names_the_starts_simulate_refuses(folder):
-    """G1 reach, --seed 1: the rollouts from two demo starts bend the right knee past its limit (the DS
+    """G1 reach, --seed 1, learned in joint subsystems (--layout auto; the default, principal, keeps every
+    start within the limits): the rollouts from two demo starts bend the right knee past its limit (the DS
     overshoots the straightened knee the demos end at). learn warns about those starts; simulate refuses
     exactly those and runs the others to the target."""
     r = typed(SEED1[0], folder)

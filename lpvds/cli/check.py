@@ -10,7 +10,7 @@ from lpvds import extras
 from lpvds.defaults import CHECK_SAMPLES
 from lpvds.errors import LPVDSError
 from lpvds.cli.common import numpy as np
-from lpvds.cli.common import (EXIT_NOT_CERTIFIED, EXIT_OK, exact_line, finite_or_none, say, to_json)
+from lpvds.cli.common import (EXIT_NOT_CERTIFIED, EXIT_OK, exact_line, finite_or_none, model_demos, say, to_json)
 
 
 BOX_SOURCES = {"data": "the bounding box of the data given",
@@ -77,7 +77,6 @@ def cmd_check(args) -> int:
         return EXIT_NOT_CERTIFIED
     demos = q = None
     if args.data:
-        from lpvds.data import load_demos
         load = dict(model.provenance.get("load") or {})   # the attractor and joint limits learn used
         for k in ("q_min", "q_max", "target"):
             if k in load:
@@ -85,9 +84,7 @@ def cmd_check(args) -> int:
         if load:
             say(args, "data loaded as for learning: " + ", ".join(
                 f"{k} {v if k == 'robot' else np.round(v, 4).tolist()}" for k, v in sorted(load.items(), key=lambda kv: kv[0] != "robot")))
-        demos = load_demos(args.data, **load)
-        if demos.n != model.n:
-            raise LPVDSError(f"{args.data} has {demos.n} coordinates, the model {model.n}")
+        demos = model_demos(model, args.data, **load)
         q = np.concatenate(demos.x)
     if args.samples < 1:
         raise LPVDSError(f"--samples {args.samples}: at least 1 (with no sampled state V̇ is checked on nothing "

@@ -32,6 +32,21 @@ EXIT_TIMEOUT = 4   # learn: workers went silent past --worker-timeout and none w
 EXIT_SOLVER = 5    # learn: an SDP stalled after every retry and the fallback to one subsystem (lpvds.errors.SolverError)
 
 
+def model_demos(model, path, **load):
+    """The demos at ``path`` (lpvds.data.load_demos with ``load``) in ``model``'s coordinates: joint demos of
+    a model learned in a grasp's coordinates go onto the joints the grasp leaves free (lpvds.data.on_chain);
+    LPVDSError when their coordinates are not the model's."""
+    from lpvds.data import load_demos, on_chain
+    demos = load_demos(path, **load)
+    chain = (model.provenance or {}).get("chain")
+    if chain is not None and demos.chain is None and demos.n != model.n:
+        from lpvds.chain import ChainSpec
+        demos = on_chain(demos, ChainSpec.from_dict(chain, str(path)))
+    if demos.n != model.n:
+        raise LPVDSError(f"{path} has {demos.n} coordinates, the model {model.n}")
+    return demos
+
+
 def stoppable(cmd):
     """SIGTERM/SIGHUP/SIGINT during ``cmd`` raise lpvds.procs.Stopped: workers and viewers stop in the
     ``finally`` blocks, nothing partial is written, and main exits 128 + the signal number."""

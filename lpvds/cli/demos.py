@@ -25,9 +25,7 @@ def cmd_demos(args) -> int:
     say(args, f"{s['demos']} {s['task']} demos on {s['robot']} ({what}, {s['samples']} samples, "
                f"{min(s['durations_s']):.1f}-{max(s['durations_s']):.1f} s; IK error ≤ {s['ik_error'][0]:.1g} m, "
                f"{s['ik_error'][1]:.1g} rad; {check}) written to {s['out']}",
-         f"learn them with: lpvds learn {s['out']} "
-         f"{'--layout per-arm ' if s['task'] == 'carry' and not grasp else '--layout principal ' if s['task'] == 'reach' else ''}"
-         f"--out MODEL.npz")
+         f"learn them with: lpvds learn {s['out']} --out MODEL.npz")
     if args.json:
         print(to_json(s))
     return EXIT_OK

@@ -18,7 +18,7 @@ def cmd_grasp(args) -> int:
     extras.require("grasp", "runtime", ("pinocchio",))
     from lpvds.atomic import atomic_file
     from lpvds.data import load_demos
-    from lpvds.runtime.chain import grasp_fields
+    from lpvds.runtime.chain import grasp_fields, grasp_limbs
     from lpvds.runtime.robot import load_robot
     if Path(args.data).suffix.lower() != ".npz":
         raise LPVDSError(f"{args.data}: lpvds grasp reads joint demos in an .npz (q, t, q_target, names, robot)")
@@ -36,11 +36,10 @@ def cmd_grasp(args) -> int:
                         f"order, got {', '.join(demos.names)}")
     if len({len(x) for x in demos.x}) != 1:
         raise DataError(f"{args.data}: field 'q': demos of one length (D, T, n)")
-    arms = [limb for limb in robot.limbs if "arm" in limb]
-    leader = args.leader or ("right arm" if "right arm" in robot.limbs else arms[0] if arms else None)
-    follower = next((limb for limb in arms if limb != leader), None)
-    if leader is None or follower is None:
+    limbs = grasp_limbs(robot, args.leader)
+    if limbs is None:
         raise LPVDSError(f"{robot.name} has no two arms (limbs: {', '.join(robot.limbs)})")
+    leader, follower = limbs
     Q, dQ = np.array(demos.x), np.array(demos.x_dot)
     fields = grasp_fields(robot, Q, dQ, np.asarray(demos.target, float), (leader, follower), str(args.data))
     fields["t"], fields["robot"] = np.array(demos.t), np.array(robot.name)

@@ -11,7 +11,7 @@ from pathlib import Path
 
 from lpvds import extras
 from lpvds.atomic import write_atomic
-from lpvds.errors import LPVDSError, SettingsError
+from lpvds.errors import DataError, LPVDSError, SettingsError
 from lpvds import defaults
 from lpvds.defaults import PEAK_RELAXED, S_MAX, S_MAX_RAISED
 from lpvds.cli.common import numpy as np
@@ -302,6 +302,54 @@ def make_learner(args):
                  k_max=args.k_max, p_init=args.p_init)
 
 
+def learned_coordinates(args, demos):
+    """The demos in the coordinates ``--coordinates`` chooses (:mod:`runtime.chain`: the grasp's, where two
+    hands hold one object), the choice said in one line with why and how to override it; args.coordinates
+    becomes "grasp" or "joints"."""
+    if demos.chain is not None:
+        args.coordinates = "grasp"
+        return demos
+    forced = args.coordinates == "grasp"
+    name = args.robot if args.robot and args.robot.lower() != "none" else demos.robot
+    # auto looks for a grasp only where the layout is the default: a --layout given is one of the joints
+    why_not = None if forced or (name and demos.n >= 14 and args.layout is None) else ""
+    if why_not is None and not forced and not extras.installed("pinocchio"):
+        why_not = "whether two hands hold one object is checked with Pinocchio: pip install 'lpvds-compose[runtime]'"
+    chain = None
+    if why_not is None:
+        if forced:
+            extras.require("learn --coordinates grasp", "runtime", ("pinocchio",))
+            if not name:
+                raise DataError(f"{args.data}: field 'robot': --coordinates grasp needs the robot; the data name none "
+                                f"(give --robot baxter|URDF)")
+        from lpvds.runtime.chain import grasp_of
+        from lpvds.runtime.robot import load_robot
+        try:
+            robot = load_robot(name)
+        except LPVDSError as e:
+            if forced:
+                raise
+            robot, why_not = None, f"{e}"
+        if robot is not None and tuple(demos.names) != tuple(robot.joint_names):
+            why_not = f"the coordinates are not the {robot.name}'s joints in its order"
+        elif robot is not None:
+            chain, why = grasp_of(robot, demos)
+            why_not = None if chain is not None else why
+        if forced and chain is None:
+            raise DataError(f"{args.data}: --coordinates grasp: {why_not}")
+    if chain is None:
+        args.coordinates = "joints"
+        if why_not:   # a robot that could have held one object: say why it is learned on its joints
+            say(args, f"coordinates: the joints ({why_not})")
+        return demos
+    from lpvds.data import on_chain
+    args.coordinates = "grasp"
+    grasped = on_chain(demos, chain)
+    say(args, f"coordinates: the grasp's ({why}): the DS moves the {grasped.n} joints the grasp leaves free, "
+              f"{', '.join(chain.follower)} follow them; --coordinates joints learns all {demos.n}")
+    return grasped
+
+
 @stoppable
 @ticking
 def cmd_learn(args) -> int:
@@ -354,6 +402,8 @@ def cmd_learn(args) -> int:
         raise
     for note in demos.notes:
         say(args, f"data: {note}")
+    if parent is None:
+        demos = learned_coordinates(args, demos)
     added = demos if args.data is not None else None
     if added is not None or parent is None:
         say(args, demos_line(demos))
@@ -364,9 +414,13 @@ def cmd_learn(args) -> int:
         say(args, *plan.describe())
         args.layout = parent.layout.name
     elif args.layout is None:   # the default (lpvds.layout.default_layout): proposed from the demos
-        args.layout = default_layout(demos.n, demos.n_demos, demos.chain is not None)
+        from lpvds.principal import synergy_modes
+        modes = synergy_modes(demos)
+        args.layout = default_layout(demos.n, demos.n_demos, demos.chain is not None, modes)
         if args.method == "compositional":
             why = ("proposed from how the demos differ" if args.layout == "auto" else
+                   f"the demos move in {modes} of their {demos.n} principal directions, a few synergies; "
+                   f"--layout auto splits the joints instead" if args.layout == "principal" else
                    "the grasp makes the joints it leaves free one mechanism" if demos.chain is not None else
                    f"auto needs at least 4 demos, {demos.n_demos} given")
             say(args, f"layout: {args.layout}, the default ({why}; --layout per-joint is the paper's "
@@ -488,6 +542,7 @@ def cmd_learn(args) -> int:
                      "margin": cert.margin, "wall_s": wall, "learn_s": tm.total_s, "rounds": len(learner.rounds_),
                      "exact": exact.proved, "exact_s": exact.seconds, "exact_failures": list(exact.failures),
                      "n": model.n, "method": learner.method, "layout": learner.layout_.name, "subsystems": rows,
+                     "coordinates": "grasp" if model.provenance.get("chain") else "joints",
                      "timings": {"imports_s": tm.imports_s, "data_s": tm.data_s, "mixtures_s": tm.mixtures_s, "solves_s": tm.solves_s,
                                  "composition_s": tm.composition_s, "speed_s": tm.speed_s, "check_s": tm.check_s},
                      "round_history": [{"round": r.round, "fit": r.fit, "certified_fit": r.certified_fit,
@@ -581,6 +636,11 @@ def register(sub) -> None:
                          '"groups=[[0,1,2],[3,4],[5,6]]" (0-based indices) | "joints=[[1,2,3],[4,5],[6,7]]" '
                          '(the same, joints numbered from 1) | a .json/.toml layout file '
                          '(default: auto; with fewer than 4 demos one subsystem, or one per arm above 7 joints)')
+    lp.add_argument("--coordinates", default="auto", choices=["auto", "grasp", "joints"],
+                    help="what the DS is learned on: grasp, the joints a closed chain leaves free (two hands holding "
+                         "one object; the model keeps the grip exactly, as lpvds grasp writes them), or joints, all "
+                         "of them; default auto: without --layout, the grasp's where the data (or --robot) name a "
+                         "robot with two arms whose hands keep one relative pose along every demo, else the joints")
     lp.add_argument("--save-layout", type=Path, metavar="FILE",
                     help="write the layout used (e.g. the one --layout auto chose) as a JSON layout file")
     lp.add_argument("--method", default="compositional", choices=["compositional", "monolithic", "coupled", "lstsq"])

@@ -6,22 +6,18 @@ from pathlib import Path
 
 
 from lpvds import extras
-from lpvds.errors import LPVDSError
-from lpvds.cli.common import (EXIT_OK)
+from lpvds.cli.common import EXIT_OK, model_demos
 
 
 def cmd_plot(args) -> int:
     """``lpvds plot MODEL DATA``: a PNG of the demos against the model's rollouts (2-D: streamlines)."""
     extras.require("plot", "runtime", ("matplotlib",))
-    from lpvds.data import load_demos
     from lpvds.evaluation import score_rollouts
     from lpvds.model import Model
     from lpvds.plotting import plot_rollouts
 
     model = Model.load(args.model)
-    demos = load_demos(args.data)
-    if demos.n != model.n:
-        raise LPVDSError(f"{args.data} has {demos.n} coordinates, the model {model.n}")
+    demos = model_demos(model, args.data)
     path = plot_rollouts(model, demos, score_rollouts(model, demos), args.png)
     print(f"plot written to {path}")
     return EXIT_OK

@@ -9,7 +9,7 @@ from pathlib import Path
 from lpvds import extras
 from lpvds.errors import LPVDSError
 from lpvds.cli.common import numpy as np
-from lpvds.cli.common import (EXIT_NOT_CERTIFIED, EXIT_OK, say, stoppable, to_json)
+from lpvds.cli.common import (EXIT_NOT_CERTIFIED, EXIT_OK, model_demos, say, stoppable, to_json)
 from lpvds.cli.viewer import abandon_rerun, finish_rerun, rerun_target
 from lpvds.cli.check import add_trust_flag, certified_or_refuse, signed_or_refuse
 
@@ -113,12 +113,12 @@ def cmd_simulate(args) -> int:
         return EXIT_NOT_CERTIFIED
     demos = None
     if args.data:
-        from lpvds.data import load_demos
-        demos = load_demos(args.data)
+        try:
+            demos = model_demos(model, args.data)
+        except LPVDSError as e:
+            raise LPVDSError(f"--data {e}") from None
         if not 0 <= args.start < demos.n_demos:
             raise LPVDSError(f"--start {args.start}: {args.data} has demos 0..{demos.n_demos - 1}")
-        if demos.n != model.n:
-            raise LPVDSError(f"--data {args.data}: {demos.n}-D demos for a {model.n}-D model")
         q0 = demos.x[args.start][0]
     elif model.provenance.get("starts"):
         q0 = np.array(model.provenance["starts"][min(args.start, len(model.provenance["starts"]) - 1)])
