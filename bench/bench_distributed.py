@@ -31,7 +31,7 @@ from lpvds import LPVDS, load_demos  # noqa: E402
 from lpvds.examples import OPENBOX  # noqa: E402
 from lpvds.layout import groups  # noqa: E402
 from lpvds.stacking import stack_arms  # noqa: E402
-from lpvds.coordinator.zenoh_config import zenoh_config_json  # noqa: E402
+from lpvds.transport.zenoh_config import zenoh_config_json  # noqa: E402
 
 
 def datasets():

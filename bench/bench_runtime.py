@@ -40,7 +40,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from lpvds.coordinator.local_workers import free_loopback_port  # noqa: E402
-from lpvds.coordinator.zenoh_config import open_session, zenoh_config  # noqa: E402
+from lpvds.transport.zenoh_config import open_session, zenoh_config  # noqa: E402
 from lpvds import wire  # noqa: E402
 from lpvds.examples import OPENBOX  # noqa: E402
 from lpvds.model import Model  # noqa: E402

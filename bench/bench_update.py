@@ -29,7 +29,7 @@ from results import record  # noqa: E402
 from lpvds import LPVDS, load_demos  # noqa: E402
 from lpvds.examples import OPENBOX  # noqa: E402
 from lpvds.exact import prove  # noqa: E402
-from lpvds.learner import import_solvers  # noqa: E402
+from lpvds.subsystem import import_solvers  # noqa: E402
 from lpvds.stacking import stack_arms  # noqa: E402
 
 

@@ -26,7 +26,7 @@ from lpvds.coordinator.backend import ZenohSubsystems  # noqa: E402
 from lpvds.coordinator.local_workers import free_loopback_port  # noqa: E402
 from lpvds import LPVDS, load_demos  # noqa: E402
 from lpvds.examples import OPENBOX  # noqa: E402
-from lpvds.coordinator.zenoh_config import zenoh_config_json  # noqa: E402
+from lpvds.transport.zenoh_config import zenoh_config_json  # noqa: E402
 
 
 def spawn(endpoint, wid):

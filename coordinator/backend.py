@@ -50,7 +50,7 @@ from lpvds.learner import SolveProgress
 from lpvds.negotiation import SolveRequest
 from lpvds.subsystem import SolverSettings, SubsystemData, SubsystemSolution
 from lpvds.verify import ReplyRejected, SetupReference, max_components, verify_ready, verify_solution
-from lpvds.subsystem_worker.worker import KEY_PREFIX
+from lpvds.transport import keys
 
 
 class WorkerLost(Exception):
@@ -138,10 +138,10 @@ class ZenohSubsystems:
         self._status: dict[str, dict] = {}       # worker -> its last counted heartbeat
         self.heartbeats = 0                      # counted
         self.heartbeats_ignored = 0              # undecodable, for another job, or not from a live worker
-        self._heartbeat_sub = session.declare_subscriber(f"{KEY_PREFIX}/*/progress", self._on_progress)
+        self._heartbeat_sub = session.declare_subscriber(keys.ANY_PROGRESS, self._on_progress)
         # history: tokens already present are reported too (a get with a short timeout can miss them)
-        self._subscriber = session.liveliness().declare_subscriber(f"{KEY_PREFIX}/*", self._on_liveliness, history=True)
-        for reply in session.liveliness().get(f"{KEY_PREFIX}/*", timeout=0.5):
+        self._subscriber = session.liveliness().declare_subscriber(keys.ANY_WORKER, self._on_liveliness, history=True)
+        for reply in session.liveliness().get(keys.ANY_WORKER, timeout=0.5):
             if reply.ok is not None:
                 self._add(str(reply.ok.key_expr))
         self.assignment: dict[int, str] = {}
@@ -217,7 +217,7 @@ class ZenohSubsystems:
             if lost is not None:
                 raise WorkerTimeout(f"{lost}; no other worker came within {self.wait_s:g} s to take its work, "
                                     f"no model is written")
-            raise LPVDSError(f"no subsystem workers answered on {KEY_PREFIX}/* within {self.wait_s:g} s: "
+            raise LPVDSError(f"no subsystem workers answered on {keys.ANY_WORKER} within {self.wait_s:g} s: "
                              f"start some with `lpvds worker --connect ENDPOINT`, or learn with --workers N")
         return workers
 
@@ -240,7 +240,7 @@ class ZenohSubsystems:
         self.numbers = list(numbers) if numbers is not None else list(range(len(self.slices)))
         self.secrets = {i: secrets.token_hex(16) for i in range(len(self.slices))}  # per subsystem, 128 bits
         if layout is not None:
-            self.session.put(f"lpvds/job/{self.owner}/{self.job}/decomposition", wire.encode_decomposition(self.job, layout))
+            self.session.put(f"{keys.job(self.owner, self.job)}/decomposition", wire.encode_decomposition(self.job, layout))
         workers = self._wait_for_workers()
         if self.settle:
             workers = self._settled(workers, len(slices))
@@ -279,7 +279,7 @@ class ZenohSubsystems:
         # an impostor on a worker's key cannot displace the real answer, verification sorts them out.
         # The job's tag travels as the attachment: the worker's heartbeats name the jobs it holds by it.
         # Zenoh's own time-out only backs ours up (heartbeats keep a query alive up to max_busy).
-        self.session.get(f"{KEY_PREFIX}/{worker}/rpc", handler, payload=payload,
+        self.session.get(keys.worker_rpc(worker), handler, payload=payload,
                          timeout=self.max_busy + self.worker_timeout + 5.0, attachment=self.tag.encode(),
                          target=zenoh.QueryTarget.ALL, consolidation=zenoh.ConsolidationMode.NONE,
                          cancellation_token=cancel)

@@ -28,11 +28,11 @@ def fit_over_zenoh(learner, demos, conf=None, *, local_workers: int = 0, worker_
     before forking local workers (0 without). Raises LPVDSError when no worker answers."""
     from lpvds.coordinator.backend import ZenohSubsystems
     from lpvds.coordinator.local_workers import LocalWorkers, free_loopback_port
-    from lpvds.coordinator.zenoh_config import ZenohUnreachable, init_zenoh_logging, open_session, zenoh_config
+    from lpvds.transport.zenoh_config import ZenohUnreachable, init_zenoh_logging, open_session, zenoh_config
 
     workers, wait, startup_s = None, worker_timeout, 0.0
     if conf is None:
-        from lpvds.learner import import_solvers
+        from lpvds.subsystem import import_solvers
         init_zenoh_logging()
         endpoint = f"tcp/127.0.0.1:{free_loopback_port()}"
         conf, wait = zenoh_config(mode="peer", listen=[endpoint], role="coordinator"), max(worker_timeout, 60.0)

@@ -80,7 +80,7 @@ class LocalWorkers:
                             signal.signal(signal.SIGINT, signal.default_int_handler)
                         except ValueError:  # forked from another thread: nothing was installed
                             pass
-                        from lpvds.coordinator.zenoh_config import zenoh_config
+                        from lpvds.transport.zenoh_config import zenoh_config
                         from lpvds.subsystem_worker.worker import serve
                         serve(zenoh_config(connect=[endpoint], role="worker"), worker_id=wid,
                               log=lambda *a, **kw: None, retry_s=0.02)  # the coordinator listens in a moment

@@ -10,7 +10,7 @@ from collections.abc import Callable
 def run_router(conf, stop: threading.Event, *, ready: Callable[[list[str]], None] = lambda listening: None) -> None:
     """Route with the zenoh.Config ``conf`` (mode router) until ``stop`` is set. Other routers it
     connects to are joined when they come up, never waited for. ready(endpoints) once listening."""
-    from lpvds.coordinator.zenoh_config import endpoints_of, open_session
+    from lpvds.transport.zenoh_config import endpoints_of, open_session
     if endpoints_of(conf, "connect"):
         conf.insert_json5("connect/timeout_ms", "0")
         conf.insert_json5("connect/exit_on_failure", "false")

@@ -37,7 +37,7 @@ from lpvds.lineage import DemoRecord
 from lpvds.preprocessing import MAX_POINTS, TrainingSet, training_set, training_stride
 from lpvds.speed import PEAK_RELAXED, SpeedSettings, fit_speed, keep_speed
 from lpvds.subsystem import SolverSettings, SubsystemData, SubsystemSolution, SubsystemSolver
-from lpvds.subsystem import lmi_max_eig
+from lpvds.subsystem import import_solvers, lmi_max_eig
 from lpvds.update import UPDATE_TOL, plan_update
 from lpvds.verify import check_model_fit, data_digest, decay_rates, subsystem_fit
 
@@ -168,26 +168,6 @@ class LocalSubsystems:
     def close(self) -> None:
         """Shut the thread pool down (waits for running solves)."""
         self._pool.shutdown()
-
-
-_WARM = False
-
-
-def import_solvers() -> float:
-    """Import cvxpy and scikit-learn and run each once on a toy problem (their lazy imports and
-    first-call set-up are a fixed start-up cost, once per process); returns the seconds spent."""
-    global _WARM
-    t0 = time.perf_counter()
-    if not _WARM:
-        import cvxpy as cp
-
-        from lpvds.mixture import fit_mixture
-        from lpvds.sdp import solve
-        fit_mixture(np.linspace(0.0, 1.0, 20)[:, None], 2)
-        X = cp.Variable((2, 2), symmetric=True)
-        solve(cp.Problem(cp.Minimize(cp.trace(X)), [X >> np.eye(2)]), "warm-up")
-        _WARM = True
-    return time.perf_counter() - t0
 
 
 @dataclass(frozen=True)

@@ -442,3 +442,21 @@ class SubsystemSolver:
         m = self.n + self.p
         return SubsystemSolution(A, B, self.P_init, np.zeros((m, m)), self.fit_residual(theta),
                                  lmi_max_eig(A, B, self.P_init, np.zeros((m, m)), self.settings.xi), mixture=self.mixture)
+
+
+_WARM = False
+
+
+def import_solvers() -> float:
+    """Import cvxpy and scikit-learn and run each once on a toy problem (their lazy imports and
+    first-call set-up are a fixed start-up cost, once per process); returns the seconds spent."""
+    global _WARM
+    t0 = time.perf_counter()
+    if not _WARM:
+        import cvxpy as cp
+
+        fit_mixture(np.linspace(0.0, 1.0, 20)[:, None], 2)
+        X = cp.Variable((2, 2), symmetric=True)
+        solve_sdp(cp.Problem(cp.Minimize(cp.trace(X)), [X >> np.eye(2)]), "warm-up")
+        _WARM = True
+    return time.perf_counter() - t0

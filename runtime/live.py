@@ -43,10 +43,9 @@ import numpy as np
 from lpvds import wire
 from lpvds.certificate import CHECK_SAMPLES
 from lpvds.errors import LPVDSError, WireError
+from lpvds.transport import keys
 from lpvds.runtime.simulation import PEAK_CAP, speed_cap, trackable   # the DS no faster than the loop tracks
 
-MODEL_KEY = "lpvds/model/{name}"
-RUNTIME_KEY = "lpvds/runtime/{name}/{what}"
 BLEND_S = 0.08               # [s] a swapped-in model (or target) takes over the commanded velocity in this time,
                              # its torque rate-limited to STEP_BUDGET_NM a step until it has caught up
 #: libfranka's torque rate limit (franka/rate_limiting.h, kMaxTorqueRate): 1000 N·m/s, 1 N·m per 1 kHz step
@@ -508,11 +507,11 @@ class Link:
         self.accepted = self.refused = 0
         self.stop = threading.Event()
         self.subs = [
-            session.declare_subscriber(MODEL_KEY.format(name=name), self._on_model),
-            session.declare_subscriber(RUNTIME_KEY.format(name=name, what="target"), self._on_target),
-            session.declare_subscriber(RUNTIME_KEY.format(name=name, what="push"), self._on_push),
+            session.declare_subscriber(keys.model(name), self._on_model),
+            session.declare_subscriber(keys.runtime(name, "target"), self._on_target),
+            session.declare_subscriber(keys.runtime(name, "push"), self._on_push),
         ]
-        self.status_pub = session.declare_publisher(RUNTIME_KEY.format(name=name, what="status"))
+        self.status_pub = session.declare_publisher(keys.runtime(name, "status"))
         self._checker = threading.Thread(target=self._check_loop, name="model-checker", daemon=True)
         self._checker.start()
         self._status = threading.Thread(target=self._status_loop, name="status", daemon=True)
@@ -538,7 +537,7 @@ class Link:
 
     def _check(self, payload: bytes) -> None:
         """One model message: decoded, its certificate checked here, then accepted or refused (logged)."""
-        key = MODEL_KEY.format(name=self.name)
+        key = keys.model(self.name)
         try:
             m = wire.decode(payload, ("model", "signed"))
             if m["type"] == "signed":
@@ -725,7 +724,7 @@ def publish_model(session, name: str, model, *, seq: int, source: str, wait_s: f
     """Publish ``model`` on lpvds/model/NAME (after waiting up to wait_s [s] for a subscriber to match,
     so that a runtime that is up receives it), signed when ``signer`` (:class:`lpvds.signing.Signer`) is
     given (``lpvds runtime --trust CA`` takes only signed ones); True when one matched."""
-    pub = session.declare_publisher(MODEL_KEY.format(name=name))
+    pub = session.declare_publisher(keys.model(name))
     try:
         deadline = time.monotonic() + wait_s
         while not pub.matching_status.matching and time.monotonic() < deadline:
@@ -766,9 +765,9 @@ def run(session, name: str, robot, stop: threading.Event, *, start=None, seconds
     link.accept = lambda inc, starts: first.put((inc, starts))
     rt = None
     try:
-        say(f"waiting for certified models on {MODEL_KEY.format(name=name)} "
-            f"(targets, pushes: {RUNTIME_KEY.format(name=name, what='target|push')}; "
-            f"status: {RUNTIME_KEY.format(name=name, what='status')})")
+        say(f"waiting for certified models on {keys.model(name)} "
+            f"(targets, pushes: {keys.runtime(name, 'target|push')}; "
+            f"status: {keys.runtime(name, 'status')})")
         while not stop.is_set():
             try:
                 inc, starts = first.get(timeout=0.1)

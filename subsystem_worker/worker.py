@@ -28,10 +28,10 @@ import time
 from collections import OrderedDict
 
 from lpvds import wire
+from lpvds.transport import keys
 from lpvds.errors import LPVDSError
 from lpvds.subsystem import SubsystemSolver
 
-KEY_PREFIX = "lpvds/worker"
 MAX_JOBS = 16  # solvers of the oldest jobs (sessions) are dropped beyond this many
 MIN_SECRET = 32  # hex digits: 128 bits
 HEARTBEAT_S = 1.0  # seconds between heartbeats while the worker holds queries
@@ -129,7 +129,7 @@ class _Holding:
 
 def _heartbeats(session, worker: Worker, holding: _Holding, stop: threading.Event, every: float) -> None:
     """Publish a progress message every ``every`` seconds while the worker holds a query."""
-    publisher = session.declare_publisher(f"{KEY_PREFIX}/{worker.id}/progress")
+    publisher = session.declare_publisher(keys.worker_progress(worker.id))
     seq = 0
     try:
         while not stop.wait(every):
@@ -154,7 +154,7 @@ def serve(conf, *, worker_id: str | None = None, stop: threading.Event | None = 
           threads: int = 1, retry_s: float = 0.5, heartbeat_s: float = HEARTBEAT_S) -> None:
     """Run a worker until ``stop`` is set (or SIGTERM/SIGINT when run as the main thread).
 
-    conf: a zenoh.Config (coordinator.zenoh_config). Started before its router, the worker says
+    conf: a zenoh.Config (transport.zenoh_config). Started before its router, the worker says
     so in one line and connects when the router comes up (checking every retry_s [s]); a stop
     meanwhile ends it cleanly.
     threads: BLAS threads of this process (workers are the parallelism: one per core, one thread
@@ -164,8 +164,8 @@ def serve(conf, *, worker_id: str | None = None, stop: threading.Event | None = 
     heartbeat_s: seconds between heartbeats while it holds queries (module docstring)."""
     from threadpoolctl import threadpool_limits
 
-    from lpvds.coordinator.zenoh_config import open_session
-    from lpvds.learner import import_solvers
+    from lpvds.transport.zenoh_config import open_session
+    from lpvds.subsystem import import_solvers
 
     threadpool_limits(threads)
     import_solvers()
@@ -189,13 +189,13 @@ def serve(conf, *, worker_id: str | None = None, stop: threading.Event | None = 
 
     with session:
         # the queryable first: a coordinator that sees the token may query at once
-        queryable = session.declare_queryable(f"{KEY_PREFIX}/{worker.id}/rpc", arrive)
-        token = session.liveliness().declare_token(f"{KEY_PREFIX}/{worker.id}")
+        queryable = session.declare_queryable(keys.worker_rpc(worker.id), arrive)
+        token = session.liveliness().declare_token(keys.worker(worker.id))
         beating = threading.Event()
         heart = threading.Thread(target=_heartbeats, args=(session, worker, holding, beating, heartbeat_s),
                                  name="lpvds-heartbeat", daemon=True)
         heart.start()
-        log(f"lpvds worker {worker.id}: ready on {KEY_PREFIX}/{worker.id}/rpc", flush=True)
+        log(f"lpvds worker {worker.id}: ready on {keys.worker_rpc(worker.id)}", flush=True)
         while not stop.is_set():
             try:
                 tag, query = inbox.get(timeout=0.2)

@@ -30,7 +30,7 @@ from lpvds.coordinator.local_workers import free_loopback_port  # noqa: E402
 from lpvds import LPVDS, wire  # noqa: E402
 from lpvds.errors import LPVDSError  # noqa: E402
 from lpvds.subsystem import SubsystemData, SubsystemSolver  # noqa: E402
-from lpvds.coordinator.zenoh_config import zenoh_config_json  # noqa: E402
+from lpvds.transport.zenoh_config import zenoh_config_json  # noqa: E402
 
 KW = dict(layout="per-joint", n_components=2, max_rounds=3, check_samples=2000)
 

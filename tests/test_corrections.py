@@ -36,7 +36,7 @@ DOCS = ["lpvds router --listen tcp/127.0.0.1:7447", "lpvds worker --connect tcp/
 
 def test_a_push_is_recorded_learned_published_and_swapped_in_mid_motion(tmp_path, procs):
     from lpvds.coordinator.local_workers import free_loopback_port
-    from lpvds.coordinator.zenoh_config import open_session, zenoh_config
+    from lpvds.transport.zenoh_config import open_session, zenoh_config
     ep = f"tcp/127.0.0.1:{README_PORT if _port_free(README_PORT) else free_loopback_port()}"
     router_cmd, worker_cmd, runtime_cmd, learn_cmd, update_cmd = (c.replace("tcp/127.0.0.1:7447", ep) for c in DOCS)
     (tmp_path / "lpvds" / "examples").mkdir(parents=True)

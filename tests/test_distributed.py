@@ -19,7 +19,7 @@ from lpvds.coordinator.local_workers import free_loopback_port  # noqa: E402
 from lpvds import LPVDS, load_demos  # noqa: E402
 from lpvds.errors import LPVDSError  # noqa: E402
 from lpvds.examples import OPENBOX  # noqa: E402
-from lpvds.coordinator.zenoh_config import zenoh_config_json  # noqa: E402
+from lpvds.transport.zenoh_config import zenoh_config_json  # noqa: E402
 
 
 def start_worker(endpoint: str, wid: str) -> subprocess.Popen:

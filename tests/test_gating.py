@@ -250,7 +250,7 @@ def test_distributed_learn_equals_in_process(openbox):
     zenoh = pytest.importorskip("zenoh")
     from lpvds.coordinator.backend import ZenohSubsystems
     from lpvds.coordinator.local_workers import free_loopback_port
-    from lpvds.coordinator.zenoh_config import zenoh_config_json
+    from lpvds.transport.zenoh_config import zenoh_config_json
     endpoint = f"tcp/127.0.0.1:{free_loopback_port()}"
     with zenoh.open(zenoh.Config.from_json5(zenoh_config_json(listen=[endpoint]))) as session:
         procs = [subprocess.Popen([sys.executable, "-m", "lpvds.cli", "worker", "--connect", endpoint, "--id", f"g{k}"],

@@ -14,7 +14,7 @@ FORBIDDEN = ("zenoh", "rerun", "rerun_bindings", "pinocchio", "pin")
 SCRIPT = r"""
 import importlib, json, pkgutil, sys
 import lpvds, lpvds.learner, lpvds.model, lpvds.certificate
-PROCESSES = ("lpvds.coordinator", "lpvds.runtime", "lpvds.subsystem_worker")   # not the core: they use zenoh etc.
+PROCESSES = ("lpvds.coordinator", "lpvds.runtime", "lpvds.subsystem_worker", "lpvds.transport")   # not the core: they use zenoh etc.
 names = sorted(m.name for m in pkgutil.walk_packages(lpvds.__path__, "lpvds.")
                if not m.name.endswith(".__main__")   # `python -m` entry points run, not imported
                and not m.name.startswith(PROCESSES))
@@ -52,4 +52,17 @@ def test_help_and_version_import_no_numpy_no_solvers():
             "heavy = sorted({m.split('.')[0] for m in sys.modules} & {'numpy', 'scipy', 'sklearn', 'cvxpy', 'zenoh', 'rerun'})\n"
             "assert not heavy, heavy\n")
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stderr[-2000:]
+
+
+def test_the_worker_imports_neither_the_learner_nor_the_coordinator():
+    """What ``lpvds worker`` loads to serve (its command, the worker loop, the session and the solver's warm-up):
+    the subsystem solver and the transport, not the learner, the coordinator, Rerun or Pinocchio."""
+    code = ("import sys\nimport lpvds.cli.worker\nfrom lpvds.subsystem_worker.worker import serve\n"
+            "from lpvds.transport.zenoh_config import open_session\nfrom lpvds.subsystem import import_solvers\n"
+            "from lpvds.cli.common import zenoh_conf\n"
+            "bad = sorted(m for m in sys.modules if m.startswith(('lpvds.learner', 'lpvds.coordinator', 'lpvds.runtime',"
+            " 'rerun', 'pinocchio', 'lpvds.selection', 'lpvds.speed')))\nassert not bad, bad\n")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60,
+                       env=dict(os.environ, PYTHONPATH=str(ROOT)))
     assert r.returncode == 0, r.stderr[-2000:]

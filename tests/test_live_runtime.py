@@ -58,7 +58,7 @@ def readme_commands(ep: str, data: str = "lpvds/examples/openbox.npz") -> list[s
 #: the README's Python block: a target and a push sent to the runtime (run as typed, with its endpoint)
 README_SEND = """\
 import numpy as np
-from lpvds.coordinator.zenoh_config import open_session, zenoh_config
+from lpvds.transport.zenoh_config import open_session, zenoh_config
 from lpvds import wire
 from lpvds.model import Model
 q = Model.load("box.npz").target + np.array([0.1, 0, 0, 0.1, 0, 0, 0])   # a new attractor [rad]
@@ -188,7 +188,7 @@ def _second_model(tmp_path) -> Path:
 
 
 def test_runtime_receives_refuses_and_swaps_mid_motion(tmp_path, procs):
-    from lpvds.coordinator.zenoh_config import open_session, zenoh_config
+    from lpvds.transport.zenoh_config import open_session, zenoh_config
     from lpvds.coordinator.local_workers import free_loopback_port
     ep = f"tcp/127.0.0.1:{README_PORT if _port_free(README_PORT) else free_loopback_port()}"
     print(f"endpoint {ep}" + (" (the README's)" if ep.endswith(f":{README_PORT}") else " (7447 was taken)"))
@@ -347,8 +347,8 @@ def test_runtime_trust_takes_only_signed_models_and_keeps_the_last_good_one(tmp_
     pytest.importorskip("cryptography")
     import zenoh
     from lpvds.coordinator.local_workers import free_loopback_port
-    from lpvds.coordinator.tls import make_certs
-    from lpvds.coordinator.zenoh_config import zenoh_config_json
+    from lpvds.transport.tls import make_certs
+    from lpvds.transport.zenoh_config import zenoh_config_json
     from lpvds.runtime.live import Link, runtime_robot
     from lpvds.signing import Signer
     make_certs(tmp_path / "ours", ["coordinator"])

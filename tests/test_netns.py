@@ -118,8 +118,8 @@ from pathlib import Path
 import numpy as np
 sys.path.insert(0, {tests!r})
 from test_adversary import FakeWorker, minus_5i_honest_fit
-from lpvds.coordinator.tls import TlsFiles
-from lpvds.coordinator.zenoh_config import zenoh_config
+from lpvds.transport.tls import TlsFiles
+from lpvds.transport.zenoh_config import zenoh_config
 def minus_i(sol):
     sol.A = -np.eye(sol.A.shape[1])
     return sol

@@ -22,10 +22,10 @@ from lpvds.coordinator.local_workers import free_loopback_port
 from lpvds.examples import OPENBOX
 
 ROOT = Path(__file__).resolve().parents[1]
-PACKAGES = ("lpvds", "coordinator", "subsystem_worker", "runtime")   # folders of the repository
+PACKAGES = ("lpvds", "coordinator", "subsystem_worker", "runtime", "transport")   # folders of the repository
 #: where each lands in the wheel: everything under lpvds/, nothing generic at the top of site-packages
 INSTALLED_AS = {"lpvds": "lpvds", "coordinator": "lpvds/coordinator", "subsystem_worker": "lpvds/subsystem_worker",
-                "runtime": "lpvds/runtime"}
+                "runtime": "lpvds/runtime", "transport": "lpvds/transport"}
 BASE = {"numpy", "scipy", "scikit-learn", "threadpoolctl", "cvxpy", "clarabel", "msgpack", "eclipse-zenoh",
         "python-flint"}
 RUNTIME = {"pin", "example-robot-data", "rerun-sdk", "matplotlib"}
@@ -141,8 +141,8 @@ def test_the_blocker_blocks(base_env):
 
 def test_every_base_module_imports_without_the_extras(base_env):
     code = ("import importlib, pkgutil, sys\n"
-            "import lpvds, lpvds.coordinator, lpvds.subsystem_worker\n"
-            "for pkg in (lpvds, lpvds.coordinator, lpvds.subsystem_worker):\n"
+            "import lpvds, lpvds.coordinator, lpvds.subsystem_worker, lpvds.transport\n"
+            "for pkg in (lpvds, lpvds.coordinator, lpvds.subsystem_worker, lpvds.transport):\n"
             "    for m in pkgutil.walk_packages(pkg.__path__, pkg.__name__ + '.'):\n"
             "        if not m.name.endswith('.__main__'):   # `python -m` entry points run, not imported\n"
             "            importlib.import_module(m.name)\n"

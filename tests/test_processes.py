@@ -161,7 +161,7 @@ def test_popen_workers_die_with_a_killed_parent(tmp_path):
     script.write_text(
         "import time, zenoh\n"
         "from lpvds.coordinator.local_workers import LocalWorkers, free_loopback_port\n"
-        "from lpvds.coordinator.zenoh_config import zenoh_config_json\n"
+        "from lpvds.transport.zenoh_config import zenoh_config_json\n"
         "ep = f'tcp/127.0.0.1:{free_loopback_port()}'\n"
         "session = zenoh.open(zenoh.Config.from_json5(zenoh_config_json(listen=[ep])))\n"
         "workers = LocalWorkers(2, ep)\n"

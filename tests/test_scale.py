@@ -27,7 +27,7 @@ zenoh = pytest.importorskip("zenoh")
 from conftest import make_demos  # noqa: E402
 from lpvds.coordinator.backend import WorkerTimeout, ZenohSubsystems  # noqa: E402
 from lpvds.coordinator.local_workers import free_loopback_port  # noqa: E402
-from lpvds.coordinator.zenoh_config import zenoh_config_json  # noqa: E402
+from lpvds.transport.zenoh_config import zenoh_config_json  # noqa: E402
 from lpvds import wire  # noqa: E402
 from lpvds.learner import LPVDS, LocalSubsystems  # noqa: E402
 from lpvds.subsystem import SolverSettings, SubsystemData  # noqa: E402
@@ -56,7 +56,7 @@ serve(zenoh.Config.from_json5(config), worker_id=wid, heartbeat_s=beat)
 #: answers them and sends no heartbeat: a hung or partitioned worker
 SILENT_WORKER = r"""
 import signal, sys, threading, zenoh
-from lpvds.coordinator.zenoh_config import zenoh_config
+from lpvds.transport.zenoh_config import zenoh_config
 held, stop = [], threading.Event()
 signal.signal(signal.SIGTERM, lambda *_: stop.set())
 with zenoh.open(zenoh_config(listen=[sys.argv[1]], role="worker")) as s:
@@ -230,8 +230,8 @@ def test_heartbeats_pass_the_routers_access_control(procs, tmp_path):
     reach the coordinator: a solve that takes 3 × the worker time-out is waited for. Another coordinator
     identity, which the ACL lets hear every heartbeat, hears them too, and learns no job id from them."""
     pytest.importorskip("cryptography")
-    from lpvds.coordinator.tls import TlsFiles
-    from lpvds.coordinator.zenoh_config import open_session, zenoh_config
+    from lpvds.transport.tls import TlsFiles
+    from lpvds.transport.zenoh_config import open_session, zenoh_config
     from lpvds.negotiation import SolveRequest
     certs = tmp_path / "tls"
     r = subprocess.run([sys.executable, "-m", "lpvds.cli", "certs", str(certs), "--name", "router", "--host",

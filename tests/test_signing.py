@@ -13,7 +13,7 @@ import pytest
 
 pytest.importorskip("cryptography")
 
-from lpvds.coordinator.tls import make_certs  # noqa: E402
+from lpvds.transport.tls import make_certs  # noqa: E402
 from lpvds.identity import file_identity  # noqa: E402
 from lpvds.signing import SignatureError, Signer, verify, verify_file  # noqa: E402
 

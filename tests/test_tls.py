@@ -25,8 +25,8 @@ zenoh = pytest.importorskip("zenoh")
 x509 = pytest.importorskip("cryptography.x509")
 
 from lpvds.coordinator.local_workers import free_loopback_port  # noqa: E402
-from lpvds.coordinator.tls import TlsFiles  # noqa: E402
-from lpvds.coordinator.zenoh_config import open_session, zenoh_config  # noqa: E402
+from lpvds.transport.tls import TlsFiles  # noqa: E402
+from lpvds.transport.zenoh_config import open_session, zenoh_config  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 QUICK = ("--components", "2", "--rounds", "2", "--worker-timeout", "30")
@@ -103,7 +103,7 @@ def bad_identities(certs: Path, tmp: Path) -> dict[str, tuple[Path, str | None]]
     assert cli("certs", other, "--name", "worker-9").returncode == 0
     from cryptography.hazmat.primitives import hashes
     from cryptography.x509.oid import NameOID
-    from lpvds.coordinator.tls import _cert_pem, _key_pem, _new_key
+    from lpvds.transport.tls import _cert_pem, _key_pem, _new_key
     out = {}
     for label in ("other-ca", "self-signed", "none"):
         d = tmp / label
@@ -240,7 +240,7 @@ def test_the_shipped_acl_and_the_one_certs_writes_are_one_policy(certs):
     """deploy/router-acl.json5's access_control is acl_config of its own names, and DIR/acl.json5 that
     `lpvds certs` wrote is acl_config of the names it made: one policy, from one function."""
     import zenoh
-    from lpvds.coordinator.tls import acl_config, acl_roles
+    from lpvds.transport.tls import acl_config, acl_roles
 
     def section(path):
         strip = lambda v: ({k: strip(x) for k, x in v.items() if x is not None} if isinstance(v, dict)  # noqa: E731

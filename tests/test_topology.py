@@ -203,7 +203,7 @@ def test_systemd_units_use_flags_that_exist():
 def test_configurations_built_for_lpvds():
     """What every built configuration carries: no multicast, gossip that connects to nothing, the
     1 s lease; regions by role; the router's gateway; tls/ endpoints only with certificates."""
-    from lpvds.coordinator.zenoh_config import GATEWAY, LEASE_MS, ZenohConfigError, clean_zenoh_error, config_dict
+    from lpvds.transport.zenoh_config import GATEWAY, LEASE_MS, ZenohConfigError, clean_zenoh_error, config_dict
     w = config_dict(connect=["tcp/10.0.0.5:7447"], role="worker")
     assert w["scouting"] == {"multicast": {"enabled": False}, "gossip": {"enabled": True, "autoconnect": []}}
     assert w["transport"]["link"]["tx"] == {"lease": LEASE_MS, "keep_alive": 4} and LEASE_MS <= 1000

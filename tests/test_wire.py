@@ -262,7 +262,7 @@ def test_zenoh_drops_oversized_messages_before_the_decoder_sees_them():
 
     import zenoh
 
-    from lpvds.coordinator.zenoh_config import MAX_MESSAGE_BYTES, config_dict
+    from lpvds.transport.zenoh_config import MAX_MESSAGE_BYTES, config_dict
     assert wire.MAX_BYTES < MAX_MESSAGE_BYTES <= wire.MAX_BYTES + 2**21
     assert config_dict()["transport"]["link"]["rx"]["max_message_size"] == MAX_MESSAGE_BYTES
     deploy = Path(__file__).resolve().parents[1] / "deploy"

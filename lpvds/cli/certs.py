@@ -24,7 +24,7 @@ def pairs(flag: str, values: list[str]) -> dict[str, str]:
 
 def cmd_certs(args) -> int:
     """``lpvds certs DIR``: a private CA, one certificate per host and the ACL, written to DIR; the exit code."""
-    from lpvds.coordinator.tls import ROLES, acl_json5, acl_roles, make_certs, role_of
+    from lpvds.transport.tls import ROLES, acl_json5, acl_roles, make_certs, role_of
     extras.require("certs", "certs", ("cryptography",))
     hosts = {n: [a for a in v.split(",") if a] for n, v in pairs("--host", args.host).items()}
     roles = {n: role_of(n) for n in args.name}

@@ -143,10 +143,10 @@ def add_tls_flags(parser) -> None:
 
 def zenoh_conf(mode: str, listen: list[str], connect: list[str], config: Path | None = None, *,
                 role: str | None = None, args=None):
-    """A zenoh.Config (coordinator.zenoh_config): from a JSON5 file (see deploy/), else from the
+    """A zenoh.Config (transport.zenoh_config): from a JSON5 file (see deploy/), else from the
     flags; with args' --tls DIR --tls-name NAME (mutual TLS) and, for a router, --acl FILE."""
-    from lpvds.coordinator.tls import TlsFiles
-    from lpvds.coordinator.zenoh_config import ZenohConfigError, config_from_file, init_zenoh_logging, zenoh_config
+    from lpvds.transport.tls import TlsFiles
+    from lpvds.transport.zenoh_config import ZenohConfigError, config_from_file, init_zenoh_logging, zenoh_config
     init_zenoh_logging()
     tls_dir, tls_name = getattr(args, "tls", None), getattr(args, "tls_name", None)
     if tls_name and not tls_dir:
@@ -179,7 +179,7 @@ def acl_section(path: Path, error) -> dict:
     """The access_control section of a JSON5 file (DIR/acl.json5 from `lpvds certs`, or a whole
     router configuration such as deploy/router-acl.json5)."""
     import zenoh
-    from lpvds.coordinator.zenoh_config import clean_zenoh_error
+    from lpvds.transport.zenoh_config import clean_zenoh_error
     if not path.is_file():
         raise error(f"--acl {path}: no such file")
     try:
@@ -196,7 +196,7 @@ def zenoh_errors(fn):
     @functools.wraps(fn)
     def run(args):
         import zenoh
-        from lpvds.coordinator.zenoh_config import clean_zenoh_error
+        from lpvds.transport.zenoh_config import clean_zenoh_error
         try:
             return fn(args)
         except zenoh.ZError as e:

@@ -237,7 +237,7 @@ def make_signer(args):
     loopback without TLS: there the flags only sign the model."""
     if not getattr(args, "tls", None):
         return None
-    from lpvds.coordinator.tls import TlsFiles
+    from lpvds.transport.tls import TlsFiles
     from lpvds.signing import Signer
     extras.require("learn --tls", "certs", ("cryptography",))
     if not args.tls_name:
@@ -602,15 +602,16 @@ def publish(args, model, cert, signer=None) -> dict:
     if not cert.certified:
         say(args, f"not published on lpvds/model/{args.publish}: the model is NOT CERTIFIED")
         return {"name": args.publish, "sent": False, "reason": "not certified"}
-    from lpvds.coordinator.zenoh_config import open_session
-    from lpvds.runtime.live import MODEL_KEY, publish_model
+    from lpvds.transport.zenoh_config import open_session
+    from lpvds.runtime.live import publish_model
+    from lpvds.transport import keys
     listen = getattr(args, "listen", None) or []
     conf = zenoh_conf(getattr(args, "zenoh_mode", "peer"), listen, [args.connect] if args.connect else [],
                        args.zenoh_config, role="coordinator", args=args)
     seq = int(time.time() * 1000)
     with open_session(conf, timeout=args.worker_timeout) as session:
         matched = publish_model(session, args.publish, model, seq=seq, source=str(args.out), signer=signer)
-    key = MODEL_KEY.format(name=args.publish)
+    key = keys.model(args.publish)
     say(args, f"model #{seq} published on {key}" + (f", signed by {signer.identity.name}" if signer else "")
         + ("" if matched else " (no runtime subscribed within 5 s)"))
     return {"name": args.publish, "key": key, "seq": seq, "sent": True, "subscriber": matched,

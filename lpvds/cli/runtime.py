@@ -38,7 +38,7 @@ def cmd_runtime(args) -> int:
     import threading
     want_rerun = args.rerun or args.rrd is not None or args.serve or args.rerun_url
     extras.require("runtime", "runtime", ("pinocchio",) + (("rerun",) if want_rerun else ()))
-    from lpvds.coordinator.zenoh_config import open_session
+    from lpvds.transport.zenoh_config import open_session
     from lpvds.runtime import live
     if args.rerun and not (args.rrd or args.serve or args.rerun_url):
         raise LPVDSError("--rerun needs --rrd FILE, --serve or --connect-viewer URL")

@@ -23,6 +23,7 @@ from pathlib import Path
 
 from lpvds.atomic import write_atomic
 from lpvds.errors import LPVDSError
+from lpvds.transport import keys
 from lpvds.identity import ROLES, role_of  # noqa: F401  (ROLES, role_of: this module's names for the CLI)
 
 CA_NAME = "lpvds-ca"
@@ -214,21 +215,21 @@ def acl_config(roles: dict[str, str]) -> dict:
     coordinators = sorted(n for n, r in roles.items() if r == "coordinator")
     rules = [
         {"id": "coordinator-in", "permission": "allow", "flows": ["ingress"],
-         "messages": ["query", "liveliness_query", "declare_liveliness_subscriber"], "key_exprs": ["lpvds/worker/**"]},
+         "messages": ["query", "liveliness_query", "declare_liveliness_subscriber"], "key_exprs": [f"{keys.WORKERS}/**"]},
         {"id": "coordinator-out", "permission": "allow", "flows": ["egress"],
          "messages": ["reply", "liveliness_token", "declare_queryable", "liveliness_query"],
-         "key_exprs": ["lpvds/worker/**"]},
+         "key_exprs": [f"{keys.WORKERS}/**"]},
         # heartbeats (subsystem_worker.worker): workers put them, coordinators subscribe and receive
         {"id": "worker-beat-interest", "permission": "allow", "flows": ["egress"],
-         "messages": ["declare_subscriber"], "key_exprs": ["lpvds/worker/*/progress"]},
+         "messages": ["declare_subscriber"], "key_exprs": [keys.ANY_PROGRESS]},
         {"id": "coordinator-beat-in", "permission": "allow", "flows": ["ingress"],
-         "messages": ["declare_subscriber"], "key_exprs": ["lpvds/worker/*/progress"]},
+         "messages": ["declare_subscriber"], "key_exprs": [keys.ANY_PROGRESS]},
         {"id": "coordinator-beat-out", "permission": "allow", "flows": ["egress"],
-         "messages": ["put"], "key_exprs": ["lpvds/worker/*/progress"]},
+         "messages": ["put"], "key_exprs": [keys.ANY_PROGRESS]},
     ]
     subjects, policies = [], []
     for name in workers:   # one rule set per identity: its own key space only
-        own = [f"lpvds/worker/{name}/**", f"lpvds/worker/{name}.$*/**"]   # NAME, or NAME.i (one per core)
+        own = [f"{keys.worker(name)}/**", f"{keys.worker(name)}.$*/**"]   # NAME, or NAME.i (one per core)
         rules += [{"id": f"worker-in.{name}", "permission": "allow", "flows": ["ingress"],
                    "messages": ["declare_queryable", "liveliness_token", "reply", "put"], "key_exprs": own},
                   {"id": f"worker-out.{name}", "permission": "allow", "flows": ["egress"],
@@ -238,7 +239,7 @@ def acl_config(roles: dict[str, str]) -> dict:
                                                           "worker-beat-interest"], "subjects": [f"worker.{name}"]})
     for name in coordinators:   # each its own jobs' keys (coordinator.backend: lpvds/job/NAME/JOB/...)
         rules.append({"id": f"coordinator-job.{name}", "permission": "allow", "flows": ["ingress", "egress"],
-                      "messages": ["put", "declare_subscriber"], "key_exprs": [f"lpvds/job/{name}/**"]})
+                      "messages": ["put", "declare_subscriber"], "key_exprs": [f"{keys.JOBS}/{name}/**"]})
         subjects.append({"id": f"coordinator.{name}", "cert_common_names": [name]})
         policies.append({"id": f"coordinator.{name}", "rules": ["coordinator-in", f"coordinator-job.{name}",
                                                                "coordinator-out", "coordinator-beat-in",

@@ -72,8 +72,8 @@ def config_dict(*, mode: str = "peer", listen: Iterable[str] = (), connect: Iter
     """The configuration as a dict (see the module docstring).
 
     role: "worker" or "coordinator" (sets region_name; see above), None otherwise.
-    tls: a coordinator.tls.TlsFiles, for tls/ endpoints with mutual authentication.
-    acl: an ``access_control`` section (coordinator.tls.acl_config), for a router.
+    tls: a transport.tls.TlsFiles, for tls/ endpoints with mutual authentication.
+    acl: an ``access_control`` section (transport.tls.acl_config), for a router.
     """
     if mode not in MODES:
         raise ZenohConfigError(f"Zenoh mode {mode!r}: one of {', '.join(MODES)}")
