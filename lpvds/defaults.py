@@ -8,6 +8,10 @@ XI = 0.05
 N_COMPONENTS = "auto"
 #: the largest K that N_COMPONENTS "auto" tries (SolverSettings.k_max)
 K_MAX = 6
+#: the same on a closed chain's free joints (the grasp's coordinates: lpvds.chain), where the follower's
+#: joints, nonlinear in the free ones, bend the field more (Baxter carry, seeds 0-2: fit 0.062-0.084 with
+#: K ≤ 6, 0.015-0.029 with K ≤ 20, in the same 2-3 s)
+K_MAX_CHAIN = 20
 #: each subsystem's fixed P: "lyapunov", "data" or "best" (SolverSettings.p_init)
 P_INIT = "lyapunov"
 #: components centred within this radius of the target (scaled units) get --xi-terminal (SolverSettings)

@@ -20,7 +20,7 @@ from sklearn.base import BaseEstimator, RegressorMixin
 from sklearn.exceptions import NotFittedError as _SklearnNotFittedError
 from sklearn.utils.validation import check_is_fitted, validate_data
 
-from lpvds import errors
+from lpvds import defaults, errors
 from lpvds.certificate import CHECK_SAMPLES, check
 from lpvds.composition import solve_mu
 from lpvds.coupled import solve_coupled
@@ -228,7 +228,8 @@ class LPVDS(RegressorMixin, BaseEstimator):
     (its own coordinates and those it reads, z_i = (x_i, w_i)) or "own" (x_i alone); the
     certificate holds either way (:func:`lpvds.subsystem.gate_input`). mixture ("position" or
     "direction": γ fitted on the positions alone or also on the direction of motion), k_max (the
-    largest K that n_components "auto" tries) and p_init ("lyapunov", "data" or "best": how the
+    largest K that n_components "auto" tries; None: defaults.K_MAX, or defaults.K_MAX_CHAIN on a closed
+    chain's free joints) and p_init ("lyapunov", "data" or "best": how the
     fixed P of each subsystem with n_i > 1 is chosen) are :class:`lpvds.subsystem.SolverSettings`'
     (their defaults keep the learner as it was; the 2-D benchmark, bench/bench_lasa.py, shows what
     "direction", 10 and "best" buy); the certificate holds whatever they are.
@@ -248,7 +249,7 @@ class LPVDS(RegressorMixin, BaseEstimator):
                  refine_p: bool = NegotiationSettings.refine_p, xi_terminal: float | None = SolverSettings.xi_terminal,
                  terminal_radius: float = SolverSettings.terminal_radius,
                  speed: bool = True, speed_max: float | None = None, gating: str = SolverSettings.gating,
-                 mixture: str = "auto", k_max: int = SolverSettings.k_max,
+                 mixture: str = "auto", k_max: int | None = None,
                  p_init: str = SolverSettings.p_init):
         self.layout = layout
         self.method = method
@@ -461,7 +462,8 @@ class LPVDS(RegressorMixin, BaseEstimator):
             raise SettingsError(f"mixture must be auto, position or direction, got {self.mixture!r}", "mixture",
                                 self.mixture, "mixture must be auto, position or direction")
         check_settings(self, LEARNER_CONSTRAINTS)
-        chosen = {"mixture": "position" if self.mixture == "auto" else self.mixture, "k_max": self.k_max,
+        chosen = {"mixture": "position" if self.mixture == "auto" else self.mixture,
+                  "k_max": defaults.K_MAX if self.k_max is None else self.k_max,
                   "p_init": self.p_init, **{k: v for k, v in (chosen or {}).items() if k != "layout"}}
         chosen.setdefault("seed", self.seed)   # the selection's restarts may choose another mixture seed
         settings = SolverSettings(xi=self.xi, n_components=self.n_components, xi_terminal=self.xi_terminal,
@@ -541,6 +543,8 @@ class LPVDS(RegressorMixin, BaseEstimator):
         t_start += t_imports
         self.selection_ = self._select(demos)
         chosen = {} if self.selection_ is None else self.selection_.chosen
+        if self.k_max is None and demos.chain is not None:   # a closed chain's free joints: more components
+            chosen = {"k_max": defaults.K_MAX_CHAIN, **chosen}
         settings, negotiation = self.solver_settings(chosen)
         n = demos.n
         self.auto_layout_ = self.principal_ = None

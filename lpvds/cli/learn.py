@@ -649,8 +649,9 @@ def register(sub) -> None:
     lp.add_argument("--json", action="store_true", help="print one JSON object on stdout (tables go to stderr)")
     lp.add_argument("--components", default=defaults.N_COMPONENTS,
                     help="mixture components K per subsystem, or auto (BIC over 2..--k-max)")
-    lp.add_argument("--k-max", type=int, default=defaults.K_MAX, metavar="K",
-                    help="the largest K that --components auto tries")
+    lp.add_argument("--k-max", type=int, default=None, metavar="K",
+                    help=f"the largest K that --components auto tries (default: {defaults.K_MAX}; "
+                         f"{defaults.K_MAX_CHAIN} in a grasp's coordinates)")
     lp.add_argument("--mixture", default="auto", choices=["auto", "position", "direction"],
                     help="what the mixtures are fitted on: the positions, or also the direction of motion "
                          "(components follow the path's direction, K up to 15, P the better of Lyapunov and "
