@@ -28,6 +28,9 @@ from pathlib import Path
 
 import numpy as np
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from results import record  # noqa: E402
+
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
@@ -119,6 +122,7 @@ def main(argv=None) -> int:
     head += "".join(f" {m + ' mm/°':>16} {'conv':>4}" for m in modes) + "  layout"
     print(head)
     print("-" * len(head))
+    table = [head, "-" * len(head)]
     for r in rows:
         plan = r["runs"][modes[0]] if modes else None
         line = (f"{r['coordinates']:<7} {r['layout']:<11} {r['n']:>2} {'yes' if r['certified'] else 'NO':>4} "
@@ -129,6 +133,8 @@ def main(argv=None) -> int:
             line += f" {run['mm']:>8.2f}/{run['deg']:<7.2f} {run['converged']}/{run['starts']}"
         line += "  " + "; ".join(f"{coordinate_runs(o)}←{coordinate_runs(rd) if rd else '∅'}" for o, rd in r["subsystems"])
         print(line)
+        table.append(line)
+    record(f"Baxter carry ({args.demos} demos, seed {args.seed})", table)
     (folder / "bench_carry.json").write_text(json.dumps(rows, indent=1) + "\n")
     print(f"\n{args.demos} demos, seed {args.seed}; data, models and bench_carry.json in {folder} "
           f"({time.perf_counter() - t0:.0f} s)")

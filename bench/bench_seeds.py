@@ -1,7 +1,8 @@
 """Multi-limb demos on other seeds: does every start of a user's motion run? One row per seed and mode.
 
     python bench/bench_seeds.py [--task reach|carry] [--coordinates joints|grasp] [--seeds 1,2,3]
-                                [--demos 6] [--layout auto] [--modes plan,reactive] [--dir DIR] [--json FILE]
+                                [--demos 6] [--layout auto] [--k-max K] [--modes plan,reactive] [--dir DIR]
+                                [--json FILE]
 
 For each seed, as a user types them: ``lpvds demos TASK --robot R --seed S --out DATA`` (R: g1 for reach,
 baxter for carry), ``lpvds learn DATA --out MODEL --layout L --json`` and, from every demo start k,
@@ -24,6 +25,8 @@ import tempfile
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "bench"))
+from results import record  # noqa: E402
 ROBOT = {"reach": "g1", "carry": "baxter"}
 
 
@@ -53,7 +56,8 @@ def run_seed(task: str, seed: int, args, folder: Path) -> dict:
               cwd=folder)
     if r.returncode:
         raise SystemExit(f"lpvds demos failed ({r.returncode}):\n{r.stderr[-2000:]}")
-    r = lpvds("learn", data, "--out", model, "--layout", args.layout, "--json", cwd=folder)
+    k_max = ["--k-max", args.k_max] if args.k_max is not None else []
+    r = lpvds("learn", data, "--out", model, "--layout", args.layout, *k_max, "--json", cwd=folder)
     if r.returncode not in (0, 3):
         raise SystemExit(f"lpvds learn failed ({r.returncode}):\n{r.stderr[-2000:]}")
     learned = last_json(r)
@@ -95,6 +99,7 @@ def main(argv=None) -> int:
     ap.add_argument("--seeds", default="1,2,3")
     ap.add_argument("--demos", type=int, default=6)
     ap.add_argument("--layout", default="auto")
+    ap.add_argument("--k-max", type=int, default=None, help="learn's --k-max (default: learn's own)")
     ap.add_argument("--modes", default="plan,reactive")
     ap.add_argument("--dir", type=Path, default=None, help="where the data and models go (default: a temporary folder)")
     ap.add_argument("--json", type=Path, default=None, help="also write the rows, every start's figures, here")
@@ -106,15 +111,17 @@ def main(argv=None) -> int:
     head = " | ".join(f"{m}: conv | refused | t s | drift mm / °" for m in args.modes)
     print(f"{args.task} on {ROBOT[args.task]} ({args.coordinates}), --layout {args.layout}, {args.demos} demos; "
           f"data and models in {folder}")
-    print(f"| seed | cert | fit σf / f | past demos | warned | {head} |")
-    print("|" + "---|" * (5 + 4 * len(args.modes)))
+    table = [f"| seed | cert | fit σf / f | past demos | warned | {head} |", "|" + "---|" * (5 + 4 * len(args.modes))]
+    print("\n".join(table))
     rows = []
     for seed in seeds:
         row = run_seed(args.task, seed, args, folder)
         rows.append(row)
         cells = " | ".join(mode_cells(row["modes"][m]) for m in args.modes)
-        print(f"| {seed} | {'yes' if row['certified'] else 'NO'} | {row['fit']:.4f} / {row['fit_f']:.4f} | "
-              f"{row['past_demos']:.3f} | {','.join(map(str, row['warned'])) or '-'} | {cells} |", flush=True)
+        table.append(f"| {seed} | {'yes' if row['certified'] else 'NO'} | {row['fit']:.4f} / {row['fit_f']:.4f} | "
+                     f"{row['past_demos']:.3f} | {','.join(map(str, row['warned'])) or '-'} | {cells} |")
+        print(table[-1], flush=True)
+    record(f"{args.task} on {ROBOT[args.task]}, other seeds ({args.coordinates}, --layout {args.layout})", table)
     if args.json:
         args.json.write_text(json.dumps(rows, indent=1) + "\n")
     return 0

@@ -6,6 +6,7 @@ relative pose along its rollout (to IK precision), and the executed run within t
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 
@@ -360,8 +361,10 @@ def test_bench_carry_prints_its_table(tmp_path):
     from pathlib import Path
     bench = Path(__file__).resolve().parents[1] / "bench" / "bench_carry.py"
     r = subprocess.run([sys.executable, str(bench), "--demos", "4", "--modes", "plan", "--joints", "", "--grasp",
-                        "monolithic", "--dir", str(tmp_path)], capture_output=True, text=True, timeout=600)
+                        "monolithic", "--dir", str(tmp_path)], capture_output=True, text=True, timeout=600,
+                       env={**os.environ, "LPVDS_RESULTS": str(tmp_path / "RESULTS.md")})   # never the repository's
     assert r.returncode == 0, r.stderr
+    assert "## Baxter carry (4 demos, seed 0)" in (tmp_path / "RESULTS.md").read_text()
     assert "grasp   monolithic" in r.stdout and "rollout mm/°" in r.stdout
     rows = json.loads((tmp_path / "bench_carry.json").read_text())
     assert [r["layout"] for r in rows] == ["monolithic"] and rows[0]["certified"]

@@ -331,20 +331,24 @@ def test_bench_seeds_runs_every_start(tmp_path):
     assert cmd[0] == "python"
     out = tmp_path / "seeds.json"
     r = subprocess.run([sys.executable, *cmd[1:], "--dir", str(tmp_path / "work"), "--json", str(out)],
-                       capture_output=True, text=True, cwd=root, timeout=900)
+                       capture_output=True, text=True, cwd=root, timeout=900,
+                       env={**os.environ, "LPVDS_RESULTS": str(tmp_path / "RESULTS.md")})   # never the repository's
     assert r.returncode == 0, r.stderr
     assert re.search(r"^\| 1 \| yes \| ", r.stdout, re.M), r.stdout
+    assert "other seeds (grasp, --layout auto)" in (tmp_path / "RESULTS.md").read_text()
     (row,) = json.loads(out.read_text())
     runs = row["modes"]["plan"]
     assert [run["start"] for run in runs] == list(range(6))
     for run in runs:
         assert run["refused"] or (run["converged"] in (True, False) and run["sim_seconds"] > 0)
         assert run["refused"] == (run["start"] in row["warned"])   # learn warns of exactly the starts refused
-    # seed 5 with --layout auto: the DS passes where the grasp's inverse kinematics is singular from start 5
-    # on every joint of the chain: learn warns of it (on the free joints alone it did not), simulate refuses
+    # seed 5 with --layout auto and mixtures of at most 6 components (with the grasp's default, 20, it does
+    # not): the DS passes where the grasp's inverse kinematics is singular from start 5 on every joint of the
+    # chain: learn warns of it (on the free joints alone it did not), simulate refuses
     r = subprocess.run([sys.executable, "bench/bench_seeds.py", "--task", "carry", "--coordinates", "grasp", "--seeds", "5",
-                        "--modes", "plan", "--dir", str(tmp_path / "work5"), "--json", str(out)],
-                       capture_output=True, text=True, cwd=root, timeout=900)
+                        "--k-max", "6", "--modes", "plan", "--dir", str(tmp_path / "work5"), "--json", str(out)],
+                       capture_output=True, text=True, cwd=root, timeout=900,
+                       env={**os.environ, "LPVDS_RESULTS": str(tmp_path / "RESULTS.md")})
     assert r.returncode == 0, r.stderr
     (row,) = json.loads(out.read_text())
     assert row["warned"], r.stdout
