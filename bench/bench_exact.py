@@ -117,13 +117,17 @@ def main() -> int:
                      "exit": r.returncode, "certified": out["certified"], "proved": out["exact"],
                      "method": out.get("exact_method"), "exact_s": out.get("exact_s"), "check_s": wall,
                      "proofs": res.proofs})
-    print(f"{'model':<30} {'N':>3} {'max':>4} {'LMIs+':>6} {'float':>6} {'proved':>6} {'method':>7} {'exact s':>8} "
-          f"{'check s':>8}  proofs (ldl/congruence/semidefinite)")
+    table = [f"{'model':<30} {'N':>3} {'max':>4} {'LMIs+':>6} {'float':>6} {'proved':>6} {'method':>7} {'exact s':>8} "
+             f"{'check s':>8}  proofs (ldl/congruence/semidefinite)"]
     for r in rows:
         pr = r["proofs"]
-        print(f"{r['model']:<30} {r['subsystems']:>3} {r['largest']:>4} {r['matrices']:>6} {str(r['certified']):>6} "
+        table.append(f"{r['model']:<30} {r['subsystems']:>3} {r['largest']:>4} {r['matrices']:>6} {str(r['certified']):>6} "
               f"{str(r['proved']):>6} {r['method']:>7} {r['exact_s']:>8.3f} {r['check_s']:>8.2f}  "
               f"{pr['ldl']}/{pr['congruence']}/{pr['semidefinite']}")
+    print("\n".join(table))
+    sys.path.insert(0, str(ROOT / "bench"))
+    from results import record
+    record("exact proofs (bench_exact.py)", table)
     if args.json:
         args.json.write_text(json.dumps({"rows": rows}, indent=1) + "\n")
     return 0 if all(r["proved"] for r in rows) else 1
