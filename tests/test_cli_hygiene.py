@@ -262,7 +262,7 @@ def test_examples_from_the_built_wheel(tmp_path):
     the checkout on the path) copies them out."""
     src = tmp_path / "src"
     ignore = shutil.ignore_patterns("__pycache__", "*.pyc", "*.egg-info", "*.rrd")
-    for name in ("lpvds", "coordinator", "subsystem_worker", "runtime", "deploy"):
+    for name in ("lpvds", "coordinator", "subsystem_worker", "runtime", "transport", "deploy"):
         shutil.copytree(ROOT / name, src / name, ignore=ignore)
     for name in ("pyproject.toml", "README.md"):
         shutil.copy(ROOT / name, src / name)
